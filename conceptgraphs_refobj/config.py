@@ -1,0 +1,95 @@
+"""Builders: one function per family, from a composed Hydra/OmegaConf node to objects.
+
+`cfg` below is the *stage node*: the app's root in `python -m
+conceptgraphs_refobj.refine`, `cfg.refine` in a host app (`+refine=on`).
+"""
+
+from __future__ import annotations
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from .errors import ConfigError
+
+CONFIG_MODULE = "conceptgraphs_refobj.conf"
+
+
+def stage_node(cfg: DictConfig) -> DictConfig | None:
+    """The `refine` node of a host config; fail loudly if Hydra never found our group.
+
+    Without our config group on the search path, `+refine=on` sets `cfg.refine`
+    to the plain string "on" (or True when YAML reads `on` as a boolean).
+    """
+    node = cfg.get("refine") if isinstance(cfg, DictConfig) else None
+    if node is None:
+        return None
+    if not isinstance(node, DictConfig):
+        raise ConfigError(
+            f"cfg.refine is the plain value {node!r}, not the stage config: Hydra did not find the "
+            "'refine' config group. Install conceptgraphs_refobj (its Hydra search-path plugin "
+            f"adds pkg://{CONFIG_MODULE}) or add `hydra.searchpath=[pkg://{CONFIG_MODULE}]`.")
+    return node
+
+
+def _required(node: DictConfig, key: str):
+    if key not in node or node[key] is None:
+        raise ConfigError(f"stage config lacks '{key}' (compose it from conf/refine/on.yaml)")
+    return node[key]
+
+
+def build_embedder(node: DictConfig):
+    from hydra.utils import instantiate
+
+    return instantiate(_required(node, "embedder"))
+
+
+def build_registrars(node: DictConfig) -> list:
+    """One registrar per configured voxel size (`voxel_size` may be a number or a list)."""
+    from hydra.utils import instantiate
+
+    reg_cfg = _required(node, "registrar")
+    voxels = reg_cfg.get("voxel_size")
+    if isinstance(voxels, (ListConfig, list, tuple)):
+        values = [float(v) for v in voxels]
+        if not values:
+            raise ConfigError("registrar.voxel_size is an empty list")
+        return [instantiate(reg_cfg, voxel_size=v) for v in values]
+    return [instantiate(reg_cfg)]
+
+
+def build_strategy(node: DictConfig):
+    from hydra.utils import instantiate
+
+    return instantiate(_required(node, "strategy"))
+
+
+def build_matcher(node: DictConfig):
+    from .match import Matcher
+
+    return Matcher(**OmegaConf.to_container(node.get("matcher", {}), resolve=True))
+
+
+def build_scorer(node: DictConfig):
+    from .registration.base import Scorer
+
+    return Scorer(**OmegaConf.to_container(node.get("scorer", {}), resolve=True))
+
+
+def build_stage(node: DictConfig, embedder=None):
+    """The whole RefineStage; `embedder` lets a host hand over its already-loaded CLIP."""
+    from .stage import RefineStage
+
+    try:
+        return RefineStage(
+            embedder=embedder if embedder is not None else build_embedder(node),
+            matcher=build_matcher(node),
+            registrars=build_registrars(node),
+            strategy=build_strategy(node),
+            scorer=build_scorer(node),
+            seed=int(node.get("seed", 0)),
+            collision_max=float(node.get("collision_max", 0.2)),
+            duplicate_max=float(node.get("duplicate_max", 0.5)),
+            output_voxel_size=node.get("output_voxel_size"),
+            progress=bool(node.get("progress", True)),
+        )
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid stage config: {exc}") from exc

@@ -1,0 +1,117 @@
+"""Small, pure point-cloud helpers shared by every module (numpy in, numpy out)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def as_points(array, name: str = "points") -> np.ndarray:
+    """Return a float64 (N, 3) copy-free view; raise ValueError on a bad shape or NaN/inf."""
+    pts = np.asarray(array, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {pts.shape}")
+    if not np.isfinite(pts).all():
+        bad = int((~np.isfinite(pts)).any(axis=1).sum())
+        raise ValueError(f"{name} holds {bad} non-finite (NaN/inf) point(s)")
+    return pts
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 rigid transform to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, colors: np.ndarray | None = None):
+    """Centroid-per-voxel downsampling, deterministic (sorted voxel keys).
+
+    Returns (points, colors) where colors is None when not given.
+    """
+    if voxel <= 0 or len(points) == 0:
+        return points.copy(), None if colors is None else colors.copy()
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    out = np.zeros((len(counts), 3))
+    np.add.at(out, inverse, points)
+    out /= counts[:, None]
+    out_colors = None
+    if colors is not None:
+        out_colors = np.zeros((len(counts), colors.shape[1]))
+        np.add.at(out_colors, inverse, colors)
+        out_colors /= counts[:, None]
+    return out, out_colors
+
+
+def point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
+    """Median nearest-neighbour distance (metres), on a deterministic subsample."""
+    if len(points) < 2:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(points), size=min(sample, len(points)), replace=False)
+    d, _ = cKDTree(points).query(points[idx], k=2)
+    return float(np.median(d[:, 1]))
+
+
+def pca_extents(points: np.ndarray) -> np.ndarray:
+    """Extents of the points along their principal axes, sorted descending (rotation invariant)."""
+    if len(points) < 3:
+        return np.zeros(3)
+    centered = points - points.mean(axis=0)
+    _, _, vt = np.linalg.svd(centered, full_matrices=False)
+    proj = centered @ vt.T
+    ext = proj.max(axis=0) - proj.min(axis=0)
+    return np.sort(ext)[::-1]
+
+
+def bbox_is_axis_aligned(corners: np.ndarray, tol: float = 1e-6) -> bool:
+    """True when 8 box corners have axis-parallel edges (Open3D AABB corner set)."""
+    corners = np.asarray(corners, dtype=np.float64)
+    if corners.shape != (8, 3):
+        return False
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    on_face = np.isclose(corners, lo, atol=tol) | np.isclose(corners, hi, atol=tol)
+    return bool(on_face.all())
+
+
+def box_corners(points: np.ndarray, axis_aligned: bool) -> np.ndarray:
+    """8 corners in Open3D's `get_box_points` order, of the AABB or the OBB of the points."""
+    import open3d as o3d
+
+    vec = o3d.utility.Vector3dVector(points)
+    if axis_aligned or len(points) < 4:
+        box = o3d.geometry.AxisAlignedBoundingBox.create_from_points(vec)
+    else:
+        try:
+            box = o3d.geometry.OrientedBoundingBox.create_from_points(vec)
+        except RuntimeError:  # degenerate (planar) cloud
+            box = o3d.geometry.AxisAlignedBoundingBox.create_from_points(vec)
+    return np.asarray(box.get_box_points(), dtype=np.float64)
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Geodesic angle between two rotations, degrees."""
+    R = R_a.T @ R_b
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c)))
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniformly random rotation matrix (via a random unit quaternion)."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rigid(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T

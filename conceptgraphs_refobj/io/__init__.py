@@ -1,0 +1,1 @@
+"""File formats: the host's saved map, the reference library, atomic writes."""

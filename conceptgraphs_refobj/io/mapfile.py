@@ -1,0 +1,209 @@
+"""The host's saved map (`pcd_<suffix>.pkl.gz`), read and written in the layout it came in.
+
+This is the only module that knows upstream ConceptGraphs' pickle layout:
+
+* ``ali-dev`` (realtime pipeline): a dict with ``objects`` (list of serialised
+  objects), ``cfg`` (plain dict), ``class_names``, ``class_colors``, ``edges``.
+* ``main`` (batch pipeline): the same plus ``bg_objects``; ``cfg`` is a DictConfig.
+
+A serialised object is a plain dict: ``pcd_np`` (N,3), ``pcd_color_np`` (N,3),
+``bbox_np`` (8,3 corners), ``clip_ft`` (numpy), plus bookkeeping keys
+(``class_name``, ``num_detections``, ``id`` ...). Every key is kept as loaded;
+only the geometry keys of refined objects change.
+"""
+
+from __future__ import annotations
+
+import copy
+import gzip
+import logging
+import pickle
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, UnsafeMapError
+from .atomic import atomic_write
+from .safe_pickle import safe_loads
+
+log = logging.getLogger(__name__)
+
+GEOMETRY_KEYS = ("pcd_np", "pcd_color_np", "bbox_np")
+PICKLE_PROTOCOL = 4
+# classes a placed model may touch without that counting as a collision (supports, enclosures)
+STRUCTURAL_CLASSES = {"floor", "wall", "ceiling", "rug", "carpet", "mat", "door", "window", "background"}  # readable by the Python 3.10 that upstream runs on
+
+
+@dataclass
+class SceneObject:
+    """Read-only view of one map object, as the stage needs it."""
+
+    index: int
+    object_id: str
+    class_name: str
+    captions: list[str]
+    points: np.ndarray
+    colors: np.ndarray | None
+    clip_ft: np.ndarray | None
+    is_background: bool = False
+    usable: bool = True
+    skip_reason: str = ""
+
+
+@dataclass
+class MapFile:
+    """A loaded map: the raw dict, its layout and where it came from."""
+
+    data: dict
+    layout: str
+    path: Path | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def objects(self) -> list[dict]:
+        return self.data["objects"]
+
+    def voxel_size(self, default: float) -> float:
+        """The map's downsampling voxel (cfg.downsample_voxel_size) or `default`."""
+        cfg = self.data.get("cfg")
+        try:
+            value = cfg.get("downsample_voxel_size") if cfg is not None else None
+        except Exception:  # noqa: BLE001 - odd cfg types: fall back
+            value = None
+        return float(value) if value else float(default)
+
+    def copy(self) -> "MapFile":
+        return MapFile(copy.deepcopy(self.data), self.layout, self.path, list(self.warnings))
+
+    def scene_objects(self) -> list[SceneObject]:
+        return [_scene_object(i, o, self.path) for i, o in enumerate(self.objects)]
+
+
+def _as_text_list(value) -> list[str]:
+    if value is None:
+        return []
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, dict):
+        value = list(value.values())
+    out = []
+    for v in value if isinstance(value, (list, tuple)) else [value]:
+        if isinstance(v, str) and v.strip():
+            out.append(v.strip())
+        elif isinstance(v, dict):
+            out.extend(s for s in _as_text_list(v) if s)
+    return out
+
+
+def _scene_object(index: int, obj: dict, path: Path | None) -> SceneObject:
+    oid = str(obj.get("id", f"object_{index}"))
+    name = obj.get("class_name")
+    if not isinstance(name, str):
+        name = ""
+    captions = _as_text_list(obj.get("captions")) + _as_text_list(obj.get("consolidated_caption"))
+    clip = obj.get("clip_ft")
+    clip = None if clip is None else np.asarray(clip, dtype=np.float32).reshape(-1)
+    pts = np.asarray(obj.get("pcd_np", np.zeros((0, 3))), dtype=np.float64)
+    cols = obj.get("pcd_color_np")
+    cols = None if cols is None else np.asarray(cols, dtype=np.float64)
+    usable, reason = True, ""
+    if pts.ndim != 2 or pts.shape[-1] != 3:
+        usable, reason = False, f"pcd_np has shape {pts.shape}, expected (N, 3)"
+        pts = np.zeros((0, 3))
+    elif not np.isfinite(pts).all():
+        bad = int((~np.isfinite(pts)).any(axis=1).sum())
+        usable, reason = False, f"pcd_np holds {bad} NaN/inf point(s)"
+    elif len(pts) == 0:
+        usable, reason = False, "object has no points"
+    if cols is not None and cols.shape != pts.shape:
+        cols = None
+    if not usable:
+        log.warning("%s: object %d (%s) skipped: %s", path, index, name or oid, reason)
+    background = bool(obj.get("is_background", False)) or name.strip().lower() in STRUCTURAL_CLASSES
+    return SceneObject(index, oid, name, captions, pts, cols, clip, background, usable, reason)
+
+
+def _validate(data, path: Path) -> str:
+    if not isinstance(data, dict):
+        raise InputError(path, f"expected a dict at the top of the pickle, found {type(data).__name__}")
+    if "objects" not in data:
+        raise InputError(path, f"no 'objects' key: not a ConceptGraphs map (keys: {sorted(map(str, data))})")
+    objs = data["objects"]
+    if not isinstance(objs, list):
+        raise InputError(path, f"'objects' must be a list, found {type(objs).__name__}")
+    for i, obj in enumerate(objs):
+        if not isinstance(obj, dict):
+            raise InputError(path, f"object {i} is a {type(obj).__name__}, expected a dict")
+        missing = [k for k in ("pcd_np",) if k not in obj]
+        if missing:
+            raise InputError(path, f"object {i} lacks {missing}: not a serialised map object")
+    is_main = "bg_objects" in data or type(data.get("cfg")).__name__ == "DictConfig"
+    return "main" if is_main else "ali-dev"
+
+
+def load_map(path: str | Path) -> MapFile:
+    """Load a saved map with the restricted unpickler; raise InputError naming the problem."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "map file does not exist")
+    if path.is_dir():
+        raise InputError(path, "expected a .pkl.gz map file, got a directory")
+    raw = path.read_bytes()
+    if raw[:2] == b"\x1f\x8b":
+        try:
+            raw = gzip.decompress(raw)
+        except (EOFError, OSError, zlib.error) as exc:
+            raise InputError(path, f"truncated or corrupt gzip data ({exc})") from exc
+    elif path.suffix == ".gz":
+        raise InputError(path, "not gzip data although the name ends in .gz")
+    try:
+        data = safe_loads(raw, path)
+    except UnsafeMapError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a corrupt file
+        raise InputError(path, f"corrupt or truncated pickle ({type(exc).__name__}: {exc})") from exc
+    layout = _validate(data, path)
+    mf = MapFile(data, layout, path)
+    if not data["objects"]:
+        mf.warnings.append("the map holds no objects: nothing to refine")
+        log.warning("%s: the map holds no objects: nothing to refine", path)
+    return mf
+
+
+def save_map(mapfile: MapFile, path: str | Path) -> Path:
+    """Write the map atomically as gzip pickle, in the layout it was loaded in."""
+    path = Path(path)
+    payload = pickle.dumps(mapfile.data, protocol=PICKLE_PROTOCOL)
+    with atomic_write(path, "wb") as fh:
+        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
+            gz.write(payload)
+    return path
+
+
+def apply_report(mapfile: MapFile, report) -> MapFile:
+    """A new MapFile with every accepted placement applied; `mapfile` is left untouched.
+
+    Per refined object: `pcd_np`, `pcd_color_np`, `bbox_np` (same box kind as
+    before: AABB stays AABB) and, when present, `n_points` change; no key is added,
+    so upstream's merge (which refuses unknown keys) keeps working. The map-level
+    record `refobj` lists placements and rejections.
+    """
+    from ..geometry import bbox_is_axis_aligned, box_corners
+
+    out = mapfile.copy()
+    for d in report.placements:
+        obj = out.objects[d.object_index]
+        old_bbox = obj.get("bbox_np")
+        axis_aligned = old_bbox is None or bbox_is_axis_aligned(np.asarray(old_bbox))
+        pts_dtype = np.asarray(obj["pcd_np"]).dtype if np.asarray(obj["pcd_np"]).dtype.kind == "f" else np.float64
+        obj["pcd_np"] = np.asarray(d.points, dtype=pts_dtype)
+        old_cols = obj.get("pcd_color_np")
+        col_dtype = np.asarray(old_cols).dtype if old_cols is not None and np.asarray(old_cols).dtype.kind == "f" else np.float64
+        obj["pcd_color_np"] = np.clip(np.asarray(d.colors, dtype=col_dtype), 0.0, 1.0)
+        obj["bbox_np"] = box_corners(np.asarray(d.points, dtype=np.float64), axis_aligned)
+        if "n_points" in obj:
+            obj["n_points"] = int(len(d.points))
+    out.data["refobj"] = report.refobj_record()
+    return out

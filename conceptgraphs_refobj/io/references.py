@@ -1,0 +1,181 @@
+"""The reference library: `refs.yaml` plus the model files it names.
+
+```yaml
+references:
+  - id: office_chair_01          # unique
+    label: office chair          # what is matched against the map's class names / CLIP space
+    file: meshes/chair.ply       # relative to refs.yaml; .ply .pcd .obj .stl .off .glb
+    description: grey swivel chair with armrests   # optional
+    affordances: [sit, roll]                        # optional
+    scale: 1.0                                      # optional, model units -> metres
+```
+Meshes are sampled to points (seeded, area-uniform); point clouds are used as they are.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..errors import InputError
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "refs.yaml"
+SUPPORTED = (".ply", ".pcd", ".obj", ".stl", ".off", ".glb")
+_KNOWN_KEYS = {"id", "label", "file", "description", "affordances", "scale"}
+
+
+@dataclass
+class Reference:
+    """One known object: its identity, metadata and geometry (points in model frame)."""
+
+    id: str
+    label: str
+    file: Path
+    points: np.ndarray
+    colors: np.ndarray | None = None
+    description: str = ""
+    affordances: list[str] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+    content_hash: str = ""
+
+    def metadata(self) -> dict:
+        return {"ref_id": self.id, "ref_label": self.label, "description": self.description,
+                "affordances": list(self.affordances)}
+
+
+@dataclass
+class ReferenceLibrary:
+    root: Path
+    references: list[Reference]
+
+    def __len__(self) -> int:
+        return len(self.references)
+
+    def __iter__(self):
+        return iter(self.references)
+
+
+def _read_geometry(path: Path, n_points: int, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points (and colours in [0,1] when the file has them) of a model file."""
+    ext = path.suffix.lower()
+    if ext not in SUPPORTED:
+        raise InputError(path, f"unsupported model format '{ext}' (supported: {' '.join(SUPPORTED)})")
+    if ext == ".pcd":
+        import open3d as o3d
+
+        pcd = o3d.io.read_point_cloud(str(path))
+        pts = np.asarray(pcd.points, dtype=np.float64)
+        cols = np.asarray(pcd.colors, dtype=np.float64) if pcd.has_colors() else None
+        if len(pts) == 0:
+            raise InputError(path, "point cloud file holds no points (unreadable or empty)")
+        return pts, cols
+    import trimesh
+
+    try:
+        geom = trimesh.load(str(path), process=False)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many types on bad files
+        raise InputError(path, f"cannot read model file ({type(exc).__name__}: {exc})") from exc
+    if isinstance(geom, trimesh.Scene):
+        meshes = [g for g in geom.dump() if isinstance(g, trimesh.Trimesh)] if geom.geometry else []
+        if not meshes:
+            clouds = [g for g in geom.geometry.values() if isinstance(g, trimesh.PointCloud)]
+            if clouds:
+                geom = clouds[0]
+            else:
+                raise InputError(path, "model file holds no mesh or point geometry")
+        else:
+            geom = trimesh.util.concatenate(meshes)
+    if isinstance(geom, trimesh.PointCloud):
+        pts = np.asarray(geom.vertices, dtype=np.float64)
+        cols = None
+        vc = getattr(geom, "colors", None)
+        if vc is not None and len(vc) == len(pts):
+            cols = np.asarray(vc, dtype=np.float64)[:, :3] / 255.0
+        if len(pts) == 0:
+            raise InputError(path, "point cloud file holds no points")
+        return pts, cols
+    if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+        pts = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
+        if len(pts) == 0:
+            raise InputError(path, "model file holds no faces and no points")
+        return pts, None
+    if geom.area <= 0:
+        raise InputError(path, "mesh has zero surface area")
+    has_color = geom.visual.kind in ("vertex", "face")
+    if has_color:
+        pts, _, cols = trimesh.sample.sample_surface(geom, n_points, sample_color=True, seed=seed)
+        cols = np.asarray(cols, dtype=np.float64)[:, :3] / 255.0
+    else:
+        pts, _ = trimesh.sample.sample_surface(geom, n_points, seed=seed)
+        cols = None
+    return np.asarray(pts, dtype=np.float64), cols
+
+
+def load_library(refs_dir: str | Path, n_points: int = 20000, seed: int = 0) -> ReferenceLibrary:
+    """Read `refs_dir/refs.yaml` and every model it lists; InputError on any problem."""
+    root = Path(refs_dir)
+    manifest = root / MANIFEST if root.is_dir() else root
+    if root.is_dir():
+        pass
+    elif root.name == MANIFEST and root.exists():
+        root = root.parent
+    else:
+        raise InputError(root, f"reference library folder does not exist (expected a folder holding {MANIFEST})")
+    if not manifest.exists():
+        raise InputError(manifest, "reference manifest is missing")
+    try:
+        doc = yaml.safe_load(manifest.read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(manifest, f"not valid YAML ({exc})") from exc
+    if not isinstance(doc, dict) or "references" not in doc:
+        raise InputError(manifest, "expected a mapping with a 'references:' list")
+    entries = doc["references"]
+    if not isinstance(entries, list):
+        raise InputError(manifest, "'references' must be a list")
+    if not entries:
+        raise InputError(manifest, "the reference library is empty: 'references' lists nothing")
+    refs: list[Reference] = []
+    seen: set[str] = set()
+    for k, entry in enumerate(entries):
+        where = f"references[{k}]"
+        if not isinstance(entry, dict):
+            raise InputError(manifest, f"{where} must be a mapping with id, label, file")
+        for key in ("id", "label", "file"):
+            if not entry.get(key) or not isinstance(entry[key], (str, int)):
+                raise InputError(manifest, f"{where} lacks a non-empty '{key}'")
+        rid = str(entry["id"])
+        if rid in seen:
+            raise InputError(manifest, f"{where}: duplicate reference id '{rid}'")
+        seen.add(rid)
+        file = (manifest.parent / str(entry["file"])).resolve()
+        if not file.exists():
+            raise InputError(file, f"reference file of '{rid}' ({where}) does not exist")
+        aff = entry.get("affordances") or []
+        if isinstance(aff, str):
+            aff = [aff]
+        if not isinstance(aff, list) or not all(isinstance(a, str) for a in aff):
+            raise InputError(manifest, f"{where}: 'affordances' must be a list of strings")
+        scale = entry.get("scale", 1.0)
+        if not isinstance(scale, (int, float)) or scale <= 0:
+            raise InputError(manifest, f"{where}: 'scale' must be a positive number")
+        pts, cols = _read_geometry(file, n_points, seed)
+        if not np.isfinite(pts).all():
+            raise InputError(file, "model holds NaN/inf coordinates")
+        if len(pts) < 10:
+            raise InputError(file, f"model yields only {len(pts)} points; at least 10 are needed")
+        pts = pts * float(scale)
+        refs.append(Reference(
+            id=rid, label=str(entry["label"]), file=file, points=pts, colors=cols,
+            description=str(entry.get("description") or ""), affordances=list(aff),
+            extra={k2: v for k2, v in entry.items() if k2 not in _KNOWN_KEYS},
+            content_hash=hashlib.sha256(file.read_bytes()).hexdigest()[:16],
+        ))
+        log.info("reference %s (%s): %d points from %s", rid, entry["label"], len(pts), file.name)
+    return ReferenceLibrary(root.resolve(), refs)

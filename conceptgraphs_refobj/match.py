@@ -1,0 +1,174 @@
+"""Candidate matching: which map objects may be which reference.
+
+Semantic rule (per reference r, object o, similarity s(r, o) = cosine):
+  1. s(r, o) >= min_similarity                         (absolute floor)
+  2. s(r, o) >= s(r', o) + margin for every reference r' with a *different*
+     label                                            (o is most like r's label)
+  3. at most `top_k` candidates per reference, by similarity (None: no limit)
+
+Why not the paper's "2.7": a cosine lies in [-1, 1], so 2.7 is no cosine
+threshold (most likely a logit or a typo). Cosine levels also differ by space:
+text-text MiniLM similarities of synonyms are ~0.85, CLIP image-text
+similarities of a correct label ~0.25-0.35. Rule 2 (argmax with a margin) is what
+transfers between spaces; rule 1 is a per-space floor set in the embedder config.
+
+Which features are compared ("rule used", logged and reported):
+  * ``clip``: the map's `clip_ft` against the reference labels embedded by the
+    same CLIP model (only when the embedder's space is the map's feature space);
+  * ``text``: reference labels against each object's `class_name` and captions,
+    all embedded by the configured embedder (best text counts).
+
+Size gate: the candidate's principal extents (sorted) must fit inside the
+reference's within `size_tolerance` (relative) + `size_abs_tolerance` (m), and its
+largest extent must be at least `min_extent_ratio` of the reference's.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import EmbeddingSpaceError
+from .geometry import pca_extents
+
+log = logging.getLogger(__name__)
+
+FEATURE_MODES = ("auto", "clip", "text")
+
+
+@dataclass
+class Candidate:
+    ref_index: int
+    object_index: int
+    similarity: float
+    rule: str
+
+
+@dataclass
+class Rejection:
+    ref_index: int
+    object_index: int
+    similarity: float
+    reason: str
+
+
+@dataclass
+class MatchResult:
+    rule: str
+    candidates: list[Candidate] = field(default_factory=list)
+    rejected: list[Rejection] = field(default_factory=list)
+    similarity: np.ndarray | None = None  # (n_refs, n_objects)
+
+    def for_reference(self, ref_index: int) -> list[Candidate]:
+        return [c for c in self.candidates if c.ref_index == ref_index]
+
+
+class Matcher:
+    def __init__(self, feature: str = "auto", min_similarity: float = 0.75, clip_min_similarity: float = 0.2,
+                 margin: float = 0.02, top_k: int | None = None, use_captions: bool = True,
+                 map_feature_space: str = "open_clip:ViT-H-14:laion2b_s32b_b79k",
+                 size_tolerance: float = 0.25, size_abs_tolerance: float = 0.05,
+                 min_extent_ratio: float = 0.2, min_points: int = 30):
+        if feature not in FEATURE_MODES:
+            raise ValueError(f"matcher.feature must be one of {FEATURE_MODES}, got '{feature}'")
+        self.feature = feature
+        self.min_similarity = float(min_similarity)
+        self.clip_min_similarity = float(clip_min_similarity)
+        self.margin = float(margin)
+        self.top_k = None if top_k in (None, 0) else int(top_k)
+        self.use_captions = bool(use_captions)
+        self.map_feature_space = map_feature_space
+        self.size_tolerance = float(size_tolerance)
+        self.size_abs_tolerance = float(size_abs_tolerance)
+        self.min_extent_ratio = float(min_extent_ratio)
+        self.min_points = int(min_points)
+
+    # -- semantic ----------------------------------------------------------------------
+    def _clip_usable(self, objects, embedder) -> tuple[bool, str]:
+        if not getattr(embedder, "multimodal", False):
+            return False, f"embedder space '{embedder.space}' holds no image features"
+        if embedder.space != self.map_feature_space:
+            return False, f"map features are '{self.map_feature_space}', embedder is '{embedder.space}'"
+        dims = {o.clip_ft.shape[0] for o in objects if o.usable and o.clip_ft is not None}
+        if not dims:
+            return False, "map objects carry no clip_ft"
+        if len(dims) > 1:
+            return False, f"map clip_ft have mixed dimensions {sorted(dims)}"
+        return True, ""
+
+    def similarities(self, objects, refs, embedder) -> tuple[np.ndarray, str]:
+        use_clip, why = self._clip_usable(objects, embedder)
+        if self.feature == "clip" and not use_clip:
+            raise EmbeddingSpaceError(f"matcher.feature=clip but {why}")
+        labels = [r.label for r in refs]
+        if self.feature == "clip" or (self.feature == "auto" and use_clip):
+            ref_vec = embedder.embed_labels(labels)
+            sims = np.full((len(refs), len(objects)), -1.0, np.float32)
+            for j, o in enumerate(objects):
+                if o.usable and o.clip_ft is not None:
+                    if o.clip_ft.shape[0] != ref_vec.shape[1]:
+                        raise EmbeddingSpaceError(
+                            f"object {o.index} clip_ft is {o.clip_ft.shape[0]}-d, '{embedder.space}' is {ref_vec.shape[1]}-d")
+                    v = o.clip_ft / max(np.linalg.norm(o.clip_ft), 1e-12)
+                    sims[:, j] = ref_vec @ v
+            return sims, "clip"
+        if self.feature == "auto":
+            log.info("matching on text (class names%s): %s", " and captions" if self.use_captions else "", why)
+        ref_vec = embedder.embed_texts(labels)
+        sims = np.full((len(refs), len(objects)), -1.0, np.float32)
+        for j, o in enumerate(objects):
+            texts = [o.class_name] if o.class_name else []
+            if self.use_captions:
+                texts += o.captions[:5]
+            if not o.usable or not texts:
+                continue
+            sims[:, j] = (ref_vec @ embedder.embed_texts(texts).T).max(axis=1)
+        return sims, "text"
+
+    # -- geometry ------------------------------------------------------------------------
+    def size_check(self, obj_points: np.ndarray, ref_extents: np.ndarray) -> str:
+        """'' when the candidate fits the reference, else the reason."""
+        if len(obj_points) < self.min_points:
+            return f"only {len(obj_points)} points (< {self.min_points})"
+        ext = pca_extents(obj_points)
+        limit = ref_extents * (1 + self.size_tolerance) + self.size_abs_tolerance
+        if np.any(ext > limit):
+            return (f"larger than the reference: extents {np.round(ext, 2).tolist()} m > "
+                    f"{np.round(limit, 2).tolist()} m allowed")
+        if ext[0] < self.min_extent_ratio * ref_extents[0]:
+            return (f"too small a part: largest extent {ext[0]:.2f} m < {self.min_extent_ratio:.2f} x "
+                    f"{ref_extents[0]:.2f} m")
+        return ""
+
+    def match(self, objects, refs, embedder) -> MatchResult:
+        sims, rule = self.similarities(objects, refs, embedder)
+        floor = self.clip_min_similarity if rule == "clip" else self.min_similarity
+        labels = np.array([r.label.strip().lower() for r in refs])
+        ref_ext = [pca_extents(r.points) for r in refs]
+        result = MatchResult(rule=rule, similarity=sims)
+        for i, ref in enumerate(refs):
+            other = labels != labels[i]
+            passing = []
+            for j, o in enumerate(objects):
+                s = float(sims[i, j])
+                if not o.usable or s < floor:
+                    continue
+                rival = float(sims[other, j].max()) if other.any() else -1.0
+                if s < rival + self.margin:
+                    result.rejected.append(Rejection(i, j, s, f"closer to another reference label (sim {rival:.2f})"))
+                    continue
+                why = self.size_check(o.points, ref_ext[i])
+                if why:
+                    result.rejected.append(Rejection(i, j, s, why))
+                    continue
+                passing.append(Candidate(i, j, s, rule))
+            passing.sort(key=lambda c: (-c.similarity, c.object_index))
+            if self.top_k is not None:
+                for c in passing[self.top_k:]:
+                    result.rejected.append(Rejection(i, c.object_index, c.similarity, f"beyond top_k={self.top_k}"))
+                passing = passing[: self.top_k]
+            result.candidates.extend(passing)
+        log.info("candidate matching by %s: %d candidate pair(s)", rule, len(result.candidates))
+        return result

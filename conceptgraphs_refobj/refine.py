@@ -1,0 +1,85 @@
+"""`python -m conceptgraphs_refobj.refine map=IN.pkl.gz refs=REFS_DIR out=OUT.pkl.gz [overrides]`
+
+Reads a saved ConceptGraphs map and a reference library, runs the RefineStage,
+writes the refined map (same layout) atomically and prints a summary table.
+Exit status: 0 on success (also when nothing could be placed), 2 on bad input
+or configuration, with a message naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
+
+from .errors import ConfigError, InputError, RefobjError
+
+log = logging.getLogger("conceptgraphs_refobj.refine")
+
+
+def _path(cfg: DictConfig, key: str) -> Path:
+    from hydra.utils import to_absolute_path
+
+    try:
+        value = cfg[key]
+    except MissingMandatoryValue:
+        raise ConfigError(f"missing required argument {key}=... "
+                          "(usage: python -m conceptgraphs_refobj.refine map=IN.pkl.gz refs=DIR out=OUT.pkl.gz)") from None
+    return Path(to_absolute_path(str(value)))
+
+
+def run(cfg: DictConfig) -> dict:
+    """The whole job; returns the `refobj` record written into the output map."""
+    import open3d as o3d
+
+    from .config import build_stage
+    from .io.mapfile import apply_report, load_map, save_map
+    from .io.references import load_library
+    from .report import print_summary
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    map_path, refs_path, out_path = _path(cfg, "map"), _path(cfg, "refs"), _path(cfg, "out")
+    if out_path.resolve() == map_path.resolve() and not cfg.get("overwrite", False):
+        raise InputError(out_path, "out is the input map; refusing to replace it (pass overwrite=true)")
+    if out_path.is_dir():
+        raise InputError(out_path, "out is a directory; give a file name such as refined.pkl.gz")
+    mapfile = load_map(map_path)
+    library = load_library(refs_path, n_points=int(cfg.get("reference_points", 20000)), seed=int(cfg.get("seed", 0)))
+    log.info("map %s: %d objects (%s layout); %d references", map_path, len(mapfile.objects),
+             mapfile.layout, len(library))
+    if not cfg.get("enabled", True):
+        log.info("refine.enabled=false: writing the map unchanged")
+        save_map(mapfile, out_path)
+        return {}
+    stage = build_stage(cfg)
+    voxel = mapfile.voxel_size(float(cfg.get("fallback_voxel_size", 0.01)))
+    report = stage.run(mapfile.scene_objects(), library, map_voxel=voxel)
+    refined = apply_report(mapfile, report)
+    save_map(refined, out_path)
+    print_summary(report, library)
+    print(f"wrote {out_path}")
+    if cfg.get("render"):
+        from .viz import render_before_after
+
+        png = render_before_after(mapfile.objects, refined.objects,
+                                  {d.object_index: d.ref.label for d in report.placements},
+                                  _path(cfg, "render"))
+        print(f"wrote {png}")
+    return refined.data["refobj"]
+
+
+@hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf", config_name="refine_app")
+def main(cfg: DictConfig) -> None:
+    try:
+        run(cfg)
+    except RefobjError as exc:
+        print(f"refine: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""FPFH features + RANSAC global registration + coarse-to-fine ICP (Open3D).
+
+Internally the *observed* cloud is aligned onto the *reference*: every observed
+point has a true counterpart on a complete model, while most of the model has
+none in a partial observation. The result is inverted so that the interface
+returns T_target_source = T_map_ref like every registrar.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import replace
+
+import numpy as np
+import open3d as o3d
+
+from .base import RegistrationResult
+from .icp import refine_icp
+
+reg = o3d.pipelines.registration
+
+
+def _digest(points: np.ndarray) -> str:
+    return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=12).hexdigest()
+
+
+class FPFHRegistrar:
+    """FPFH + RANSAC + ICP at one voxel size.
+
+    Parameters are scale factors of `voxel_size` (Open3D's global-registration recipe):
+    normals within `normal_radius_factor * voxel`, FPFH within `feature_radius_factor * voxel`,
+    RANSAC inlier distance `ransac_distance_factor * voxel`.
+    """
+
+    name = "fpfh"
+
+    def __init__(self, voxel_size: float = 0.02, normal_radius_factor: float = 2.0,
+                 feature_radius_factor: float = 5.0, max_nn_normal: int = 30,
+                 max_nn_feature: int = 100, ransac_distance_factor: float = 1.5,
+                 ransac_max_iteration: int = 100000, ransac_confidence: float = 0.999,
+                 edge_length_threshold: float = 0.9, mutual_filter: bool = True,
+                 icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30,
+                 min_points: int = 20):
+        if isinstance(voxel_size, (list, tuple)):
+            raise TypeError("FPFHRegistrar takes one voxel_size; build one registrar per voxel size")
+        if voxel_size <= 0:
+            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        if not 0 < ransac_confidence < 1:
+            raise ValueError("ransac_confidence must be in (0, 1): 1.0 disables RANSAC's early stop")
+        self.voxel_size = float(voxel_size)
+        self.normal_radius_factor = normal_radius_factor
+        self.feature_radius_factor = feature_radius_factor
+        self.max_nn_normal = max_nn_normal
+        self.max_nn_feature = max_nn_feature
+        self.ransac_distance_factor = ransac_distance_factor
+        self.ransac_max_iteration = int(ransac_max_iteration)
+        self.ransac_confidence = float(ransac_confidence)
+        self.edge_length_threshold = edge_length_threshold
+        self.mutual_filter = bool(mutual_filter)
+        self.icp_fine_voxel = min(float(icp_fine_voxel), self.voxel_size)
+        self.icp_max_iteration = int(icp_max_iteration)
+        self.min_points = int(min_points)
+        self._cache: dict[str, dict] = {}
+
+    def with_voxel_size(self, voxel_size: float) -> "FPFHRegistrar":
+        clone = object.__new__(FPFHRegistrar)
+        clone.__dict__.update(self.__dict__)
+        clone.voxel_size = float(voxel_size)
+        clone.icp_fine_voxel = min(self.icp_fine_voxel, float(voxel_size))
+        clone._cache = self._cache  # features are keyed by voxel, sharing is safe
+        return clone
+
+    def __repr__(self) -> str:
+        return f"FPFHRegistrar(voxel_size={self.voxel_size})"
+
+    # -- features -----------------------------------------------------------------
+    def _features(self, points: np.ndarray):
+        v = self.voxel_size
+        pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel_size=v)
+        pcd.estimate_normals(search_param=o3d.geometry.KDTreeSearchParamHybrid(
+            radius=self.normal_radius_factor * v, max_nn=self.max_nn_normal))
+        fpfh = reg.compute_fpfh_feature(input=pcd, search_param=o3d.geometry.KDTreeSearchParamHybrid(
+            radius=self.feature_radius_factor * v, max_nn=self.max_nn_feature))
+        return pcd, fpfh
+
+    def _reference_entry(self, points: np.ndarray) -> dict:
+        """Per-reference cache: FPFH at this voxel and ICP clouds, computed once."""
+        key = _digest(points)
+        entry = self._cache.setdefault(key, {})
+        fkey = ("fpfh", round(self.voxel_size, 6), self.normal_radius_factor, self.feature_radius_factor)
+        if fkey not in entry:
+            entry[fkey] = self._features(points)
+        return entry, fkey
+
+    # -- registration ---------------------------------------------------------------
+    def register(self, source: np.ndarray, target: np.ndarray, *, init: np.ndarray | None = None,
+                 seed: int = 0) -> RegistrationResult:
+        """Align `source` (reference) to `target` (observed); returns T_target_source."""
+        t0 = time.perf_counter()
+        v = self.voxel_size
+        entry, fkey = self._reference_entry(source)
+        ref_pcd, ref_fpfh = entry[fkey]
+        if init is None:
+            obs_pcd, obs_fpfh = self._features(target)
+            if len(obs_pcd.points) < self.min_points or len(ref_pcd.points) < self.min_points:
+                return RegistrationResult(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0,
+                                          self.name, v, {"reason": f"fewer than {self.min_points} points at voxel {v:g} m"})
+            o3d.utility.random.seed(int(seed) % (2**31 - 1))
+            dist = self.ransac_distance_factor * v
+            ransac = reg.registration_ransac_based_on_feature_matching(
+                source=obs_pcd, target=ref_pcd, source_feature=obs_fpfh, target_feature=ref_fpfh,
+                mutual_filter=self.mutual_filter, max_correspondence_distance=dist,
+                estimation_method=reg.TransformationEstimationPointToPoint(with_scaling=False),
+                ransac_n=3,
+                checkers=[reg.CorrespondenceCheckerBasedOnEdgeLength(similarity_threshold=self.edge_length_threshold),
+                          reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=dist)],
+                criteria=reg.RANSACConvergenceCriteria(max_iteration=self.ransac_max_iteration,
+                                                       confidence=self.ransac_confidence),
+            )
+            T_ref_obs = np.asarray(ransac.transformation)
+            ransac_fitness = float(ransac.fitness)
+        else:
+            T_ref_obs = np.linalg.inv(np.asarray(init, dtype=np.float64))
+            ransac_fitness = float("nan")
+        T_ref_obs, icp = refine_icp(target, source, T_ref_obs, v, self.icp_fine_voxel,
+                                    self.icp_max_iteration, fixed_cache=entry)
+        fitness = float(icp.fitness) if icp is not None else 0.0
+        rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
+        T_target_source = np.linalg.inv(T_ref_obs)
+        return RegistrationResult(T_target_source, fitness, rmse, icp is not None and fitness > 0,
+                                  time.perf_counter() - t0, self.name, v,
+                                  {"ransac_fitness": ransac_fitness})

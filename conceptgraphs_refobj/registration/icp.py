@@ -1,0 +1,55 @@
+"""Coarse-to-fine point-to-plane ICP (Open3D), observed -> reference direction."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+reg = o3d.pipelines.registration
+
+
+def make_cloud(points: np.ndarray, voxel: float, normals_radius: float | None = None,
+               max_nn: int = 30) -> o3d.geometry.PointCloud:
+    pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(points))
+    if voxel > 0:
+        pcd = pcd.voxel_down_sample(voxel_size=voxel)
+    if normals_radius:
+        pcd.estimate_normals(search_param=o3d.geometry.KDTreeSearchParamHybrid(radius=normals_radius, max_nn=max_nn))
+    return pcd
+
+
+def icp_schedule(voxel_size: float, fine_voxel: float) -> list[tuple[float, float]]:
+    """(downsample voxel, max correspondence distance) per stage, coarse to fine."""
+    stages = [(voxel_size, 2.0 * voxel_size)]
+    v = voxel_size / 2.0
+    while v > fine_voxel * 1.01:
+        stages.append((v, 2.0 * v))
+        v /= 2.0
+    stages.append((fine_voxel, 2.0 * fine_voxel))
+    return stages
+
+
+def refine_icp(moving: np.ndarray, fixed: np.ndarray, init: np.ndarray, voxel_size: float,
+               fine_voxel: float, max_iteration: int = 30, fixed_cache: dict | None = None):
+    """Align `moving` (observed) onto `fixed` (reference); returns (T_fixed_moving, o3d result)."""
+    T = np.asarray(init, dtype=np.float64).copy()
+    result = None
+    for vox, dist in icp_schedule(voxel_size, fine_voxel):
+        key = ("icp", round(vox, 6))
+        if fixed_cache is not None and key in fixed_cache:
+            fixed_pcd = fixed_cache[key]
+        else:
+            fixed_pcd = make_cloud(fixed, vox, normals_radius=2.5 * vox)
+            if fixed_cache is not None:
+                fixed_cache[key] = fixed_pcd
+        moving_pcd = make_cloud(moving, vox)
+        if len(moving_pcd.points) < 3 or len(fixed_pcd.points) < 3:
+            continue
+        result = reg.registration_icp(
+            source=moving_pcd, target=fixed_pcd, max_correspondence_distance=dist, init=T,
+            estimation_method=reg.TransformationEstimationPointToPlane(),
+            criteria=reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                                max_iteration=max_iteration),
+        )
+        T = np.asarray(result.transformation)
+    return T, result

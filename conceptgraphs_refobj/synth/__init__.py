@@ -1,0 +1,1 @@
+"""Synthetic data: parametric furniture meshes and example maps with partial objects."""

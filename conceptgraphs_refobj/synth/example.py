@@ -1,0 +1,161 @@
+"""The embedded example: a small room as a ConceptGraphs map with partial objects, plus references.
+
+`python -m conceptgraphs_refobj.synth.example out=DIR [seed=0]` writes
+
+  DIR/map.pkl.gz        ali-dev layout map (objects, cfg, class_names, class_colors, edges)
+  DIR/refs/refs.yaml    reference library (centred, randomly rotated models: .ply/.obj/.glb)
+  DIR/truth.yaml        true T_map_ref of every object built from a reference model
+  DIR/gt.npz            complete per-instance points (points, instance, labels)
+
+Objects are seen from one side (about half their surface), with 5 mm noise and
+the map's voxel downsampling. Two identical chairs, a *different* chair of similar
+size (a distractor), a table, a sofa, a cabinet and a lamp with no reference,
+small clutter, and the floor as a background object. The synthetic map has no
+real CLIP features: each class gets a fixed random unit vector as `clip_ft`, so the
+stage matches on class names with the text embedder, exactly as it does for any
+map whose features come from another encoder.
+"""
+
+from __future__ import annotations
+
+import gzip
+import pickle
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import trimesh
+import yaml
+
+from ..geometry import random_rotation, rigid, transform_points, voxel_downsample
+from ..io.atomic import atomic_write
+from . import shapes
+from .partial import observe_partial, sample_mesh
+
+VOXEL = 0.02
+CAMERA = np.array([0.0, -0.5, 1.6])
+
+# (class_name, shape kind, variant, reference id or None, x, y, yaw degrees)
+LAYOUT = [
+    ("chair", "chair", {}, "chair_oak", -1.2, 0.9, 0),
+    ("chair", "chair", {}, "chair_oak", -0.4, 0.9, 0),
+    ("chair", "chair", dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5), None, 1.6, -1.2, 120),
+    ("table", "table", {}, "dining_table", -0.8, 0.2, 0),
+    ("sofa", "sofa", {}, "sofa_blue", 1.5, 1.2, 180),
+    ("cabinet", "cabinet", {}, None, -2.1, -1.2, 90),
+    ("lamp", "lamp", {}, None, 2.2, -0.2, 200),
+    ("book", None, {}, None, 0.5, -0.9, 30),
+    ("box", None, {}, None, -1.9, 1.4, 10),
+]
+REFS = {
+    "chair_oak": dict(label="chair", kind="chair", variant={}, ext=".ply",
+                      description="oak dining chair, straight back, no armrests", affordances=["sit"]),
+    "dining_table": dict(label="table", kind="table", variant={}, ext=".obj",
+                         description="dining table with one drawer", affordances=["place objects on", "open drawer"]),
+    "sofa_blue": dict(label="couch", kind="sofa", variant={}, ext=".glb",
+                      description="blue two-seat sofa with a left armrest", affordances=["sit", "lie down"]),
+}
+
+
+def _uuid(rng) -> uuid.UUID:
+    return uuid.UUID(int=int(rng.integers(0, 2**63)) << 64 | int(rng.integers(0, 2**63)), version=4)
+
+
+def _clutter(kind: str) -> trimesh.Trimesh:
+    size = (0.22, 0.16, 0.05) if kind == "book" else (0.4, 0.3, 0.3)
+    m = trimesh.creation.box(extents=size)
+    m.apply_translation((0, 0, size[2] / 2))
+    m.visual.face_colors = np.tile([180, 60, 60, 255] if kind == "book" else [160, 130, 90, 255], (len(m.faces), 1))
+    return m
+
+
+def _serial(i, cls, cls_id, pts, cols, clip, rng, background=False) -> dict:
+    from ..geometry import box_corners
+
+    return {
+        "id": _uuid(rng), "class_name": cls, "class_id": [cls_id], "num_detections": int(rng.integers(3, 30)),
+        "n_points": int(len(pts)), "num_obj_in_class": 1, "curr_obj_num": i, "new_counter": 0,
+        "image_idx": [int(rng.integers(0, 200))], "mask_idx": [0], "color_path": [f"results/frame{i:06d}.jpg"],
+        "mask": [], "xyxy": [], "conf": [float(rng.uniform(0.3, 0.9))], "captions": [f"a {cls}"],
+        "inst_color": rng.uniform(0, 1, 3), "is_background": background,
+        "pcd_np": pts.astype(np.float64), "pcd_color_np": cols.astype(np.float64),
+        "bbox_np": box_corners(pts, axis_aligned=True), "clip_ft": clip.astype(np.float32),
+    }
+
+
+def build_example(out: str | Path, seed: int = 0) -> Path:
+    out = Path(out)
+    rng = np.random.default_rng(seed)
+    (out / "refs" / "models").mkdir(parents=True, exist_ok=True)
+    class_names = sorted({c for c, *_ in LAYOUT} | {"floor"})
+    class_ids = {c: k for k, c in enumerate(class_names)}
+    clip_by_class = {c: (v := rng.normal(size=1024)) / np.linalg.norm(v) for c in class_names}
+    objects, truth, gt_pts, gt_inst, gt_lab = [], [], [], [], []
+    ref_models = {}
+    for i, (cls, kind, variant, ref_id, x, y, yaw) in enumerate(LAYOUT):
+        mesh = shapes.build(kind, **variant) if kind else _clutter(cls)
+        if ref_id and ref_id not in ref_models:
+            ref_models[ref_id] = mesh
+        T = rigid(trimesh.transformations.rotation_matrix(np.radians(yaw), (0, 0, 1))[:3, :3], (x, y, 0.0))
+        full, cols = sample_mesh(mesh, 30000, seed=seed * 1000 + i)
+        world = transform_points(T, full)
+        centre = world.mean(axis=0)
+        view = CAMERA - centre
+        obs, obs_cols = observe_partial(world, cols, rng, keep_fraction=0.5, noise=0.005, voxel=VOXEL,
+                                        direction=view)
+        objects.append(_serial(i, cls, class_ids[cls], obs, obs_cols, clip_by_class[cls], rng))
+        gp, _ = voxel_downsample(world, 0.01)
+        gt_pts.append(gp)
+        gt_inst.append(np.full(len(gp), i))
+        gt_lab += [cls] * len(gp)
+        if ref_id:
+            truth.append({"object_index": i, "ref_id": ref_id, "T_map_model": T.tolist()})
+    fx, fy = np.meshgrid(np.arange(-2.6, 2.6, VOXEL), np.arange(-1.8, 1.8, VOXEL))
+    floor = np.c_[fx.ravel(), fy.ravel(), rng.normal(0, 0.003, fx.size)]
+    objects.append(_serial(len(objects), "floor", class_ids["floor"], floor, np.full((len(floor), 3), 0.6),
+                           clip_by_class["floor"], rng, background=True))
+    # references: centred and randomly rotated, as the paper prepares them
+    manifest = []
+    for ref_id, spec in REFS.items():
+        mesh = ref_models[ref_id].copy()
+        R = random_rotation(rng)
+        c = mesh.bounding_box.centroid
+        T_ref_model = rigid(R, -R @ c)
+        mesh.apply_transform(T_ref_model)
+        rel = f"models/{ref_id}{spec['ext']}"
+        mesh.export(out / "refs" / rel)
+        manifest.append({"id": ref_id, "label": spec["label"], "file": rel,
+                         "description": spec["description"], "affordances": spec["affordances"]})
+        for t in truth:
+            if t["ref_id"] == ref_id:
+                t["T_map_ref"] = (np.asarray(t["T_map_model"]) @ np.linalg.inv(T_ref_model)).tolist()
+    with atomic_write(out / "refs" / "refs.yaml", "w") as fh:
+        yaml.safe_dump({"references": manifest}, fh, sort_keys=False)
+    with atomic_write(out / "truth.yaml", "w") as fh:
+        yaml.safe_dump({"placements": truth}, fh, sort_keys=False)
+    data = {
+        "objects": objects,
+        "cfg": {"downsample_voxel_size": VOXEL, "dbscan_eps": 0.1, "dataset": "synthetic example", "seed": seed},
+        "class_names": class_names,
+        "class_colors": {str(k): rng.uniform(0, 1, 3).tolist() for k in range(len(class_names))},
+        "edges": None,
+    }
+    with atomic_write(out / "map.pkl.gz", "wb") as fh:
+        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
+            gz.write(pickle.dumps(data, protocol=4))
+    with atomic_write(out / "gt.npz", "wb") as fh:
+        np.savez_compressed(fh, points=np.concatenate(gt_pts), instance=np.concatenate(gt_inst),
+                            labels=np.array(gt_lab))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv) if "=" in a)
+    out = build_example(args.get("out", "demo_out"), seed=int(args.get("seed", 0)))
+    print(f"wrote example map and references to {out}/ (map.pkl.gz, refs/refs.yaml, truth.yaml, gt.npz)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

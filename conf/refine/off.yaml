@@ -1,0 +1,2 @@
+# The stage does nothing; the host pipeline runs unchanged.
+enabled: false

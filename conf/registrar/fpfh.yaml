@@ -1,0 +1,15 @@
+# FPFH + RANSAC + ICP (Open3D). voxel_size may be one value or a list: one registrar per value.
+_target_: conceptgraphs_refobj.registration.fpfh.FPFHRegistrar
+voxel_size: [0.03, 0.05]
+normal_radius_factor: 2.0
+feature_radius_factor: 5.0
+max_nn_normal: 30
+max_nn_feature: 100
+ransac_distance_factor: 1.5
+ransac_max_iteration: 100000
+ransac_confidence: 0.999      # < 1: RANSAC stops early once this confident
+edge_length_threshold: 0.9
+mutual_filter: true
+icp_fine_voxel: 0.015
+icp_max_iteration: 30
+min_points: 20
