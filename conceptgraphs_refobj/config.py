@@ -76,6 +76,8 @@ def build_scorer(node: DictConfig):
 
 def build_stage(node: DictConfig, embedder=None):
     """The whole RefineStage; `embedder` lets a host hand over its already-loaded CLIP."""
+    from hydra.errors import InstantiationException
+
     from .stage import RefineStage
 
     try:
@@ -91,5 +93,6 @@ def build_stage(node: DictConfig, embedder=None):
             output_voxel_size=node.get("output_voxel_size"),
             progress=bool(node.get("progress", True)),
         )
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"invalid stage config: {exc}") from exc
+    except (TypeError, ValueError, InstantiationException) as exc:
+        cause = exc.__cause__ if isinstance(exc, InstantiationException) and exc.__cause__ else exc
+        raise ConfigError(f"invalid stage config: {cause}") from exc

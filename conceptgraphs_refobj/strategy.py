@@ -71,7 +71,8 @@ class Strategy:
         """The registrar instances in the order they are tried (one per voxel size)."""
         if self.voxel_sizes is None:
             return list(registrars)
-        return [r.with_voxel_size(v) for r in registrars for v in self.voxel_sizes]
+        families = list({r.name: r for r in reversed(registrars)}.values())[::-1]  # first of each kind
+        return [r.with_voxel_size(v) for r in families for v in self.voxel_sizes]
 
     def judge(self, score: Score) -> tuple[bool, str]:
         if score.fitness < self.fitness_threshold:

@@ -39,7 +39,7 @@ class FPFHRegistrar:
                  feature_radius_factor: float = 5.0, max_nn_normal: int = 30,
                  max_nn_feature: int = 100, ransac_distance_factor: float = 1.5,
                  ransac_max_iteration: int = 100000, ransac_confidence: float = 0.999,
-                 edge_length_threshold: float = 0.9, mutual_filter: bool = True,
+                 edge_length_threshold: float = 0.9, mutual_filter: bool = False,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30,
                  min_points: int = 20):
         if isinstance(voxel_size, (list, tuple)):
@@ -127,7 +127,9 @@ class FPFHRegistrar:
                                     self.icp_max_iteration, fixed_cache=entry)
         fitness = float(icp.fitness) if icp is not None else 0.0
         rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
-        T_target_source = np.linalg.inv(T_ref_obs)
+        # Open3D's OpenMP reductions differ run to run in the last bit (~1e-16); rounding
+        # to 1e-10 makes reruns of one config bit-identical without any loss that matters.
+        T_target_source = np.round(np.linalg.inv(T_ref_obs), 10)
         return RegistrationResult(T_target_source, fitness, rmse, icp is not None and fitness > 0,
                                   time.perf_counter() - t0, self.name, v,
                                   {"ransac_fitness": ransac_fitness})

@@ -9,7 +9,7 @@ ransac_distance_factor: 1.5
 ransac_max_iteration: 100000
 ransac_confidence: 0.999      # < 1: RANSAC stops early once this confident
 edge_length_threshold: 0.9
-mutual_filter: true
+mutual_filter: false          # mutual NN filtering lost correct matches on thin-walled meshes
 icp_fine_voxel: 0.015
 icp_max_iteration: 30
 min_points: 20

@@ -1,0 +1,84 @@
+"""Shared fixtures: real files on disk, the real offline embedder, the real example scene."""
+
+from __future__ import annotations
+
+import gzip
+import pickle
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from omegaconf import OmegaConf
+
+o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def embedder():
+    from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
+
+    return SentenceEmbedder()
+
+
+@pytest.fixture(scope="session")
+def example_dir(tmp_path_factory) -> Path:
+    from conceptgraphs_refobj.synth.example import build_example
+
+    return build_example(tmp_path_factory.mktemp("example"), seed=0)
+
+
+@pytest.fixture()
+def example_copy(example_dir, tmp_path) -> Path:
+    dst = tmp_path / "ex"
+    shutil.copytree(example_dir, dst)
+    return dst
+
+
+def write_map(path: Path, data: dict) -> Path:
+    with gzip.open(path, "wb") as fh:
+        pickle.dump(data, fh, protocol=4)
+    return path
+
+
+def make_object(points, cls="chair", rng=None, **extra) -> dict:
+    rng = rng or np.random.default_rng(0)
+    pts = np.asarray(points, float)
+    obj = {
+        "id": uuid.UUID(int=int(rng.integers(0, 2**62)), version=4), "class_name": cls, "class_id": [1],
+        "num_detections": 4, "n_points": len(pts), "num_obj_in_class": 1, "curr_obj_num": 0, "new_counter": 0,
+        "image_idx": [3, 7], "mask_idx": [0, 1], "color_path": [Path("results/frame000003.jpg")],
+        "mask": [np.zeros((4, 4), bool)], "xyxy": [np.array([1.0, 2.0, 3.0, 4.0])], "conf": [0.8],
+        "captions": ["a wooden chair"], "inst_color": np.array([0.1, 0.2, 0.3]), "is_background": False,
+        "pcd_np": pts, "pcd_color_np": np.full((len(pts), 3), 0.5),
+        "bbox_np": np.asarray(o3d.geometry.AxisAlignedBoundingBox.create_from_points(
+            o3d.utility.Vector3dVector(pts)).get_box_points()),
+        "clip_ft": (v := rng.normal(size=1024).astype(np.float32)) / np.linalg.norm(v),
+    }
+    obj.update(extra)
+    return obj
+
+
+@pytest.fixture()
+def alidev_map_data():
+    rng = np.random.default_rng(1)
+    objs = [make_object(rng.uniform(0, 1, (200, 3)), "chair", rng), make_object(rng.uniform(2, 3, (150, 3)), "table", rng)]
+    return {"objects": objs, "cfg": {"downsample_voxel_size": 0.01, "dataset_root": "data"},
+            "class_names": ["chair", "table"], "class_colors": {"0": [1, 0, 0], "1": [0, 1, 0]},
+            "edges": [{"obj1_index": 0, "obj2_index": 1, "rel_type": "next to", "num_detections": 2}]}
+
+
+@pytest.fixture()
+def main_map_data(alidev_map_data):
+    data = dict(alidev_map_data)
+    rng = np.random.default_rng(2)
+    data["bg_objects"] = {"wall": make_object(rng.uniform(0, 5, (300, 3)), "wall", rng, is_background=True),
+                          "floor": None}
+    data["cfg"] = OmegaConf.create({"downsample_voxel_size": 0.025, "spatial_sim_type": "overlap",
+                                    "nested": {"list": [1, 2, "x"], "flag": True}})
+    return data

@@ -1,0 +1,90 @@
+"""Every config option composes (real Hydra) and instantiates."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+from omegaconf import OmegaConf
+
+from conceptgraphs_refobj.config import build_registrars, build_stage, build_strategy, stage_node
+from conceptgraphs_refobj.embed.openclip import OpenClipEmbedder
+from conceptgraphs_refobj.errors import ConfigError
+from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
+from conceptgraphs_refobj.strategy import Strategy
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+def compose_app(overrides=()):
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        return compose(config_name="refine_app", overrides=list(overrides))
+
+
+def test_groups_are_not_empty():
+    assert options("registrar") == ["fpfh"]
+    assert {"default", "paper"} <= set(options("strategy"))
+    assert {"sentence", "openclip"} <= set(options("embedder"))
+    assert {"on", "off"} <= set(options("refine"))
+
+
+@pytest.mark.parametrize("registrar", options("registrar"))
+@pytest.mark.parametrize("strategy", options("strategy"))
+def test_registrar_and_strategy_options_instantiate(registrar, strategy):
+    cfg = compose_app([f"registrar={registrar}", f"strategy={strategy}", "map=a", "refs=b", "out=c"])
+    regs = build_registrars(cfg)
+    assert regs and all(isinstance(r, FPFHRegistrar) for r in regs)
+    strat = build_strategy(cfg)
+    assert isinstance(strat, Strategy)
+    assert strat.schedule(regs)
+
+
+@pytest.mark.parametrize("embedder", options("embedder"))
+def test_embedder_options_instantiate(embedder):
+    cfg = compose_app([f"embedder={embedder}"])
+    stage = build_stage(cfg)
+    assert stage.embedder.space.split(":")[0] in {"sentence", "open_clip"}
+
+
+def test_paper_strategy_schedule_is_the_papers():
+    cfg = compose_app(["strategy=paper"])
+    strat = build_strategy(cfg)
+    sched = strat.schedule(build_registrars(cfg))
+    assert [r.voxel_size for r in sched] == [0.02, 0.1]
+    assert strat.retries == 3 and strat.mode == "first_accept" and strat.fitness_threshold == 0.7
+
+
+def test_scalar_voxel_override_and_seed():
+    cfg = compose_app(["registrar.voxel_size=0.05", "seed=3"])
+    regs = build_registrars(cfg)
+    assert [r.voxel_size for r in regs] == [0.05]
+    assert build_stage(cfg).seed == 3
+
+
+def test_bad_values_fail_clearly():
+    with pytest.raises(ConfigError, match="strategy.mode"):
+        build_stage(compose_app(["strategy.mode=sometimes"]))
+    with pytest.raises(ConfigError, match="voxel_size must be > 0"):
+        build_stage(compose_app(["registrar.voxel_size=-1"]))
+
+
+def test_open_clip_without_local_weights_says_how_to_fix(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    emb = OpenClipEmbedder()
+    with pytest.raises(ConfigError, match="embedder.checkpoint="):
+        emb.find_checkpoint()
+    with pytest.raises(ConfigError, match="does not exist"):
+        OpenClipEmbedder(checkpoint=str(tmp_path / "nope.bin")).find_checkpoint()
+
+
+def test_refine_string_means_the_group_was_not_found():
+    for value in ("on", True):
+        with pytest.raises(ConfigError, match="did not find the 'refine' config group"):
+            stage_node(OmegaConf.create({"refine": value}))
+    assert stage_node(OmegaConf.create({"other": 1})) is None
+    assert stage_node(OmegaConf.create({"refine": {"enabled": True}})).enabled

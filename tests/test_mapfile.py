@@ -1,0 +1,127 @@
+"""Map file: restricted unpickling, both layouts round-trip, bad files give clear errors."""
+
+from __future__ import annotations
+
+import gzip
+import os
+import pickle
+
+import numpy as np
+import pytest
+from omegaconf import DictConfig
+
+from conceptgraphs_refobj.errors import InputError, UnsafeMapError
+from conceptgraphs_refobj.io.mapfile import load_map, save_map
+from conftest import write_map
+
+
+def assert_same(a, b, where="root"):
+    assert type(a) is type(b), f"{where}: {type(a)} != {type(b)}"
+    if isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), where
+    elif isinstance(a, dict):
+        assert list(a) == list(b), f"{where}: keys {list(a)} != {list(b)}"
+        for k in a:
+            assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, DictConfig):
+        assert a == b, where
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
+@pytest.mark.parametrize("layout", ["ali-dev", "main"])
+def test_round_trip_keeps_every_field(tmp_path, alidev_map_data, main_map_data, layout):
+    data = alidev_map_data if layout == "ali-dev" else main_map_data
+    src = write_map(tmp_path / "in.pkl.gz", data)
+    m = load_map(src)
+    assert m.layout == layout
+    out = save_map(m, tmp_path / "out.pkl.gz")
+    again = load_map(out)
+    assert again.layout == layout
+    assert_same(data, again.data)
+    if layout == "main":
+        assert isinstance(again.data["cfg"], DictConfig)
+        assert again.voxel_size(0.5) == 0.025
+
+
+class _Evil:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
+    marker = tmp_path / "pwned"
+    path = write_map(tmp_path / "evil.pkl.gz", {"objects": [], "payload": _Evil(marker)})
+    with pytest.raises(UnsafeMapError) as err:
+        load_map(path)
+    assert str(path) in str(err.value) and "system" in str(err.value)
+    assert not marker.exists()
+
+
+def test_torch_tensor_gets_a_hint(tmp_path):
+    torch = pytest.importorskip("torch")
+    path = write_map(tmp_path / "t.pkl.gz", {"objects": [{"pcd_np": np.zeros((3, 3)), "clip_ft": torch.zeros(4)}]})
+    with pytest.raises(UnsafeMapError, match="numpy arrays"):
+        load_map(path)
+
+
+def test_truncated_gzip(tmp_path, alidev_map_data):
+    path = write_map(tmp_path / "m.pkl.gz", alidev_map_data)
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(InputError, match="truncated or corrupt gzip") as err:
+        load_map(path)
+    assert str(path) in str(err.value)
+
+
+def test_corrupt_pickle_and_wrong_content(tmp_path):
+    bad = tmp_path / "bad.pkl.gz"
+    bad.write_bytes(gzip.compress(b"this is not a pickle"))
+    with pytest.raises(InputError, match="corrupt or truncated pickle"):
+        load_map(bad)
+    notmap = write_map(tmp_path / "list.pkl.gz", [1, 2, 3])
+    with pytest.raises(InputError, match="expected a dict"):
+        load_map(notmap)
+    nokey = write_map(tmp_path / "nokey.pkl.gz", {"foo": 1})
+    with pytest.raises(InputError, match="no 'objects' key"):
+        load_map(nokey)
+    plain = tmp_path / "plain.pkl.gz"
+    plain.write_bytes(pickle.dumps({"objects": []}))
+    with pytest.raises(InputError, match="not gzip"):
+        load_map(plain)
+    with pytest.raises(InputError, match="does not exist"):
+        load_map(tmp_path / "missing.pkl.gz")
+
+
+def test_empty_object_list_is_a_logged_skip(tmp_path, caplog):
+    path = write_map(tmp_path / "empty.pkl.gz", {"objects": [], "cfg": {}})
+    m = load_map(path)
+    assert m.objects == [] and "no objects" in m.warnings[0]
+    assert "no objects" in caplog.text
+
+
+def test_nan_points_skip_the_object(tmp_path, alidev_map_data, caplog):
+    alidev_map_data["objects"][0]["pcd_np"][5, 1] = np.nan
+    m = load_map(write_map(tmp_path / "nan.pkl.gz", alidev_map_data))
+    objs = m.scene_objects()
+    assert not objs[0].usable and "NaN" in objs[0].skip_reason
+    assert objs[1].usable
+    assert "skipped" in caplog.text
+
+
+def test_save_is_atomic_and_leaves_no_temp_on_failure(tmp_path, alidev_map_data):
+    m = load_map(write_map(tmp_path / "in.pkl.gz", alidev_map_data))
+    target = tmp_path / "out.pkl.gz"
+    target.write_bytes(b"previous")
+    m.data["objects"].append({"pcd_np": np.zeros((1, 3)), "bad": lambda: 0})  # unpicklable
+    with pytest.raises(Exception):
+        save_map(m, target)
+    assert target.read_bytes() == b"previous"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.pkl.gz", "out.pkl.gz"]

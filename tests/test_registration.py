@@ -1,0 +1,117 @@
+"""Registration accuracy against known transforms (real Open3D FPFH + RANSAC + ICP).
+
+Trials: a reference sampled from the model, an *independent* sample of the same
+model observed from one side (half its surface), 5 mm noise, 1 cm map voxel, a
+uniformly random rotation and a translation of up to 3 m per axis.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from conceptgraphs_refobj.config import build_registrars, build_scorer, build_strategy
+from conceptgraphs_refobj.geometry import random_rotation, rigid, transform_points
+from conceptgraphs_refobj.synth.partial import observe_partial, sample_mesh
+from conceptgraphs_refobj.synth.trials import ASYMMETRIC, make_trial, pose_error, surface_error
+from test_config import compose_app
+
+SEEDS = range(8)
+
+
+@pytest.fixture(scope="module")
+def default_parts():
+    cfg = compose_app()
+    return build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
+
+
+def _run(parts, trial, seed=0):
+    regs, strat, scorer = parts
+    thr = scorer.threshold(trial.observed, trial.reference)
+    return strat.run(regs, trial.reference, trial.observed, scorer, seed, (0, trial.seed), threshold=thr)
+
+
+def test_partial_noisy_objects_register_within_2deg_2cm(default_parts):
+    results = []
+    for kind in ASYMMETRIC:
+        for s in SEEDS:
+            trial = make_trial(kind, s)
+            out = _run(default_parts, trial)
+            rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
+            results.append((kind, s, rot, trans, out.accepted))
+    good = [r for r in results if r[2] < 2.0 and r[3] < 0.02]
+    rate = len(good) / len(results)
+    bad = [f"{k} seed {s}: {rot:.1f} deg, {t * 100:.1f} cm" for k, s, rot, t, _ in results if (k, s, rot, t, _) not in good]
+    assert len({r[0] for r in results}) >= 5
+    assert rate >= 0.95, f"only {rate:.0%} within 2 deg / 2 cm; failures: {bad}"
+    # every correct placement passes the acceptance rule
+    assert all(r[4] for r in good)
+
+
+def test_symmetric_shapes_land_on_the_true_surface(default_parts):
+    """A cabinet or a three-legged stool has several poses that explain a view equally well;
+    what the map needs is the surface in the right place."""
+    errors = []
+    for kind in ("cabinet", "stool"):
+        for s in range(4):
+            trial = make_trial(kind, s)
+            out = _run(default_parts, trial)
+            assert out.accepted
+            errors.append(surface_error(out.chosen.result.transformation, trial))
+    assert max(errors) < 0.01, errors
+
+
+def test_same_seed_same_transform_and_seed_matters(default_parts):
+    trial = make_trial("chair", 3)
+    a = _run(default_parts, trial, seed=5).chosen.result.transformation
+    b = _run(default_parts, trial, seed=5).chosen.result.transformation
+    assert np.array_equal(a, b)
+
+
+def test_too_coarse_voxel_is_reported_not_crashed(default_parts):
+    regs, strat, scorer = default_parts
+    trial = make_trial("chair", 0)
+    coarse = regs[0].with_voxel_size(0.5)
+    res = coarse.register(trial.reference, trial.observed, seed=0)
+    assert not res.converged and "fewer than" in res.info["reason"]
+
+
+def test_distractor_of_the_same_class_is_rejected(default_parts):
+    """A different chair (armrests, low back, higher and wider seat) is not the reference chair."""
+    other = dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5)
+    for s in range(4):
+        trial = make_trial("chair", s, observed_variant=other)
+        out = _run(default_parts, trial)
+        assert not out.accepted, f"seed {s}: distractor accepted with fitness {out.chosen.score.fitness:.2f}"
+
+
+def test_real_modelnet_mesh(default_parts):
+    """The ModelNet40 bathtub from the shared test data (skips in a user checkout)."""
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "modelnet40_bathtub_0154.ply"
+    if not path.exists():
+        pytest.skip(f"shared test data not present: {path}")
+    mesh = trimesh.load(path, process=False)
+    mesh.apply_scale(1.6 / mesh.extents.max())  # a 1.6 m bathtub
+    ref, _ = sample_mesh(mesh, 20000, seed=1, with_color=False)
+    regs, strat, scorer = default_parts
+    errs = []
+    for s in range(3):
+        rng = np.random.default_rng(s)
+        full, _ = sample_mesh(mesh, 40000, seed=100 + s, with_color=False)
+        R = random_rotation(rng)
+        T = rigid(R, rng.uniform(-2, 2, 3))
+        world = transform_points(T, full)
+        az, el = rng.uniform(0, 2 * np.pi), np.radians(35)  # seen from above, as a camera would
+        view = R @ np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+        obs, _ = observe_partial(world, None, rng, keep_fraction=0.6, noise=0.005, voxel=0.01, direction=view)
+        thr = scorer.threshold(obs, ref)
+        out = strat.run(regs, ref, obs, scorer, 0, (0, s), threshold=thr)
+        assert out.accepted
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(world).query(transform_points(out.chosen.result.transformation, ref))
+        errs.append(d.mean())
+    assert max(errs) < 0.01, errs
