@@ -1,0 +1,57 @@
+"""Small geometric helpers, checked on hand-computed cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conceptgraphs_refobj.geometry import (as_points, bbox_is_axis_aligned, box_corners, pca_extents,
+                                           random_rotation, rotation_angle_deg, voxel_downsample)
+from conceptgraphs_refobj.registration.base import Scorer
+
+
+def test_voxel_downsample_averages_per_voxel():
+    pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.03, 0.03], [0.15, 0.0, 0.0]])
+    cols = np.array([[1, 0, 0], [0, 0, 1], [0, 1, 0]], float)
+    out, oc = voxel_downsample(pts, 0.1, cols)
+    assert len(out) == 2
+    assert np.allclose(out[0], [0.02, 0.02, 0.02]) and np.allclose(oc[0], [0.5, 0, 0.5])
+
+
+def test_pca_extents_are_rotation_invariant():
+    rng = np.random.default_rng(0)
+    box = rng.uniform([0, 0, 0], [2.0, 1.0, 0.5], (5000, 3))
+    R = random_rotation(rng)
+    assert np.allclose(pca_extents(box), pca_extents(box @ R.T), atol=1e-6)
+    assert np.allclose(pca_extents(box), [2.0, 1.0, 0.5], atol=0.06)
+
+
+def test_box_kind_is_preserved():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(size=(500, 3)) @ random_rotation(rng).T
+    aabb = box_corners(pts, axis_aligned=True)
+    obb = box_corners(pts, axis_aligned=False)
+    assert bbox_is_axis_aligned(aabb) and not bbox_is_axis_aligned(obb)
+
+
+def test_rotation_angle():
+    Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], float)
+    assert rotation_angle_deg(np.eye(3), Rz) == pytest.approx(90.0)
+
+
+def test_as_points_rejects_nan_and_bad_shapes():
+    with pytest.raises(ValueError, match="non-finite"):
+        as_points([[0, 0, np.nan]])
+    with pytest.raises(ValueError, match="shape"):
+        as_points([[0, 0]])
+
+
+def test_scorer_direction_is_observed_to_model():
+    model = np.random.default_rng(0).uniform(size=(4000, 3))
+    observed = model[model[:, 0] < 0.5][:1000]              # a half view: fully explained by the model
+    s = Scorer(min_distance=0.05).score(observed, model, np.eye(4))
+    assert s.fitness == pytest.approx(1.0)
+    assert 0.3 < s.coverage < 0.7                            # only half of the model is supported
+    moved = np.eye(4)
+    moved[0, 3] = 5.0
+    assert Scorer(min_distance=0.05).score(observed, model, moved).fitness == 0.0

@@ -1,0 +1,41 @@
+"""What the refined map hands back to upstream ConceptGraphs must not break it.
+
+Upstream facts (concept-graphs/concept-graphs, branch ali-dev,
+conceptgraph/slam/utils.py `merge_obj2_into_obj1`): the merge raises ValueError for
+any key of obj2 outside these lists. They are restated here as data so the test
+fails if we ever add a per-object key.
+"""
+
+from __future__ import annotations
+
+from conceptgraphs_refobj.io.mapfile import load_map
+from test_refine_job import job
+
+UPSTREAM_EXTEND = {"image_idx", "mask_idx", "color_path", "class_id", "mask", "xyxy", "conf", "contain_number", "captions"}
+UPSTREAM_ADD = {"num_detections", "num_obj_in_class"}
+UPSTREAM_SKIP = {"id", "class_name", "is_background", "new_counter", "curr_obj_num", "inst_color"}
+UPSTREAM_CUSTOM = {"pcd", "bbox", "clip_ft", "text_ft", "n_points"}
+# MapObjectList.load_serializable turns these back into `pcd` / `bbox`
+SERIALISED_GEOMETRY = {"pcd_np": "pcd", "pcd_color_np": "pcd", "bbox_np": "bbox"}
+
+
+def live_keys(serialised: dict) -> set[str]:
+    return {SERIALISED_GEOMETRY.get(k, k) for k in serialised}
+
+
+def test_refined_objects_only_carry_keys_upstream_merging_handles(example_copy):
+    record, out = job(example_copy)
+    handled = UPSTREAM_EXTEND | UPSTREAM_ADD | UPSTREAM_SKIP | UPSTREAM_CUSTOM
+    refined = load_map(out)
+    for p in record["placements"]:
+        obj = refined.objects[p["object_index"]]
+        assert live_keys(obj) <= handled, live_keys(obj) - handled
+    # our metadata lives at map level, keyed by object id and index
+    ids = {str(o["id"]) for o in refined.objects}
+    assert {p["object_id"] for p in refined.data["refobj"]["placements"]} <= ids
+
+
+def test_object_order_and_count_are_kept_so_edges_stay_valid(example_copy):
+    _, out = job(example_copy)
+    src, dst = load_map(example_copy / "map.pkl.gz"), load_map(out)
+    assert [o["id"] for o in src.objects] == [o["id"] for o in dst.objects]

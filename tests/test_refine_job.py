@@ -1,0 +1,171 @@
+"""The main job end to end on real files: `run(cfg)` in-process and the CLI contract by subprocess."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from omegaconf import DictConfig
+
+from conceptgraphs_refobj.io.mapfile import load_map
+from conceptgraphs_refobj.refine import run
+from conceptgraphs_refobj.synth.trials import pose_error
+from conftest import write_map
+from test_config import compose_app
+
+RECORD_FIELDS = {"object_index", "object_id", "ref_id", "ref_label", "T_map_ref", "fitness", "inlier_rmse",
+                 "registrar", "voxel_size", "attempts"}
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def job(ex: Path, out_name="out.pkl.gz", extra=()):
+    cfg = compose_app([f"map={ex / 'map.pkl.gz'}", f"refs={ex / 'refs'}", f"out={ex / out_name}",
+                       "progress=false", *extra])
+    return run(cfg), ex / out_name
+
+
+def test_places_the_references_where_they_belong(example_copy):
+    before = sha(example_copy / "map.pkl.gz")
+    record, out = job(example_copy)
+    assert sha(example_copy / "map.pkl.gz") == before, "the input map was modified"
+    truth = {t["object_index"]: t for t in yaml.safe_load((example_copy / "truth.yaml").read_text())["placements"]}
+    placed = {p["object_index"]: p for p in record["placements"]}
+    assert set(placed) == set(truth), f"placed {sorted(placed)}, expected {sorted(truth)}"
+    for idx, p in placed.items():
+        assert RECORD_FIELDS <= set(p)
+        assert p["ref_id"] == truth[idx]["ref_id"]
+        T = np.asarray(p["T_map_ref"])
+        assert T.shape == (4, 4)
+        ref_pts = np.asarray(load_map(out).objects[idx]["pcd_np"])
+        rot, trans = pose_error(T, np.asarray(truth[idx]["T_map_ref"]), ref_pts)
+        assert rot < 2.0 and trans < 0.02, (idx, rot, trans)
+    rejected = {r["object_index"]: r for r in record["rejected"]}
+    assert 2 in rejected and "fitness" in rejected[2]["reason"], "the distractor chair must be rejected"
+    assert RECORD_FIELDS | {"reason"} <= set(rejected[2])
+
+
+def test_output_map_layout_and_untouched_objects(example_copy):
+    _, out = job(example_copy)
+    src, dst = load_map(example_copy / "map.pkl.gz"), load_map(out)
+    assert dst.layout == src.layout == "ali-dev"
+    assert set(dst.data) == set(src.data) | {"refobj"}
+    placed = {p["object_index"] for p in dst.data["refobj"]["placements"]}
+    for i, (a, b) in enumerate(zip(src.objects, dst.objects)):
+        assert list(a) == list(b), f"object {i}: keys changed (upstream merge refuses new keys)"
+        if i in placed:
+            assert len(b["pcd_np"]) > len(a["pcd_np"]), "the complete model has more points than the partial view"
+            assert b["n_points"] == len(b["pcd_np"]) and b["bbox_np"].shape == (8, 3)
+            assert np.array_equal(a["clip_ft"], b["clip_ft"]) and a["class_name"] == b["class_name"]
+            assert a["num_detections"] == b["num_detections"] and a["id"] == b["id"]
+            assert b["pcd_color_np"].shape == b["pcd_np"].shape and 0 <= b["pcd_color_np"].min()
+        else:
+            for k in a:
+                assert np.array_equal(np.asarray(a[k], dtype=object), np.asarray(b[k], dtype=object)), (i, k)
+    assert dst.data["edges"] == src.data["edges"]
+
+
+def test_same_config_same_map(example_copy):
+    _, a = job(example_copy, "a.pkl.gz")
+    _, b = job(example_copy, "b.pkl.gz")
+    assert sha(a) == sha(b)
+
+
+def test_main_layout_survives_the_job(tmp_path, example_dir, main_map_data):
+    ex = load_map(example_dir / "map.pkl.gz")
+    main_map_data["objects"] = ex.objects
+    path = write_map(tmp_path / "map.pkl.gz", main_map_data)
+    before = sha(path)
+    (tmp_path / "refs").symlink_to(example_dir / "refs")
+    record, out = job(tmp_path)
+    dst = load_map(out)
+    assert dst.layout == "main" and isinstance(dst.data["cfg"], DictConfig)
+    assert set(dst.data["bg_objects"]) == {"wall", "floor"}
+    assert record["placements"]
+    assert sha(path) == before
+
+
+def test_nan_object_is_skipped_and_the_rest_refined(tmp_path, example_dir):
+    data = load_map(example_dir / "map.pkl.gz").data
+    data["objects"][0]["pcd_np"][3, 0] = np.nan
+    write_map(tmp_path / "map.pkl.gz", data)
+    (tmp_path / "refs").symlink_to(example_dir / "refs")
+    record, out = job(tmp_path)
+    placed = {p["object_index"] for p in record["placements"]}
+    assert 0 not in placed and {1, 3, 4} <= placed
+    assert np.isnan(load_map(out).objects[0]["pcd_np"]).any(), "a skipped object is written back untouched"
+
+
+def test_empty_map_and_refine_off(tmp_path, example_dir, example_copy):
+    write_map(tmp_path / "map.pkl.gz", {"objects": [], "cfg": {}, "class_names": [], "class_colors": {}, "edges": None})
+    (tmp_path / "refs").symlink_to(example_dir / "refs")
+    record, out = job(tmp_path)
+    assert record["placements"] == [] and load_map(out).objects == []
+    record, out = job(example_copy, out_name="off.pkl.gz", extra=["enabled=false"])
+    assert record == {} and "refobj" not in load_map(out).data
+    assert load_map(out).objects[0]["pcd_np"].shape == load_map(example_copy / "map.pkl.gz").objects[0]["pcd_np"].shape
+
+
+# ----------------------------------------------------------------------------- CLI contract
+def cli(*args, cwd=None):
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    return subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args], cwd=cwd,
+                          capture_output=True, text=True, env=env, timeout=600)
+
+
+def test_cli_relative_paths_run_dir_and_table(example_copy, tmp_path):
+    run_dir = tmp_path / "run"
+    p = cli("map=map.pkl.gz", "refs=refs", "out=refined.pkl.gz", f"hydra.run.dir={run_dir}", cwd=example_copy)
+    assert p.returncode == 0, p.stderr
+    assert "Reference refinement" in p.stdout and "placed on obj 0, obj 1" in p.stdout
+    assert "chair_oak" in p.stdout and "fitness" in p.stdout
+    assert (example_copy / "refined.pkl.gz").exists()
+    assert (run_dir / ".hydra" / "config.yaml").exists()
+
+
+@pytest.mark.parametrize("case", ["missing_ref_file", "out_is_map", "malicious", "missing_arg"])
+def test_cli_bad_input_exits_nonzero_naming_the_file(example_copy, tmp_path, case):
+    args = [f"map={example_copy / 'map.pkl.gz'}", f"refs={example_copy / 'refs'}", f"out={tmp_path / 'o.pkl.gz'}",
+            f"hydra.run.dir={tmp_path / 'run'}"]
+    expect = ""
+    if case == "missing_ref_file":
+        (example_copy / "refs" / "models" / "sofa_blue.glb").unlink()
+        expect = "sofa_blue.glb"
+    elif case == "out_is_map":
+        args[2] = f"out={example_copy / 'map.pkl.gz'}"
+        expect = "overwrite=true"
+    elif case == "malicious":
+        class Evil:
+            def __reduce__(self):
+                return (os.system, ("echo pwned",))
+        write_map(tmp_path / "evil.pkl.gz", {"objects": [], "x": Evil()})
+        args[0] = f"map={tmp_path / 'evil.pkl.gz'}"
+        expect = "evil.pkl.gz"
+    else:
+        args = args[1:]
+        expect = "map=..."
+    before = sha(example_copy / "map.pkl.gz")
+    p = cli(*args)
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert expect in p.stderr and "pwned" not in p.stdout
+    assert sha(example_copy / "map.pkl.gz") == before
+
+
+def test_cli_multirun_sweep(example_copy, tmp_path):
+    sweep = tmp_path / "sweep"
+    p = cli("-m", f"map={example_copy / 'map.pkl.gz'}", f"refs={example_copy / 'refs'}",
+            "out=${hydra:runtime.output_dir}/refined.pkl.gz", "registrar.voxel_size=0.03,0.05",
+            f"hydra.sweep.dir={sweep}", "progress=false")
+    assert p.returncode == 0, p.stderr
+    outs = sorted(sweep.glob("*/refined.pkl.gz"))
+    assert len(outs) == 2
+    voxels = {p["voxel_size"] for o in outs for p in load_map(o).data["refobj"]["placements"]}
+    assert voxels == {0.03, 0.05}
