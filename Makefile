@@ -20,7 +20,7 @@ demo:
 	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/refs out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png
 
 bench:
-	$(PYTHON) bench/bench_registration.py
+	$(PYTHON) bench/pose_accuracy.py
 
 clean:
 	rm -rf $(DEMO_DIR) outputs multirun .pytest_cache

@@ -11,12 +11,13 @@ def summary_rows(report: RefineReport, refs) -> list[dict]:
         decs = [d for d in report.decisions if d.ref.id == ref.id]
         placed = [d for d in decs if d.accepted]
         best = max(decs, key=lambda d: (d.accepted, d.fitness or -1.0), default=None)
+        parts = []
         if placed:
-            result = "placed on " + ", ".join(f"obj {d.object_index}" for d in placed)
-        elif decs:
-            result = "rejected: " + (best.reason if best else "")
-        else:
-            result = "no candidate"
+            parts.append("placed on " + ", ".join(f"obj {d.object_index}" for d in placed))
+        for d in decs:
+            if not d.accepted:
+                parts.append(f"obj {d.object_index} rejected: {d.reason}")
+        result = "; ".join(parts) if parts else "no candidate"
         rows.append({
             "reference": ref.id, "label": ref.label, "candidates": len(decs), "result": result,
             "fitness": "" if best is None or best.fitness is None else f"{best.fitness:.2f}",

@@ -188,7 +188,7 @@ class RefineStage:
             return d
         placed_full = transform_points(d.T_map_ref, ref.points)
         points, colors = voxel_downsample(placed_full, voxel, ref.colors)
-        why = self._verify(points, obj, owners, tree, same_label, accepted, thr)
+        why = self._verify(points, obj, owners, tree, same_label, accepted, thr[0])
         if why:
             d.reason = why
         else:

@@ -51,8 +51,8 @@ def attempt_seed(base_seed: int, *keys: int) -> int:
 
 
 class Strategy:
-    def __init__(self, mode: str = "best_of", retries: int = 3, fitness_threshold: float = 0.85,
-                 stop_fitness: float | None = 0.93, voxel_sizes: list[float] | None = None,
+    def __init__(self, mode: str = "best_of", retries: int = 3, fitness_threshold: float = 0.9,
+                 stop_fitness: float | None = 0.95, voxel_sizes: list[float] | None = None,
                  min_coverage: float = 0.15):
         if mode not in MODES:
             raise ValueError(f"strategy.mode must be one of {MODES}, got '{mode}'")
@@ -76,20 +76,21 @@ class Strategy:
 
     def judge(self, score: Score) -> tuple[bool, str]:
         if score.fitness < self.fitness_threshold:
-            return False, f"fitness {score.fitness:.2f} < {self.fitness_threshold:.2f}"
+            return False, f"fitness {score.fitness:.3f} < {self.fitness_threshold:.2f}"
         if score.coverage < self.min_coverage:
-            return False, f"model coverage {score.coverage:.2f} < {self.min_coverage:.2f} (observation too small a part)"
+            return False, f"model coverage {score.coverage:.3f} < {self.min_coverage:.2f} (observation too small a part)"
         return True, ""
 
     def run(self, registrars: list, reference: np.ndarray, observed: np.ndarray, scorer,
-            base_seed: int, pair_key: tuple[int, int], threshold: float | None = None) -> Outcome:
+            base_seed: int, pair_key: tuple[int, int], threshold=None) -> Outcome:
+        """Try the schedule on one pair; `threshold` is the scorer's (fitness, coverage) distances."""
         out = Outcome()
         for k, reg in enumerate(self.schedule(registrars)):
             for retry in range(self.retries):
                 seed = attempt_seed(base_seed, *pair_key, k, retry)
                 res = reg.register(reference, observed, seed=seed)
                 if res.info.get("reason") and not res.converged:
-                    score = Score(0.0, float("inf"), 0.0, threshold or 0.0)
+                    score = Score(0.0, float("inf"), 0.0, 0.0)
                     passed, why = False, res.info["reason"]
                 else:
                     score = scorer.score(observed, reference, res.transformation, threshold=threshold)

@@ -67,30 +67,83 @@ class Score:
     threshold: float
 
 
-class Scorer:
-    """One scale for every registrar: distance threshold scaled to both clouds' point spacing.
+def _digest(points: np.ndarray) -> str:
+    import hashlib
 
-    threshold = max(distance_factor * max(spacing_observed, spacing_reference), min_distance)
+    return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=12).hexdigest()
+
+
+def estimate_normals(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Unit normals (sign arbitrary) from local PCA over ~4 spacings (Open3D)."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(search_param=o3d.geometry.KDTreeSearchParamHybrid(radius=max(4 * spacing, 1e-3), max_nn=30))
+    return np.asarray(pcd.normals)
+
+
+class Scorer:
+    """One scale for every registrar: distances from observed points to the placed model *surface*.
+
+    The model is a sampled point set; its surface near a sample q is approximated by
+    q's tangent plane. An observed point p whose nearest model sample is q lies
+
+        dist(p) = sqrt( (n_q . (p - q))^2 + max(0, |tangential offset| - spacing_ref)^2 )
+
+    from the surface, so a sparse model sampling does not lower the fitness of a
+    perfect fit. p is an inlier when dist(p) <= d_fit with
+
+        d_fit = clip(distance_factor * spacing_obs / 2, min_distance, max_distance)
+
+    (half the observed voxel is how far a voxel centroid may sit off the surface;
+    `min_distance` is the allowance for sensor noise and map misalignment).
+    Coverage (model -> observation) uses plain nearest-neighbour distances with
+    d_cov = clip(distance_factor * max(spacing_ref, spacing_obs), min_distance, max_distance).
     """
 
-    def __init__(self, distance_factor: float = 2.0, min_distance: float = 0.01,
+    def __init__(self, distance_factor: float = 2.0, min_distance: float = 0.015,
                  max_distance: float = 0.1):
         self.distance_factor = float(distance_factor)
         self.min_distance = float(min_distance)
         self.max_distance = float(max_distance)
+        self._model_cache: dict[str, tuple[float, np.ndarray]] = {}
 
-    def threshold(self, observed: np.ndarray, reference: np.ndarray) -> float:
-        spacing = max(point_spacing(observed), point_spacing(reference))
-        return float(np.clip(self.distance_factor * spacing, self.min_distance, self.max_distance))
+    def _clip(self, value: float) -> float:
+        return float(np.clip(value, self.min_distance, self.max_distance))
+
+    def _model(self, reference: np.ndarray) -> tuple[float, np.ndarray]:
+        key = _digest(reference)
+        if key not in self._model_cache:
+            spacing = point_spacing(reference)
+            self._model_cache[key] = (spacing, estimate_normals(reference, spacing))
+        return self._model_cache[key]
+
+    def threshold(self, observed: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+        """(fitness distance, coverage distance) in metres for this pair."""
+        s_obs, (s_ref, _) = point_spacing(observed), self._model(reference)
+        return (self._clip(self.distance_factor * 0.5 * s_obs),
+                self._clip(self.distance_factor * max(s_ref, s_obs)))
 
     def score(self, observed: np.ndarray, reference: np.ndarray, T_map_ref: np.ndarray,
-              threshold: float | None = None, placed: np.ndarray | None = None) -> Score:
-        placed = transform_points(T_map_ref, reference) if placed is None else placed
-        thr = self.threshold(observed, reference) if threshold is None else float(threshold)
-        d_obs, _ = cKDTree(placed).query(observed, k=1, distance_upper_bound=thr)
-        inl = np.isfinite(d_obs)
+              threshold: tuple[float, float] | None = None) -> Score:
+        d_fit, d_cov = self.threshold(observed, reference) if threshold is None else threshold
+        s_ref, normals = self._model(reference)
+        R = np.asarray(T_map_ref)[:3, :3]
+        placed = transform_points(T_map_ref, reference)
+        reach = d_fit + 2.0 * s_ref
+        d_nn, idx = cKDTree(placed).query(observed, k=1, distance_upper_bound=reach)
+        near = np.isfinite(d_nn)
+        dist = np.full(len(observed), np.inf)
+        if near.any():
+            q = idx[near]
+            delta = observed[near] - placed[q]
+            n = normals[q] @ R.T
+            normal_off = np.abs(np.einsum("ij,ij->i", delta, n))
+            tangential = np.sqrt(np.maximum(d_nn[near] ** 2 - normal_off ** 2, 0.0))
+            dist[near] = np.sqrt(normal_off ** 2 + np.maximum(tangential - s_ref, 0.0) ** 2)
+        inl = dist <= d_fit
         fitness = float(inl.mean()) if len(observed) else 0.0
-        rmse = float(np.sqrt(np.mean(d_obs[inl] ** 2))) if inl.any() else float("inf")
-        d_ref, _ = cKDTree(observed).query(placed, k=1, distance_upper_bound=thr)
+        rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("inf")
+        d_ref, _ = cKDTree(observed).query(placed, k=1, distance_upper_bound=d_cov)
         coverage = float(np.isfinite(d_ref).mean()) if len(placed) else 0.0
-        return Score(fitness, rmse, coverage, thr)
+        return Score(fitness, rmse, coverage, d_fit)

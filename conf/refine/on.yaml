@@ -28,6 +28,6 @@ matcher:
   min_points: 30
 
 scorer:
-  distance_factor: 2.0        # inlier distance = factor * max(point spacing of both clouds)
-  min_distance: 0.01
+  distance_factor: 2.0        # inlier distance to the model surface = factor * observed spacing / 2
+  min_distance: 0.015        # allowance for sensor noise and map misalignment (m)
   max_distance: 0.1

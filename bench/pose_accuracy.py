@@ -1,0 +1,88 @@
+"""Pose accuracy, acceptance and cost of registration strategies, side by side in one run.
+
+    python bench/pose_accuracy.py [--seeds 8] [--strategies default,paper]
+
+For each strategy (composed from conf/ with real Hydra), every trial of
+`synth.trials` (reference and an independent half view with 5 mm noise, random
+pose) is registered; a trial is correct within 2 deg / 2 cm. A distractor set
+(a different chair observed, the reference chair given) measures false placements.
+Times are per candidate pair on this machine (median); peak RSS for the process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import sys
+import time
+
+import open3d as o3d
+
+from conceptgraphs_refobj.config import build_registrars, build_scorer, build_strategy
+from conceptgraphs_refobj.synth.trials import ASYMMETRIC, make_trial, pose_error
+
+
+def compose(strategy: str):
+    from hydra import compose as hcompose
+    from hydra import initialize_config_module
+
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        return hcompose(config_name="refine_app", overrides=[f"strategy={strategy}"])
+
+
+def evaluate(strategy: str, seeds: int) -> dict:
+    cfg = compose(strategy)
+    regs, strat, scorer = build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
+    correct = accepted = wrong_accepted = attempts = 0
+    times = []
+    n = 0
+    for kind in ASYMMETRIC:
+        for s in range(seeds):
+            trial = make_trial(kind, s)
+            t0 = time.perf_counter()
+            out = strat.run(regs, trial.reference, trial.observed, scorer, 0, (0, s),
+                            threshold=scorer.threshold(trial.observed, trial.reference))
+            times.append(time.perf_counter() - t0)
+            rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
+            ok = rot < 2 and trans < 0.02
+            correct += ok
+            accepted += out.accepted
+            wrong_accepted += out.accepted and not ok
+            attempts += len(out.attempts)
+            n += 1
+    distractor_placed = 0
+    for s in range(seeds):
+        trial = make_trial("chair", s, observed_variant=dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5))
+        out = strat.run(regs, trial.reference, trial.observed, scorer, 0, (1, s),
+                        threshold=scorer.threshold(trial.observed, trial.reference))
+        distractor_placed += out.accepted
+    return {"strategy": strategy, "trials": n, "correct": correct / n, "accepted": accepted / n,
+            "wrong_accepted": wrong_accepted / n, "distractor_placed": distractor_placed / seeds,
+            "attempts": attempts / n, "median_s": statistics.median(times), "total_s": sum(times)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--strategies", default="default,paper")
+    args = ap.parse_args()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    rows = [evaluate(s, args.seeds) for s in args.strategies.split(",")]
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"cores: {os.cpu_count()}  shapes: {', '.join(ASYMMETRIC)}  seeds: {args.seeds}  "
+          f"peak RSS: {peak_mb:.0f} MB")
+    head = f"{'strategy':10s} {'trials':>6s} {'<2deg/2cm':>10s} {'accepted':>9s} {'wrong acc.':>10s} " \
+           f"{'distractor placed':>18s} {'attempts':>9s} {'median s/pair':>14s} {'time ratio':>11s}"
+    print(head)
+    base = rows[0]["median_s"]
+    for r in rows:
+        print(f"{r['strategy']:10s} {r['trials']:6d} {r['correct']:10.1%} {r['accepted']:9.1%} "
+              f"{r['wrong_accepted']:10.1%} {r['distractor_placed']:18.1%} {r['attempts']:9.2f} "
+              f"{r['median_s']:14.2f} {r['median_s'] / base:10.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
