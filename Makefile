@@ -17,7 +17,8 @@ test:
 
 demo:
 	$(PYTHON) -m conceptgraphs_refobj.synth.example out=$(DEMO_DIR)
-	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/refs out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png
+	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/refs out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png hydra.run.dir=$(DEMO_DIR)/run
+	$(PYTHON) -m conceptgraphs_refobj.synth.truth $(DEMO_DIR)
 
 bench:
 	$(PYTHON) bench/pose_accuracy.py

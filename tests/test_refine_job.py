@@ -169,3 +169,11 @@ def test_cli_multirun_sweep(example_copy, tmp_path):
     assert len(outs) == 2
     voxels = {p["voxel_size"] for o in outs for p in load_map(o).data["refobj"]["placements"]}
     assert voxels == {0.03, 0.05}
+
+
+def test_truth_report_of_the_demo(example_copy):
+    from conceptgraphs_refobj.synth.truth import compare
+
+    _, out = job(example_copy)
+    rows = compare(out, example_copy / "truth.yaml")
+    assert rows and all(r["placed"] and r["right_reference"] and r["rot_deg"] < 2 and r["trans_cm"] < 2 for r in rows)
