@@ -17,6 +17,13 @@ def as_points(array, name: str = "points") -> np.ndarray:
     return pts
 
 
+def points_digest(points: np.ndarray) -> str:
+    """A short content hash of an array (cache key for per-cloud preprocessing)."""
+    import hashlib
+
+    return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=12).hexdigest()
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 rigid transform to (N, 3) points."""
     return points @ T[:3, :3].T + T[:3, 3]

@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry import point_spacing, transform_points
+from ..geometry import point_spacing, points_digest, transform_points
 
 
 @dataclass(frozen=True)
@@ -67,12 +67,6 @@ class Score:
     threshold: float
 
 
-def _digest(points: np.ndarray) -> str:
-    import hashlib
-
-    return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=12).hexdigest()
-
-
 def estimate_normals(points: np.ndarray, spacing: float) -> np.ndarray:
     """Unit normals (sign arbitrary) from local PCA over ~4 spacings (Open3D)."""
     import open3d as o3d
@@ -112,7 +106,7 @@ class Scorer:
         return float(np.clip(value, self.min_distance, self.max_distance))
 
     def _model(self, reference: np.ndarray) -> tuple[float, np.ndarray]:
-        key = _digest(reference)
+        key = points_digest(reference)
         if key not in self._model_cache:
             spacing = point_spacing(reference)
             self._model_cache[key] = (spacing, estimate_normals(reference, spacing))

@@ -8,21 +8,17 @@ returns T_target_source = T_map_ref like every registrar.
 
 from __future__ import annotations
 
-import hashlib
 import time
 from dataclasses import replace
 
 import numpy as np
 import open3d as o3d
 
+from ..geometry import points_digest
 from .base import RegistrationResult
 from .icp import refine_icp
 
 reg = o3d.pipelines.registration
-
-
-def _digest(points: np.ndarray) -> str:
-    return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=12).hexdigest()
 
 
 class FPFHRegistrar:
@@ -86,7 +82,7 @@ class FPFHRegistrar:
 
     def _reference_entry(self, points: np.ndarray) -> dict:
         """Per-reference cache: FPFH at this voxel and ICP clouds, computed once."""
-        key = _digest(points)
+        key = points_digest(points)
         entry = self._cache.setdefault(key, {})
         fkey = ("fpfh", round(self.voxel_size, 6), self.normal_radius_factor, self.feature_radius_factor)
         if fkey not in entry:

@@ -1,6 +1,6 @@
 # FPFH + RANSAC + ICP (Open3D). voxel_size may be one value or a list: one registrar per value.
 _target_: conceptgraphs_refobj.registration.fpfh.FPFHRegistrar
-voxel_size: [0.03, 0.05]
+voxel_size: [0.04, 0.03, 0.05]   # tried in this order; 0.04 first succeeded most often on ~1 m objects
 normal_radius_factor: 2.0
 feature_radius_factor: 5.0
 max_nn_normal: 30

@@ -1,0 +1,81 @@
+"""RefineStage verification guards, with real registrations on in-memory objects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conceptgraphs_refobj.config import build_stage
+from conceptgraphs_refobj.geometry import transform_points, voxel_downsample
+from conceptgraphs_refobj.io.mapfile import SceneObject
+from conceptgraphs_refobj.io.references import Reference
+from conceptgraphs_refobj.synth.trials import make_trial
+from test_config import compose_app
+
+
+@pytest.fixture(scope="module")
+def stage(embedder):
+    return build_stage(compose_app(["progress=false"]), embedder=embedder)
+
+
+def _obj(i, name, pts):
+    return SceneObject(i, f"id{i}", name, [], np.asarray(pts, float), None, None)
+
+
+def _chair_split():
+    """The observed half of a chair, and the rest of the same chair as another object."""
+    trial = make_trial("chair", 0)
+    seen = trial.observed
+    full, _ = voxel_downsample(trial.full_observed, 0.01)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(seen).query(full)
+    rest = full[d > 0.03]
+    return trial, seen, rest
+
+
+def test_collision_with_another_object_rejects(stage):
+    trial, seen, rest = _chair_split()
+    ref = Reference("c", "chair", None, trial.reference)
+    report = stage.run([_obj(0, "chair", seen), _obj(1, "backpack", rest)], [ref], map_voxel=0.01)
+    [d] = report.decisions
+    assert not d.accepted and "collides with other map objects" in d.reason
+
+
+def test_background_contact_is_not_a_collision(stage):
+    trial, seen, rest = _chair_split()
+    ref = Reference("c", "chair", None, trial.reference)
+    bg = _obj(1, "floor", rest)
+    bg.is_background = True
+    report = stage.run([_obj(0, "chair", seen), bg], [ref], map_voxel=0.01)
+    assert report.decisions[0].accepted
+
+
+def test_two_segments_of_one_object_give_one_placement(stage):
+    trial, seen, _ = _chair_split()
+    rng = np.random.default_rng(0)
+    twin = seen + rng.normal(scale=0.002, size=seen.shape)
+    ref = Reference("c", "chair", None, trial.reference)
+    report = stage.run([_obj(0, "chair", seen), _obj(1, "chair", twin)], [ref], map_voxel=0.01)
+    assert len(report.placements) == 1
+    [rej] = report.rejected
+    assert "duplicates the placement" in rej.reason
+
+
+def test_each_object_receives_at_most_one_reference(stage):
+    trial, seen, _ = _chair_split()
+    refs = [Reference("a", "chair", None, trial.reference), Reference("b", "chair", None, trial.reference.copy())]
+    report = stage.run([_obj(0, "chair", seen)], refs, map_voxel=0.01)
+    assert [d.ref.id for d in report.placements] == ["a"]
+    assert "already holds reference 'a'" in report.rejected[0].reason
+
+
+def test_stage_does_not_mutate_its_inputs(stage):
+    trial, seen, _ = _chair_split()
+    before = seen.copy()
+    ref_before = trial.reference.copy()
+    report = stage.run([_obj(0, "chair", seen)], [Reference("c", "chair", None, trial.reference)], map_voxel=0.01)
+    assert report.placements
+    assert np.array_equal(seen, before) and np.array_equal(trial.reference, ref_before)
+    placed = report.placements[0]
+    assert np.allclose(placed.points.mean(0), transform_points(trial.T_map_ref, trial.reference).mean(0), atol=0.02)
