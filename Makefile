@@ -19,6 +19,8 @@ demo:
 	$(PYTHON) -m conceptgraphs_refobj.synth.example out=$(DEMO_DIR)
 	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/refs out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png hydra.run.dir=$(DEMO_DIR)/run
 	$(PYTHON) -m conceptgraphs_refobj.synth.truth $(DEMO_DIR)
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/gt.npz out=$(DEMO_DIR)/metrics_before.json hydra.run.dir=$(DEMO_DIR)/run_eval
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map_refined.pkl.gz gt=$(DEMO_DIR)/gt.npz out=$(DEMO_DIR)/metrics_after.json hydra.run.dir=$(DEMO_DIR)/run_eval
 
 bench:
 	$(PYTHON) bench/pose_accuracy.py

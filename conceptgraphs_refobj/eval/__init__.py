@@ -1,0 +1,1 @@
+"""Evaluation: the paper's segmentation metrics on a common voxel support."""

@@ -1,0 +1,189 @@
+"""Ground truth for evaluation: a per-instance point set with class names.
+
+Two sources:
+* an ``.npz`` with ``points`` (N,3) float, ``instance`` (N,) int, optional ``labels`` (N,) str;
+* a Replica-layout scene folder: ``habitat/mesh_semantic.ply`` (faces carry ``object_id``)
+  plus ``habitat/info_semantic.json`` (objects with ``id`` and ``class_name``, or ``class_id``
+  into ``classes``). The mesh is sampled area-uniformly (seeded) per face.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclass
+class GroundTruth:
+    points: np.ndarray
+    instance: np.ndarray
+    labels: np.ndarray  # per point, str
+    source: Path
+
+    def groups(self, exclude=None) -> tuple[list[np.ndarray], list[int], list[str]]:
+        """Per-instance point arrays, their ids and class names, structural classes removed."""
+        from ..eval.metrics import is_structural
+
+        out, ids, names = [], [], []
+        for inst in np.unique(self.instance):
+            if inst < 0:
+                continue
+            mask = self.instance == inst
+            name = str(self.labels[mask][0]) if len(self.labels) else ""
+            if exclude is not None and is_structural(name, exclude):
+                continue
+            out.append(self.points[mask])
+            ids.append(int(inst))
+            names.append(name)
+        return out, ids, names
+
+
+def _load_npz(path: Path) -> GroundTruth:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "points" not in z or "instance" not in z:
+                raise InputError(path, f"GT .npz needs 'points' and 'instance' arrays (has {sorted(z.files)})")
+            pts = np.asarray(z["points"], float)
+            inst = np.asarray(z["instance"]).astype(np.int64)
+            labels = np.asarray(z["labels"]).astype(str) if "labels" in z else np.array([""] * len(pts))
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        raise InputError(path, f"cannot read GT .npz ({type(exc).__name__}: {exc})") from exc
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(inst) != len(pts) or len(labels) != len(pts):
+        raise InputError(path, f"GT arrays disagree: points {pts.shape}, instance {inst.shape}, labels {labels.shape}")
+    if len(pts) == 0:
+        raise InputError(path, "GT holds no points")
+    if not np.isfinite(pts).all():
+        raise InputError(path, "GT points hold NaN/inf")
+    return GroundTruth(pts, inst, labels, path)
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_ply_with_face_ids(path: Path) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """Vertices (V,3), faces (list of index arrays) and per-face object ids of a PLY mesh."""
+    raw = path.read_bytes()
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise InputError(path, "not a PLY file")
+    header = raw[:end].decode("ascii", "replace").splitlines()
+    body = raw[raw.index(b"\n", end) + 1:]
+    fmt = next((ln.split()[1] for ln in header if ln.startswith("format")), "")
+    elements: list[tuple[str, int, list]] = []
+    for ln in header:
+        parts = ln.split()
+        if parts[:1] == ["element"]:
+            elements.append((parts[1], int(parts[2]), []))
+        elif parts[:1] == ["property"] and elements:
+            elements[-1][2].append(parts[1:])
+    verts, faces, ids = None, [], None
+    if fmt == "ascii":
+        tokens = body.split()
+        pos = 0
+        for name, count, props in elements:
+            rows = []
+            for _ in range(count):
+                row = []
+                for p in props:
+                    if p[0] == "list":
+                        n = int(tokens[pos]); pos += 1
+                        row.append(np.array(tokens[pos:pos + n], dtype=np.int64)); pos += n
+                    else:
+                        row.append(float(tokens[pos])); pos += 1
+                rows.append(row)
+            if name == "vertex":
+                names = [p[-1] for p in props]
+                verts = np.array([[r[names.index(a)] for a in "xyz"] for r in rows], float)
+            elif name == "face":
+                names = [p[-1] for p in props]
+                li = next(i for i, p in enumerate(props) if p[0] == "list")
+                faces = [r[li] for r in rows]
+                oid = next((i for i, n in enumerate(names) if n in ("object_id", "objectId", "segment_id")), None)
+                ids = np.array([int(r[oid]) for r in rows]) if oid is not None else None
+        return verts, faces, ids
+    if fmt != "binary_little_endian":
+        raise InputError(path, f"unsupported PLY format '{fmt}' (ascii or binary_little_endian)")
+    pos = 0
+    for name, count, props in elements:
+        if all(p[0] != "list" for p in props):
+            dt = np.dtype([(p[1], "<" + _PLY_TYPES[p[0]]) for p in props])
+            arr = np.frombuffer(body, dtype=dt, count=count, offset=pos)
+            pos += dt.itemsize * count
+            if name == "vertex":
+                verts = np.stack([arr[a].astype(float) for a in "xyz"], axis=1)
+            continue
+        # face-like element with a list property: parse row by row (vectorised when all lists have one length)
+        out_ids, out_faces = [], []
+        for _ in range(count):
+            row_id = None
+            for p in props:
+                if p[0] == "list":
+                    ct = np.dtype("<" + _PLY_TYPES[p[1]])
+                    it = np.dtype("<" + _PLY_TYPES[p[2]])
+                    n = int(np.frombuffer(body, ct, 1, pos)[0]); pos += ct.itemsize
+                    out_faces.append(np.frombuffer(body, it, n, pos).astype(np.int64)); pos += it.itemsize * n
+                else:
+                    t = np.dtype("<" + _PLY_TYPES[p[0]])
+                    v = np.frombuffer(body, t, 1, pos)[0]; pos += t.itemsize
+                    if p[1] in ("object_id", "objectId", "segment_id"):
+                        row_id = int(v)
+            out_ids.append(row_id if row_id is not None else -1)
+        if name == "face":
+            faces, ids = out_faces, np.array(out_ids)
+    if verts is None or not faces:
+        raise InputError(path, "PLY mesh lacks vertices or faces")
+    return verts, faces, ids
+
+
+def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:
+    hab = folder / "habitat" if (folder / "habitat").is_dir() else folder
+    mesh_path, info_path = hab / "mesh_semantic.ply", hab / "info_semantic.json"
+    for p in (mesh_path, info_path):
+        if not p.exists():
+            raise InputError(p, "Replica-layout GT needs habitat/mesh_semantic.ply and habitat/info_semantic.json")
+    info = json.loads(info_path.read_text())
+    classes = {c["id"]: c["name"] for c in info.get("classes", [])}
+    names = {}
+    for o in info.get("objects", []):
+        names[int(o["id"])] = o.get("class_name") or classes.get(o.get("class_id"), "")
+    verts, faces, ids = read_ply_with_face_ids(mesh_path)
+    if ids is None:
+        raise InputError(mesh_path, "faces carry no object_id property")
+    tri_a, tri_b, tri_c, tri_id = [], [], [], []
+    for f, oid in zip(faces, ids):
+        for k in range(1, len(f) - 1):  # fan triangulation of polygons (Replica uses quads)
+            tri_a.append(f[0]); tri_b.append(f[k]); tri_c.append(f[k + 1]); tri_id.append(oid)
+    a, b, c = verts[np.array(tri_a)], verts[np.array(tri_b)], verts[np.array(tri_c)]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    rng = np.random.default_rng(seed)
+    n = np.floor(area * density + rng.uniform(size=len(area))).astype(int)
+    face_of = np.repeat(np.arange(len(area)), n)
+    u, v = rng.uniform(size=(2, len(face_of)))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    pts = a[face_of] + u[:, None] * (b - a)[face_of] + v[:, None] * (c - a)[face_of]
+    inst = np.asarray(tri_id)[face_of]
+    labels = np.array([names.get(int(i), "") for i in inst])
+    if len(pts) == 0:
+        raise InputError(mesh_path, "semantic mesh has no area to sample")
+    return GroundTruth(pts, inst, labels, folder)
+
+
+def load_gt(path: str | Path, voxel_size: float = 0.02, seed: int = 0) -> GroundTruth:
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "ground truth does not exist")
+    if path.is_dir():
+        return _load_replica(path, density=4.0 / voxel_size ** 2, seed=seed)
+    if path.suffix == ".npz":
+        return _load_npz(path)
+    raise InputError(path, "unknown GT type: give a .npz (points, instance, labels) or a Replica scene folder")

@@ -1,0 +1,95 @@
+"""The evaluate command on real files: npz and Replica-layout ground truth, bad inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conceptgraphs_refobj.errors import InputError
+from conceptgraphs_refobj.evaluate import evaluate_map
+from conceptgraphs_refobj.io.gt import load_gt
+from test_refine_job import job
+
+
+def test_refinement_raises_the_papers_metrics(example_copy):
+    _, refined = job(example_copy)
+    base = evaluate_map(example_copy / "map.pkl.gz", example_copy / "gt.npz")
+    ref = evaluate_map(refined, example_copy / "gt.npz")
+    assert {"miou", "giou", "unmatched", "orphans", "per_object"} <= set(ref)
+    assert ref["giou"] > base["giou"] + 0.1 and ref["miou"] > base["miou"] + 0.1
+    rows = {r["gt_instance"]: r for r in ref["per_object"]}
+    assert rows[0]["reference"] and rows[0]["iou"] > 0.6        # a refined chair
+    assert not rows[2]["reference"]                             # the rejected distractor
+    assert base["n_gt"] == 9 and base["n_pred"] == 9            # the floor is excluded on both sides
+
+
+def _quad_room(tmp_path, binary: bool):
+    """A floor quad (object 0, 'floor') and a unit cube's top face quad (object 1, 'chair')."""
+    hab = tmp_path / "habitat"
+    hab.mkdir()
+    verts = np.array([[0, 0, 0], [4, 0, 0], [4, 4, 0], [0, 4, 0],
+                      [1, 1, 1], [2, 1, 1], [2, 2, 1], [1, 2, 1]], np.float32)
+    faces = [([0, 1, 2, 3], 0), ([4, 5, 6, 7], 1)]
+    head = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", "element vertex 8",
+            "property float x", "property float y", "property float z", "element face 2",
+            "property list uchar int vertex_indices", "property int object_id", "end_header"]
+    path = hab / "mesh_semantic.ply"
+    if binary:
+        body = b"".join(struct.pack("<3f", *v) for v in verts)
+        body += b"".join(struct.pack("<B4ii", 4, *f, oid) for f, oid in faces)
+        path.write_bytes(("\n".join(head) + "\n").encode() + body)
+    else:
+        lines = head + [" ".join(map(str, v)) for v in verts] + [f"4 {' '.join(map(str, f))} {oid}" for f, oid in faces]
+        path.write_text("\n".join(lines) + "\n")
+    (hab / "info_semantic.json").write_text(json.dumps({
+        "classes": [{"id": 10, "name": "floor"}, {"id": 20, "name": "chair"}],
+        "objects": [{"id": 0, "class_id": 10}, {"id": 1, "class_id": 20, "class_name": "chair"}]}))
+    return tmp_path
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_replica_layout_gt(tmp_path, binary):
+    gt = load_gt(_quad_room(tmp_path, binary), voxel_size=0.05)
+    groups, ids, names = gt.groups(exclude=("floor", "wall"))
+    assert ids == [1] and names == ["chair"]
+    pts = groups[0]
+    assert np.allclose(pts[:, 2], 1.0) and pts[:, :2].min() >= 1.0 and pts[:, :2].max() <= 2.0
+    assert len(pts) == pytest.approx(4.0 / 0.05 ** 2, rel=0.05)   # one square metre at the sampling density
+
+
+def test_bad_and_mismatched_inputs(example_copy, tmp_path):
+    np.savez(tmp_path / "empty.npz", points=np.zeros((0, 3)), instance=np.zeros(0, int))
+    with pytest.raises(InputError, match="no points"):
+        evaluate_map(example_copy / "map.pkl.gz", tmp_path / "empty.npz")
+    (tmp_path / "gt.txt").write_text("x")
+    with pytest.raises(InputError, match="unknown GT type"):
+        evaluate_map(example_copy / "map.pkl.gz", tmp_path / "gt.txt")
+    with np.load(example_copy / "gt.npz") as z:
+        np.savez(tmp_path / "far.npz", points=z["points"] + 100.0, instance=z["instance"], labels=z["labels"])
+    with pytest.raises(InputError, match="same frame"):
+        evaluate_map(example_copy / "map.pkl.gz", tmp_path / "far.npz")
+    with np.load(example_copy / "gt.npz") as z:
+        np.savez(tmp_path / "walls.npz", points=z["points"][:10], instance=np.zeros(10, int), labels=np.array(["wall"] * 10))
+    with pytest.raises(InputError, match="no GT objects are left"):
+        evaluate_map(example_copy / "map.pkl.gz", tmp_path / "walls.npz")
+
+
+def test_evaluate_cli_writes_json(example_copy, tmp_path):
+    out = tmp_path / "metrics.json"
+    p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.evaluate", f"pred={example_copy / 'map.pkl.gz'}",
+                        f"gt={example_copy / 'gt.npz'}", f"out={out}", f"hydra.run.dir={tmp_path / 'run'}"],
+                       capture_output=True, text=True, env=dict(os.environ), timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "mIoU" in p.stdout and "per object" in p.stdout
+    m = json.loads(out.read_text())
+    assert 0 < m["miou"] < 1 and len(m["per_object"]) == m["n_gt"]
+    bad = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.evaluate", f"pred={example_copy / 'map.pkl.gz'}",
+                          f"gt={tmp_path / 'nope.npz'}", f"hydra.run.dir={tmp_path / 'run2'}"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "nope.npz" in bad.stderr
