@@ -38,7 +38,7 @@ def run(cfg: DictConfig) -> dict:
 
     from .config import build_stage
     from .io.mapfile import apply_report, load_map, save_map
-    from .io.references import load_library
+    from .io.references import Sampling, load_library
     from .report import print_summary
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -48,7 +48,9 @@ def run(cfg: DictConfig) -> dict:
     if out_path.is_dir():
         raise InputError(out_path, "out is a directory; give a file name such as refined.pkl.gz")
     mapfile = load_map(map_path)
-    library = load_library(refs_path, n_points=int(cfg.get("reference_points", 20000)), seed=int(cfg.get("seed", 0)))
+    sampling = Sampling(n_points=cfg.get("reference_points"), density=float(cfg.get("reference_density", 10000.0)),
+                        max_points=int(cfg.get("reference_max_points", 200000)))
+    library = load_library(refs_path, seed=int(cfg.get("seed", 0)), sampling=sampling)
     log.info("map %s: %d objects (%s layout); %d references", map_path, len(mapfile.objects),
              mapfile.layout, len(library))
     if not cfg.get("enabled", True):

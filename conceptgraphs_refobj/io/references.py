@@ -62,7 +62,22 @@ class ReferenceLibrary:
         return iter(self.references)
 
 
-def _read_geometry(path: Path, n_points: int, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
+@dataclass(frozen=True)
+class Sampling:
+    """How meshes become points: a fixed count, or `density` points per m² within [min, max]."""
+
+    n_points: int | None = None
+    density: float = 10000.0
+    min_points: int = 5000
+    max_points: int = 200000
+
+    def count(self, area: float) -> int:
+        if self.n_points:
+            return int(self.n_points)
+        return int(np.clip(area * self.density, self.min_points, self.max_points))
+
+
+def _read_geometry(path: Path, sampling: Sampling, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
     """Points (and colours in [0,1] when the file has them) of a model file."""
     ext = path.suffix.lower()
     if ext not in SUPPORTED:
@@ -109,6 +124,7 @@ def _read_geometry(path: Path, n_points: int, seed: int) -> tuple[np.ndarray, np
     if geom.area <= 0:
         raise InputError(path, "mesh has zero surface area")
     has_color = geom.visual.kind in ("vertex", "face")
+    n_points = sampling.count(float(geom.area))
     if has_color:
         pts, _, cols = trimesh.sample.sample_surface(geom, n_points, sample_color=True, seed=seed)
         cols = np.asarray(cols, dtype=np.float64)[:, :3] / 255.0
@@ -118,8 +134,16 @@ def _read_geometry(path: Path, n_points: int, seed: int) -> tuple[np.ndarray, np
     return np.asarray(pts, dtype=np.float64), cols
 
 
-def load_library(refs_dir: str | Path, n_points: int = 20000, seed: int = 0) -> ReferenceLibrary:
-    """Read `refs_dir/refs.yaml` and every model it lists; InputError on any problem."""
+def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 0,
+                 sampling: Sampling | None = None) -> ReferenceLibrary:
+    """Read `refs_dir/refs.yaml` and every model it lists; InputError on any problem.
+
+    Meshes are sampled with `sampling` (default: 10,000 points per m², 5k..200k per model);
+    `n_points` fixes the count instead.
+    """
+    sampling = sampling or Sampling()
+    if n_points:
+        sampling = Sampling(n_points=int(n_points))
     root = Path(refs_dir)
     manifest = root / MANIFEST if root.is_dir() else root
     if root.is_dir():
@@ -165,7 +189,7 @@ def load_library(refs_dir: str | Path, n_points: int = 20000, seed: int = 0) -> 
         scale = entry.get("scale", 1.0)
         if not isinstance(scale, (int, float)) or scale <= 0:
             raise InputError(manifest, f"{where}: 'scale' must be a positive number")
-        pts, cols = _read_geometry(file, n_points, seed)
+        pts, cols = _read_geometry(file, sampling, seed)
         if not np.isfinite(pts).all():
             raise InputError(file, "model holds NaN/inf coordinates")
         if len(pts) < 10:

@@ -35,6 +35,10 @@ from .partial import observe_partial, sample_mesh
 
 VOXEL = 0.02
 CAMERA = np.array([0.0, -0.5, 1.6])
+# the map frame is not aligned with the room (as after SLAM): a small yaw and an offset keep
+# flat furniture faces off the evaluation's voxel planes
+T_MAP_ROOM = rigid(trimesh.transformations.rotation_matrix(np.radians(7.0), (0, 0, 1))[:3, :3],
+                   (0.013, -0.007, 0.011))
 
 # (class_name, shape kind, variant, reference id or None, x, y, yaw degrees)
 LAYOUT = [
@@ -97,11 +101,11 @@ def build_example(out: str | Path, seed: int = 0) -> Path:
         mesh = shapes.build(kind, **variant) if kind else _clutter(cls)
         if ref_id and ref_id not in ref_models:
             ref_models[ref_id] = mesh
-        T = rigid(trimesh.transformations.rotation_matrix(np.radians(yaw), (0, 0, 1))[:3, :3], (x, y, 0.0))
-        full, cols = sample_mesh(mesh, 30000, seed=seed * 1000 + i)
+        T = T_MAP_ROOM @ rigid(trimesh.transformations.rotation_matrix(np.radians(yaw), (0, 0, 1))[:3, :3], (x, y, 0.0))
+        full, cols = sample_mesh(mesh, None, seed=seed * 1000 + i, density=40000.0)
         world = transform_points(T, full)
         centre = world.mean(axis=0)
-        view = CAMERA - centre
+        view = transform_points(T_MAP_ROOM, CAMERA[None])[0] - centre
         obs, obs_cols = observe_partial(world, cols, rng, keep_fraction=0.5, noise=0.005, voxel=VOXEL,
                                         direction=view)
         objects.append(_serial(i, cls, class_ids[cls], obs, obs_cols, clip_by_class[cls], rng))
@@ -112,7 +116,7 @@ def build_example(out: str | Path, seed: int = 0) -> Path:
         if ref_id:
             truth.append({"object_index": i, "ref_id": ref_id, "T_map_model": T.tolist()})
     fx, fy = np.meshgrid(np.arange(-2.6, 2.6, VOXEL), np.arange(-1.8, 1.8, VOXEL))
-    floor = np.c_[fx.ravel(), fy.ravel(), rng.normal(0, 0.003, fx.size)]
+    floor = transform_points(T_MAP_ROOM, np.c_[fx.ravel(), fy.ravel(), rng.normal(0, 0.003, fx.size)])
     objects.append(_serial(len(objects), "floor", class_ids["floor"], floor, np.full((len(floor), 3), 0.6),
                            clip_by_class["floor"], rng, background=True))
     # references: centred and randomly rotated, as the paper prepares them

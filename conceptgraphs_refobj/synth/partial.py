@@ -8,8 +8,13 @@ import trimesh
 from ..geometry import voxel_downsample
 
 
-def sample_mesh(mesh: trimesh.Trimesh, n_points: int, seed: int, with_color: bool = True):
-    """Area-uniform surface samples (points, colours in [0,1] or None), seeded."""
+def sample_mesh(mesh: trimesh.Trimesh, n_points: int | None, seed: int, with_color: bool = True,
+                density: float | None = None):
+    """Area-uniform surface samples (points, colours in [0,1] or None), seeded.
+
+    Give `n_points`, or `density` (points per m²) instead."""
+    if n_points is None:
+        n_points = max(int(mesh.area * float(density)), 100)
     if with_color and mesh.visual.kind in ("vertex", "face"):
         pts, _, cols = trimesh.sample.sample_surface(mesh, n_points, sample_color=True, seed=seed)
         return np.asarray(pts, float), np.asarray(cols, float)[:, :3] / 255.0

@@ -7,7 +7,9 @@ defaults:
 
 enabled: true
 seed: 0                       # every random step derives its seed from this
-reference_points: 20000       # points sampled from each reference mesh
+reference_density: 10000      # points sampled per m² of reference mesh surface ...
+reference_max_points: 200000  # ... at most this many per model
+reference_points: null        # or a fixed count per model
 output_voxel_size: null       # null: the map's cfg.downsample_voxel_size ...
 fallback_voxel_size: 0.01     # ... or this when the map has none
 collision_max: 0.2            # reject if more of the placed model than this lies on other objects
