@@ -10,7 +10,8 @@ install:
 	$(PIP) install --upgrade pip
 	# CPU build of torch, pinned before anything can pull a CUDA build
 	$(PIP) install torch==2.13.0
-	$(PIP) install -e '.[test,text]'
+	# compat mode puts the checkout on sys.path, so Hydra can find our hydra_plugins namespace package
+	$(PIP) install --config-settings editable_mode=compat -e '.[test,text]'
 
 test:
 	$(PYTHON) -m pytest -q
