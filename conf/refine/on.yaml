@@ -6,6 +6,7 @@ defaults:
   - _self_
 
 enabled: true
+refs: null                    # reference library folder (refs.yaml); the refine app sets it from refs=
 seed: 0                       # every random step derives its seed from this
 reference_density: 10000      # points sampled per m² of reference mesh surface ...
 reference_max_points: 200000  # ... at most this many per model

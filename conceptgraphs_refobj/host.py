@@ -1,0 +1,100 @@
+"""Run the stage on a live ConceptGraphs object list, in place (the host pipeline's view).
+
+Upstream's `MapObjectList` is a list of dicts whose `pcd` is an open3d PointCloud and
+`bbox` an open3d bounding box. `refine_objects` reads them as `SceneObject`s, runs the
+RefineStage and writes accepted placements back **into the same dicts**: `pcd`
+(points and colours) and `bbox` are replaced, `n_points` updated when present; no key
+is added (upstream's merge refuses unknown keys) and no object is removed or reordered,
+so `MapEdgeMapping` indices stay valid. The report goes to the caller, who keeps it at
+map level (e.g. beside `objects` when saving).
+
+For a fork, the explicit call after the frame loop and before caption consolidation is::
+
+    report = refine_objects(objects, cfg.refine, clip_model=clip_model, clip_tokenizer=clip_tokenizer)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .io.mapfile import STRUCTURAL_CLASSES, SceneObject
+
+
+def scene_objects_from_live(objects) -> list[SceneObject]:
+    """Views of live objects (open3d `pcd`), without copying more than the arrays."""
+    out = []
+    for i, obj in enumerate(objects):
+        pcd = obj.get("pcd")
+        pts = np.asarray(pcd.points, dtype=np.float64) if pcd is not None else np.zeros((0, 3))
+        cols = np.asarray(pcd.colors, dtype=np.float64) if pcd is not None and pcd.has_colors() else None
+        clip = obj.get("clip_ft")
+        if clip is not None and hasattr(clip, "detach"):
+            clip = clip.detach().cpu().numpy()
+        name = obj.get("class_name") if isinstance(obj.get("class_name"), str) else ""
+        caps = obj.get("captions") or []
+        caps = [c for c in caps if isinstance(c, str)] if isinstance(caps, list) else []
+        usable = len(pts) > 0 and bool(np.isfinite(pts).all())
+        out.append(SceneObject(i, str(obj.get("id", i)), name, caps, pts, cols,
+                               None if clip is None else np.asarray(clip, np.float32).reshape(-1),
+                               bool(obj.get("is_background", False)) or name.lower() in STRUCTURAL_CLASSES,
+                               usable, "" if usable else "no finite points"))
+    return out
+
+
+def apply_in_place(objects, report) -> None:
+    """Write accepted placements into the live object dicts (same keys, same order)."""
+    import open3d as o3d
+
+    from .geometry import bbox_is_axis_aligned, box_corners
+
+    for d in report.placements:
+        obj = objects[d.object_index]
+        pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(np.asarray(d.points, np.float64)))
+        pcd.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(d.colors, np.float64), 0, 1))
+        old = obj.get("bbox")
+        axis_aligned = old is None or isinstance(old, o3d.geometry.AxisAlignedBoundingBox) or \
+            bbox_is_axis_aligned(np.asarray(old.get_box_points()))
+        corners = o3d.utility.Vector3dVector(box_corners(np.asarray(d.points), axis_aligned))
+        box = (o3d.geometry.AxisAlignedBoundingBox.create_from_points(corners) if axis_aligned
+               else o3d.geometry.OrientedBoundingBox.create_from_points(corners))
+        if old is not None and hasattr(old, "color"):
+            box.color = old.color
+        obj["pcd"] = pcd
+        obj["bbox"] = box
+        if "n_points" in obj:
+            obj["n_points"] = int(len(d.points))
+
+
+def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_tokenizer=None,
+                   map_voxel: float | None = None):
+    """The host call: refine `objects` in place; returns the RefineReport.
+
+    `refine_cfg` is the composed `cfg.refine` node; `library` defaults to
+    `refine_cfg.refs`. With `clip_model`/`clip_tokenizer` (the host's open_clip
+    objects) reference labels are embedded in the map's CLIP space.
+    """
+    from .config import build_stage
+    from .embed.openclip import OpenClipEmbedder
+    from .io.references import Sampling, load_library
+
+    if not refine_cfg.get("enabled", True):
+        return None
+    embedder = None
+    if clip_model is not None:
+        emb = refine_cfg.get("embedder", {})
+        embedder = OpenClipEmbedder(model_name=emb.get("model_name", "ViT-H-14"),
+                                    pretrained=emb.get("pretrained", "laion2b_s32b_b79k"),
+                                    model=clip_model, tokenizer=clip_tokenizer)
+    stage = build_stage(refine_cfg, embedder=embedder)
+    if library is None:
+        if not refine_cfg.get("refs"):
+            from .errors import ConfigError
+
+            raise ConfigError("refine.refs is not set: pass refine.refs=/path/to/library (a folder with refs.yaml)")
+        library = load_library(refine_cfg.refs, seed=int(refine_cfg.get("seed", 0)),
+                               sampling=Sampling(n_points=refine_cfg.get("reference_points"),
+                                                 density=float(refine_cfg.get("reference_density", 10000.0))))
+    voxel = float(map_voxel or refine_cfg.get("output_voxel_size") or refine_cfg.get("fallback_voxel_size", 0.01))
+    report = stage.run(scene_objects_from_live(objects), library, map_voxel=voxel)
+    apply_in_place(objects, report)
+    return report

@@ -1,0 +1,53 @@
+"""The stage on live host objects (dicts with open3d geometry and torch features), in place."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+
+from conceptgraphs_refobj.config import stage_node
+from conceptgraphs_refobj.errors import ConfigError
+from conceptgraphs_refobj.host import refine_objects
+from conceptgraphs_refobj.io.mapfile import load_map
+from test_searchpath_plugin import host_cfg
+
+
+def live_objects(serialised):
+    """What upstream's MapObjectList.load_serializable rebuilds: o3d geometry, torch clip_ft."""
+    out = []
+    for s in serialised:
+        o = {k: v for k, v in s.items() if k not in ("pcd_np", "pcd_color_np", "bbox_np")}
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(s["pcd_np"]))
+        pcd.colors = o3d.utility.Vector3dVector(s["pcd_color_np"])
+        o["pcd"] = pcd
+        o["bbox"] = pcd.get_axis_aligned_bounding_box()
+        o["clip_ft"] = torch.from_numpy(np.asarray(s["clip_ft"]))
+        out.append(o)
+    return out
+
+
+def test_refine_live_objects_in_place(example_dir):
+    objects = live_objects(load_map(example_dir / "map.pkl.gz").objects)
+    before_ids = [id(o) for o in objects]
+    before_keys = [sorted(o) for o in objects]
+    before_n = [len(o["pcd"].points) for o in objects]
+    cfg = host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"])
+    report = refine_objects(objects, stage_node(cfg), map_voxel=0.02)
+    placed = {d.object_index for d in report.placements}
+    assert placed == {0, 1, 3, 4}
+    assert [id(o) for o in objects] == before_ids and [sorted(o) for o in objects] == before_keys
+    for i, o in enumerate(objects):
+        if i in placed:
+            assert len(o["pcd"].points) > before_n[i] and o["n_points"] == len(o["pcd"].points)
+            assert isinstance(o["bbox"], o3d.geometry.AxisAlignedBoundingBox)
+        else:
+            assert len(o["pcd"].points) == before_n[i]
+
+
+def test_refine_off_and_missing_library(example_dir):
+    objects = live_objects(load_map(example_dir / "map.pkl.gz").objects[:2])
+    assert refine_objects(objects, stage_node(host_cfg(["+refine=off"]))) is None
+    with pytest.raises(ConfigError, match="refine.refs"):
+        refine_objects(objects, stage_node(host_cfg(["+refine=on"])))
