@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .io.mapfile import STRUCTURAL_CLASSES, SceneObject
+from .io.mapfile import SUPPORT_CLASSES, SceneObject
 
 
 def scene_objects_from_live(objects) -> list[SceneObject]:
@@ -36,7 +36,7 @@ def scene_objects_from_live(objects) -> list[SceneObject]:
         usable = len(pts) > 0 and bool(np.isfinite(pts).all())
         out.append(SceneObject(i, str(obj.get("id", i)), name, caps, pts, cols,
                                None if clip is None else np.asarray(clip, np.float32).reshape(-1),
-                               bool(obj.get("is_background", False)) or name.lower() in STRUCTURAL_CLASSES,
+                               bool(obj.get("is_background", False)) or name.lower() in SUPPORT_CLASSES,
                                usable, "" if usable else "no finite points"))
     return out
 

@@ -89,7 +89,8 @@ class Strategy:
             for retry in range(self.retries):
                 seed = attempt_seed(base_seed, *pair_key, k, retry)
                 res = reg.register(reference, observed, seed=seed)
-                if res.info.get("reason") and not res.converged:
+                impossible = not res.converged and bool(res.info.get("reason"))
+                if impossible:
                     score = Score(0.0, float("inf"), 0.0, 0.0)
                     passed, why = False, res.info["reason"]
                 else:
@@ -97,7 +98,7 @@ class Strategy:
                     passed, why = self.judge(score)
                 att = Attempt(reg.name, reg.voxel_size, retry, seed, res, score, passed, why)
                 out.attempts.append(att)
-                if res.info.get("reason") and not res.converged:
+                if impossible:
                     break  # retrying an impossible voxel size is pointless
                 if self.mode == "first_accept" and passed:
                     out.chosen = att

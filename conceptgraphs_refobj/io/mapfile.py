@@ -32,8 +32,8 @@ log = logging.getLogger(__name__)
 
 GEOMETRY_KEYS = ("pcd_np", "pcd_color_np", "bbox_np")
 PICKLE_PROTOCOL = 4
-# classes a placed model may touch without that counting as a collision (supports, enclosures)
-STRUCTURAL_CLASSES = {"floor", "wall", "ceiling", "rug", "carpet", "mat", "door", "window", "background"}  # readable by the Python 3.10 that upstream runs on
+# background classes: a placed model may touch them without that counting as a collision
+SUPPORT_CLASSES = {"floor", "wall", "ceiling", "rug", "carpet", "mat", "door", "window", "background"}  # readable by the Python 3.10 that upstream runs on
 
 
 @dataclass
@@ -121,7 +121,7 @@ def _scene_object(index: int, obj: dict, path: Path | None) -> SceneObject:
         cols = None
     if not usable:
         log.warning("%s: object %d (%s) skipped: %s", path, index, name or oid, reason)
-    background = bool(obj.get("is_background", False)) or name.strip().lower() in STRUCTURAL_CLASSES
+    background = bool(obj.get("is_background", False)) or name.strip().lower() in SUPPORT_CLASSES
     return SceneObject(index, oid, name, captions, pts, cols, clip, background, usable, reason)
 
 

@@ -145,13 +145,11 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
     if n_points:
         sampling = Sampling(n_points=int(n_points))
     root = Path(refs_dir)
-    manifest = root / MANIFEST if root.is_dir() else root
-    if root.is_dir():
-        pass
-    elif root.name == MANIFEST and root.exists():
+    if root.name == MANIFEST and root.is_file():  # the manifest itself was given
         root = root.parent
-    else:
+    if not root.is_dir():
         raise InputError(root, f"reference library folder does not exist (expected a folder holding {MANIFEST})")
+    manifest = root / MANIFEST
     if not manifest.exists():
         raise InputError(manifest, "reference manifest is missing")
     try:
