@@ -64,6 +64,10 @@ def run(cfg: DictConfig) -> dict:
     save_map(refined, out_path)
     print_summary(report, library)
     print(f"wrote {out_path}")
+    if cfg.get("obj_json"):
+        from .io.objjson import write_obj_json
+
+        print(f"wrote {write_obj_json(_path(cfg, 'obj_json'), refined.objects, refined.data['refobj'])}")
     if cfg.get("render"):
         from .viz import render_before_after
 

@@ -10,3 +10,4 @@ refs: ???         # folder holding refs.yaml
 out: ???          # refined map, same layout as `map`, written atomically
 overwrite: false  # allow out == map (the input is then replaced atomically)
 render: null      # optional PNG path: before/after top and perspective views
+obj_json: null    # optional scene-graph JSON (upstream's obj_json layout + reference metadata)

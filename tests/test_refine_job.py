@@ -177,3 +177,16 @@ def test_truth_report_of_the_demo(example_copy):
     _, out = job(example_copy)
     rows = compare(out, example_copy / "truth.yaml")
     assert rows and all(r["placed"] and r["right_reference"] and r["rot_deg"] < 2 and r["trans_cm"] < 2 for r in rows)
+
+
+def test_obj_json_carries_reference_metadata(example_copy):
+    import json
+
+    _, out = job(example_copy, extra=[f"obj_json={example_copy / 'obj.json'}"])
+    graph = json.loads((example_copy / "obj.json").read_text())
+    assert len(graph) == len(load_map(out).objects)
+    chair = graph["object_1"]
+    assert {"id", "object_tag", "object_caption", "bbox_extent", "bbox_center", "bbox_volume"} <= set(chair)
+    assert chair["reference"]["id"] == "chair_oak" and chair["reference"]["affordances"] == ["sit"]
+    assert "reference" not in graph["object_3"]                  # the rejected distractor
+    assert 0.3 < max(chair["bbox_extent"]) < 1.2 and chair["bbox_volume"] > 0
