@@ -1,0 +1,61 @@
+"""`python -m conceptgraphs_refobj.map dataset=DIR [stride=10] [voxel_size=0.02] out=MAP.pkl.gz [seed=0]`
+
+Maps a Replica-layout sequence with the embedded ConceptGraphs-like mapper and saves the
+map in the ali-dev layout, ready for `conceptgraphs_refobj.refine`.
+"""
+
+from __future__ import annotations
+
+import gzip
+import pickle
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+
+from .errors import RefobjError
+
+
+def build_map(dataset: str | Path, out: str | Path, progress: bool = True, **overrides) -> dict:
+    from .io.atomic import atomic_write
+    from .io.replica import load_replica_sequence
+    from .mapping.mapper import Mapper, MapperConfig
+
+    known = {f.name: f.type for f in fields(MapperConfig)}
+    unknown = set(overrides) - set(known)
+    if unknown:
+        raise RefobjError(f"unknown mapper option(s) {sorted(unknown)}; known: {sorted(known)}")
+    cfg = MapperConfig(**{k: type(getattr(MapperConfig(), k))(v) for k, v in overrides.items()})
+    seq = load_replica_sequence(dataset)
+    t0 = time.perf_counter()
+    mapper = Mapper(seq, cfg)
+    mapper.run(progress=progress)
+    data = mapper.to_map()
+    data["cfg"]["mapping_time_s"] = round(time.perf_counter() - t0, 3)
+    with atomic_write(Path(out), "wb") as fh:
+        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
+            gz.write(pickle.dumps(data, protocol=4))
+    return data
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv) if "=" in a)
+    try:
+        dataset, out = args.pop("dataset"), args.pop("out")
+    except KeyError:
+        print("usage: python -m conceptgraphs_refobj.map dataset=DIR out=MAP.pkl.gz [stride=10] [voxel_size=0.02]",
+              file=sys.stderr)
+        return 2
+    progress = args.pop("progress", "true") != "false"
+    try:
+        data = build_map(dataset, out, progress=progress, **args)
+    except (RefobjError, FileNotFoundError) as exc:
+        print(f"map: error: {exc}", file=sys.stderr)
+        return 2
+    names = [o["class_name"] for o in data["objects"]]
+    print(f"wrote {out}: {len(names)} objects ({', '.join(sorted(set(names)))}) in {data['cfg']['mapping_time_s']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

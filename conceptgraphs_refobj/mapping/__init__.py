@@ -1,0 +1,1 @@
+"""A compact, ConceptGraphs-like incremental mapper for Replica-layout sequences."""

@@ -1,0 +1,5 @@
+import sys
+
+from .replica import main
+
+sys.exit(main())

@@ -1,0 +1,99 @@
+"""Write a synthetic scene as a Replica-layout sequence, and extract reference objects from it.
+
+`python -m conceptgraphs_refobj.synth out=DIR scene=room0_like seed=0 frames=2000 [scale=1.0] [refs=chair,table,sofa]`
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..geometry import random_rotation, rigid
+from ..io.atomic import atomic_write
+from .render import Camera, Renderer, trajectory
+from .scene import Scene, build_scene, semantic_mesh, write_replica_scene_files
+
+
+def write_sequence(scene: Scene, out: Path, frames: int, camera: Camera, progress: bool = True) -> None:
+    import cv2
+
+    res = out / "results"
+    res.mkdir(parents=True, exist_ok=True)
+    write_replica_scene_files(scene, out)
+    renderer = Renderer(*semantic_mesh(scene))
+    poses = trajectory(scene.name, scene.size, frames)
+    it = range(len(poses))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"rendering {scene.name}", unit="frame")
+    for k in it:
+        depth, _, rgb = renderer.render(camera, poses[k])
+        cv2.imwrite(str(res / f"frame{k:06d}.jpg"), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])
+        cv2.imwrite(str(res / f"depth{k:06d}.png"), np.clip(depth * camera.depth_scale, 0, 65535).astype(np.uint16))
+    with atomic_write(out / "traj.txt", "w") as fh:
+        for T in poses:
+            fh.write(" ".join(f"{v:.9f}" for v in T.reshape(-1)) + "\n")
+    (out / "cam_params.json").write_text(json.dumps(asdict(camera)))
+
+
+def extract_references(scene: Scene, out: Path, classes, seed: int = 0) -> list[dict]:
+    """One reference per distinct model of the chosen classes: centred, randomly rotated mesh files.
+
+    Returns the truth: for every instance of those models, T_map_ref (room frame <- reference frame).
+    """
+    rng = np.random.default_rng(seed)
+    (out / "models").mkdir(parents=True, exist_ok=True)
+    manifest, truth, done = [], [], {}
+    for inst in scene.instances:
+        if inst.class_name not in classes or inst.structural:
+            continue
+        if inst.model not in done:
+            mesh = inst.mesh.copy()
+            R = random_rotation(rng)
+            c = mesh.bounding_box.centroid
+            T_ref_room = rigid(R, -R @ c)       # reference frame <- room frame, for this first instance
+            mesh.apply_transform(T_ref_room)
+            rel = f"models/{inst.model}.ply"
+            mesh.export(out / rel)
+            manifest.append({"id": inst.model, "label": inst.class_name, "file": rel,
+                             "description": f"synthetic {inst.class_name} model '{inst.model}'",
+                             "affordances": []})
+            done[inst.model] = (np.linalg.inv(T_ref_room), inst)
+        T_room_first, first = done[inst.model]
+        # identical models: this instance's pose relative to the first one's
+        A = np.asarray(first.mesh.vertices)
+        B = np.asarray(inst.mesh.vertices)
+        T_inst_first = _rigid_from_points(A, B)
+        truth.append({"object_id": inst.id, "ref_id": inst.model, "T_map_ref": (T_inst_first @ T_room_first).tolist()})
+    with atomic_write(out / "refs.yaml", "w") as fh:
+        yaml.safe_dump({"references": manifest}, fh, sort_keys=False)
+    with atomic_write(out / "truth.yaml", "w") as fh:
+        yaml.safe_dump({"placements": truth}, fh, sort_keys=False)
+    return truth
+
+
+def _rigid_from_points(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The rigid transform taking points A onto B (Kabsch)."""
+    ca, cb = A.mean(0), B.mean(0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1, 1, d]) @ U.T
+    return rigid(R, cb - R @ ca)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv) if "=" in a)
+    out = Path(args.get("out", "synthetic_scene"))
+    scene = build_scene(args.get("scene", "room0_like"), seed=int(args.get("seed", 0)))
+    cam = Camera().scaled(float(args.get("scale", 1.0)))
+    write_sequence(scene, out, int(args.get("frames", 2000)), cam, progress=args.get("progress", "true") != "false")
+    classes = [c for c in args.get("refs", "chair,table,sofa").split(",") if c]
+    extract_references(scene, out / "refs", classes, seed=int(args.get("seed", 0)))
+    print(f"wrote {scene.name} ({len(scene.instances)} instances) to {out}/ in Replica layout, references in {out}/refs")
+    return 0
