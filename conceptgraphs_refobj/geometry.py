@@ -30,24 +30,25 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, colors: np.ndarray | None = None):
-    """Centroid-per-voxel downsampling, deterministic (sorted voxel keys).
+    """Centroid-per-voxel downsampling, deterministic (voxels in sorted key order).
 
     Returns (points, colors) where colors is None when not given.
     """
     if voxel <= 0 or len(points) == 0:
         return points.copy(), None if colors is None else colors.copy()
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    cells = np.floor(points / voxel).astype(np.int64)
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]  # one int64 per voxel
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inverse, points)
-    out /= counts[:, None]
-    out_colors = None
-    if colors is not None:
-        out_colors = np.zeros((len(counts), colors.shape[1]))
-        np.add.at(out_colors, inverse, colors)
-        out_colors /= counts[:, None]
-    return out, out_colors
+    n = len(counts)
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(inverse, weights=values[:, d], minlength=n) for d in range(values.shape[1])],
+                        axis=1) / counts[:, None]
+
+    return mean(points), None if colors is None else mean(colors)
 
 
 def point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> float:

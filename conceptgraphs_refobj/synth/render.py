@@ -69,8 +69,12 @@ class Renderer:
         """(depth in metres (H,W) float32, object id (H,W) int64 with -1 = nothing, rgb (H,W,3) uint8)."""
         o3d = self._o3d
         extr = np.linalg.inv(T_world_cam)
+        # Open3D casts through (u + 0.5, v + 0.5); Replica's intrinsics put pixel centres at integers
+        K = cam.K.copy()
+        K[0, 2] += 0.5
+        K[1, 2] += 0.5
         rays = self.scene.create_rays_pinhole(
-            intrinsic_matrix=o3d.core.Tensor(cam.K), extrinsic_matrix=o3d.core.Tensor(extr),
+            intrinsic_matrix=o3d.core.Tensor(K), extrinsic_matrix=o3d.core.Tensor(extr),
             width_px=cam.width, height_px=cam.height)
         ans = self.scene.cast_rays(rays)
         t_hit = ans["t_hit"].numpy()
