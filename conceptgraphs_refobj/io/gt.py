@@ -121,7 +121,17 @@ def read_ply_with_face_ids(path: Path) -> tuple[np.ndarray, list[np.ndarray], np
             if name == "vertex":
                 verts = np.stack([arr[a].astype(float) for a in "xyz"], axis=1)
             continue
-        # face-like element with a list property: parse row by row (vectorised when all lists have one length)
+        # face-like element with a list property: one vectorised read when every list has the same
+        # length (Replica: all quads), else row by row
+        fast = _read_fixed_lists(body, pos, count, props)
+        if fast is not None:
+            rows, nbytes = fast
+            pos += nbytes
+            if name == "face":
+                faces = list(rows["idx"].astype(np.int64))
+                idn = next((p[1] for p in props if p[0] != "list" and p[1] in ("object_id", "objectId", "segment_id")), None)
+                ids = rows[idn].astype(np.int64) if idn else np.full(count, -1)
+            continue
         out_ids, out_faces = [], []
         for _ in range(count):
             row_id = None
@@ -142,6 +152,28 @@ def read_ply_with_face_ids(path: Path) -> tuple[np.ndarray, list[np.ndarray], np
     if verts is None or not faces:
         raise InputError(path, "PLY mesh lacks vertices or faces")
     return verts, faces, ids
+
+
+def _read_fixed_lists(body: bytes, pos: int, count: int, props: list):
+    """Rows of an element whose list property has one length throughout, or None."""
+    lists = [p for p in props if p[0] == "list"]
+    if len(lists) != 1 or count == 0:
+        return None
+    ct = np.dtype("<" + _PLY_TYPES[lists[0][1]])
+    n = int(np.frombuffer(body, ct, 1, pos)[0])
+    fields = []
+    for p in props:
+        if p[0] == "list":
+            fields += [("n", ct), ("idx", "<" + _PLY_TYPES[p[2]], (n,))]
+        else:
+            fields.append((p[1], "<" + _PLY_TYPES[p[0]]))
+    dt = np.dtype(fields)
+    if pos + dt.itemsize * count > len(body):
+        return None
+    rows = np.frombuffer(body, dt, count, pos)
+    if not np.all(rows["n"] == n):
+        return None
+    return rows, dt.itemsize * count
 
 
 def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:

@@ -1,6 +1,7 @@
 """Write a synthetic scene as a Replica-layout sequence, and extract reference objects from it.
 
-`python -m conceptgraphs_refobj.synth out=DIR scene=room0_like seed=0 frames=2000 [scale=1.0] [refs=chair,table,sofa]`
+`python -m conceptgraphs_refobj.synth out=DIR scene=room0_like seed=0 frames=2000 [scale=1.0]
+[refs=chair,table,sofa] [ref_ids=3,7]`
 """
 
 from __future__ import annotations
@@ -42,8 +43,9 @@ def write_sequence(scene: Scene, out: Path, frames: int, camera: Camera, progres
     (out / "cam_params.json").write_text(json.dumps(asdict(camera)))
 
 
-def extract_references(scene: Scene, out: Path, classes, seed: int = 0) -> list[dict]:
-    """One reference per distinct model of the chosen classes: centred, randomly rotated mesh files.
+def extract_references(scene: Scene, out: Path, classes=(), seed: int = 0, ids=()) -> list[dict]:
+    """One reference per distinct model of the chosen classes (or instance ids): centred, randomly
+    rotated mesh files.
 
     Returns the truth: for every instance of those models, T_map_ref (room frame <- reference frame).
     """
@@ -51,7 +53,7 @@ def extract_references(scene: Scene, out: Path, classes, seed: int = 0) -> list[
     (out / "models").mkdir(parents=True, exist_ok=True)
     manifest, truth, done = [], [], {}
     for inst in scene.instances:
-        if inst.class_name not in classes or inst.structural:
+        if inst.structural or not (inst.class_name in classes or inst.id in ids):
             continue
         if inst.model not in done:
             mesh = inst.mesh.copy()
@@ -94,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     cam = Camera().scaled(float(args.get("scale", 1.0)))
     write_sequence(scene, out, int(args.get("frames", 2000)), cam, progress=args.get("progress", "true") != "false")
     classes = [c for c in args.get("refs", "chair,table,sofa").split(",") if c]
-    extract_references(scene, out / "refs", classes, seed=int(args.get("seed", 0)))
+    ids = [int(i) for i in args.get("ref_ids", "").split(",") if i]
+    extract_references(scene, out / "refs", classes, seed=int(args.get("seed", 0)), ids=ids)
     print(f"wrote {scene.name} ({len(scene.instances)} instances) to {out}/ in Replica layout, references in {out}/refs")
     return 0
