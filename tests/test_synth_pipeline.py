@@ -98,6 +98,9 @@ def test_mapper_makes_partial_objects_that_refinement_completes(tiny_scene, tmp_
     assert names.count("chair") >= 2 and "table" in names
     base = evaluate_map(tmp_path / "map.pkl.gz", out)
     assert 0.1 < base["miou"] < 0.8, "the mapped objects are partial"
+    large = [r for r in base["per_object"] if r["gt_voxels"] > 500]
+    assert sum(r["segment"] is not None for r in large) >= 0.8 * len(large), "most large GT objects get a segment"
+    assert sum(r["iou"] < 0.9 for r in large) >= 0.8 * len(large), "and they are partial"
     from test_config import compose_app
     from conceptgraphs_refobj.refine import run
 
@@ -113,3 +116,23 @@ def test_map_command_bad_dataset(tmp_path):
     p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.map", f"dataset={tmp_path}", f"out={tmp_path / 'm.pkl.gz'}"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "traj.txt" in p.stderr
+
+
+def test_simulated_detector_error_modes(tiny_scene):
+    from conceptgraphs_refobj.mapping.mapper import Mapper, MapperConfig
+
+    _, out = tiny_scene
+    seq = load_replica_sequence(out)
+    quiet = dict(miss_probability=0.0, bleed_probability=0.0, split_probability=0.0, merge_probability=0.0,
+                 wrong_class_rate=0.0)
+    clean = Mapper(seq, MapperConfig(**quiet))
+    _, inst, _ = clean.renderer.render(seq.camera, seq.poses[5])
+    n = len(clean.masks(inst))
+    assert n > 3
+    assert len(Mapper(seq, MapperConfig(**{**quiet, "split_probability": 1.0})).masks(inst)) == 2 * n
+    assert len(Mapper(seq, MapperConfig(**{**quiet, "merge_probability": 1.0})).masks(inst)) < n
+    assert len(Mapper(seq, MapperConfig(**{**quiet, "miss_probability": 1.0})).masks(inst)) == 0
+    wrong = Mapper(seq, MapperConfig(**{**quiet, "wrong_class_rate": 1.0}))
+    right = clean.detections(5)
+    names_wrong = [d.class_name for d in wrong.detections(5)]
+    assert len(names_wrong) == len(right) and names_wrong != [d.class_name for d in right]

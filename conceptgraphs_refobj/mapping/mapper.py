@@ -1,8 +1,9 @@
 """Incremental object mapping in the manner of ConceptGraphs (its steps, our code).
 
 Per processed frame (every `stride`-th):
-  1. 2D instance masks from the *oracle segmenter*: the scene's semantic mesh rendered at the
-     frame's pose, degraded like a real segmenter (masks eroded, small ones dropped, some missed);
+  1. 2D instance masks from a *simulated detector*: the scene's semantic mesh rendered at the
+     frame's pose, degraded like a real segmenter (masks eroded or bleeding, small ones dropped,
+     some missed, some split in two or fused with a neighbour, some given a wrong class name);
   2. back-projection of each mask's depth pixels with the pose -> a detection point cloud,
      voxel-downsampled and DBSCAN-denoised;
   3. association with the map objects: spatial overlap (fraction of detection points within
@@ -38,8 +39,12 @@ class MapperConfig:
     voxel_size: float = 0.02
     pixel_step: int = 2               # back-project every n-th pixel
     min_mask_pixels: int = 150        # smaller masks are missed (at 1200x680; scaled with resolution)
-    erode_pixels: int = 2
-    miss_probability: float = 0.1
+    erode_pixels: int = 2             # masks shrink by this many pixels ...
+    bleed_probability: float = 0.1    # ... or, this often, grow by as many (bleeding into the background)
+    miss_probability: float = 0.1     # detections dropped at random
+    split_probability: float = 0.05   # over-segmentation: a mask cut in two along its long axis
+    merge_probability: float = 0.05   # under-segmentation: a mask fused with a touching one
+    wrong_class_rate: float = 0.05    # a detection labelled with another vocabulary class
     max_depth: float = 6.0
     dbscan_eps: float = 0.06
     dbscan_min_points: int = 8
@@ -112,27 +117,59 @@ class Mapper:
         self.frames_done = 0
 
     # -- perception ------------------------------------------------------------------------
-    def detections(self, i: int) -> list[MapObject]:
+    def masks(self, inst: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """(object id, mask) pairs of the simulated detector, with its configured errors."""
         import cv2
 
+        cfg, rng = self.cfg, self.rng
+        scale = (inst.shape[0] * inst.shape[1]) / (1200 * 680)
+        min_px = max(int(cfg.min_mask_pixels * scale), 10)
+        k = 2 * cfg.erode_pixels + 1
+        kernel = np.ones((k, k), np.uint8) if cfg.erode_pixels else None
+        ids = [int(o) for o in np.unique(inst) if o >= 0]
+        raw = {o: (inst == o).astype(np.uint8) for o in ids}
+        out: list[tuple[int, np.ndarray]] = []
+        used: set[int] = set()
+        for oid in ids:
+            if oid in used:
+                continue
+            mask = raw[oid]
+            if rng.uniform() < cfg.merge_probability:  # under-segmentation with a touching object
+                grown = cv2.dilate(mask, np.ones((5, 5), np.uint8))
+                touching = [o for o in ids if o != oid and o not in used and (raw[o] & grown).any()]
+                if touching:
+                    other = touching[int(rng.integers(len(touching)))]
+                    used.add(other)
+                    mask = mask | raw[other]
+                    if raw[other].sum() > raw[oid].sum():
+                        oid = other                    # the mask is labelled by its larger part
+            if kernel is not None:
+                mask = cv2.dilate(mask, kernel) if rng.uniform() < cfg.bleed_probability else cv2.erode(mask, kernel)
+            if mask.sum() < min_px or rng.uniform() < cfg.miss_probability:
+                continue
+            if rng.uniform() < cfg.split_probability:  # over-segmentation along the mask's long axis
+                vv, uu = np.nonzero(mask)
+                c = np.c_[uu - uu.mean(), vv - vv.mean()]
+                axis = np.linalg.svd(c, full_matrices=False)[2][0]
+                side = (c @ axis) > 0
+                for part in (side, ~side):
+                    m = np.zeros_like(mask)
+                    m[vv[part], uu[part]] = 1
+                    out.append((oid, m))
+            else:
+                out.append((oid, mask))
+        return out
+
+    def detections(self, i: int) -> list[MapObject]:
         cfg, cam = self.cfg, self.seq.camera
         pose = self.seq.poses[i]
         depth = self.seq.depth(i)
         color = self.seq.color(i).astype(np.float64) / 255.0
         _, inst, _ = self.renderer.render(cam, pose)
-        scale = (cam.width * cam.height) / (1200 * 680)
-        min_px = max(int(cfg.min_mask_pixels * scale), 10)
-        kernel = np.ones((2 * cfg.erode_pixels + 1,) * 2, np.uint8) if cfg.erode_pixels else None
         vv, uu = np.mgrid[0:cam.height:cfg.pixel_step, 0:cam.width:cfg.pixel_step]
+        vocabulary = sorted(self.class_ft)
         out = []
-        for oid in np.unique(inst):
-            if oid < 0:
-                continue
-            mask = (inst == oid).astype(np.uint8)
-            if kernel is not None:
-                mask = cv2.erode(mask, kernel)
-            if mask.sum() < min_px or self.rng.uniform() < cfg.miss_probability:
-                continue
+        for oid, mask in self.masks(inst):
             sel = mask[vv, uu].astype(bool) & (depth[vv, uu] > 0) & (depth[vv, uu] < cfg.max_depth)
             if sel.sum() < cfg.dbscan_min_points:
                 continue
@@ -146,6 +183,8 @@ class Mapper:
             if len(pts) < 5:
                 continue
             name = self.names.get(int(oid), "object")
+            if self.rng.uniform() < cfg.wrong_class_rate:
+                name = vocabulary[int(self.rng.integers(len(vocabulary)))]
             ft = self.class_ft[name] + self.rng.normal(scale=cfg.feature_noise / 32.0, size=1024)
             out.append(MapObject(name, pts, cols, ft / np.linalg.norm(ft), 1, [int(i)]))
         return out
