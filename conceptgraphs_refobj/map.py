@@ -1,7 +1,9 @@
 """`python -m conceptgraphs_refobj.map dataset=DIR [stride=10] [voxel_size=0.02] out=MAP.pkl.gz [seed=0]`
 
-Maps a Replica-layout sequence with the embedded ConceptGraphs-like mapper and saves the
-map in the ali-dev layout, ready for `conceptgraphs_refobj.refine`.
+Maps a Replica-layout sequence (masks from the simulated detector over its semantic mesh) or a
+Redwood/Open3D-layout one (`trajectory.log`, class-agnostic depth-edge masks) with the embedded
+ConceptGraphs-like mapper and saves the map in the ali-dev layout, ready for
+`conceptgraphs_refobj.refine`.
 """
 
 from __future__ import annotations
@@ -26,9 +28,17 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, **ove
     if unknown:
         raise RefobjError(f"unknown mapper option(s) {sorted(unknown)}; known: {sorted(known)}")
     cfg = MapperConfig(**{k: type(getattr(MapperConfig(), k))(v) for k, v in overrides.items()})
-    seq = load_replica_sequence(dataset)
+    segmenter = None
+    if (Path(dataset) / "trajectory.log").exists():  # Redwood/Open3D layout: no semantic mesh
+        from .io.redwood import load_redwood_sequence
+        from .mapping.mapper import DepthEdgeSegmenter
+
+        seq = load_redwood_sequence(dataset)
+        segmenter = DepthEdgeSegmenter(max_depth=cfg.max_depth)
+    else:
+        seq = load_replica_sequence(dataset)
     t0 = time.perf_counter()
-    mapper = Mapper(seq, cfg)
+    mapper = Mapper(seq, cfg, segmenter=segmenter)
     mapper.run(progress=progress)
     data = mapper.to_map()
     data["cfg"]["mapping_time_s"] = round(time.perf_counter() - t0, 3)

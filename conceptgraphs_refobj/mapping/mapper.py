@@ -76,6 +76,47 @@ class MapObject:
         return self.tree
 
 
+def _class_features(names) -> dict[str, np.ndarray]:
+    """A fixed random unit vector per class name (stand-in for CLIP features; see module doc)."""
+    frng = np.random.default_rng(12345)
+    out = {}
+    for n in sorted(set(names)):
+        v = frng.normal(size=1024)
+        out[n] = v / np.linalg.norm(v)
+    return out
+
+
+class DepthEdgeSegmenter:
+    """Class-agnostic masks: connected regions of the depth image between depth discontinuities.
+
+    A pixel is an edge where the depth jumps by more than `jump` (relative) to a neighbour;
+    the remaining valid pixels split into 4-connected components, and each component of at
+    least `min_pixels` is one mask labelled `object`.
+    """
+
+    vocabulary = ["object"]
+
+    def __init__(self, jump: float = 0.03, min_pixels: int = 400, max_depth: float = 4.0):
+        self.jump, self.min_pixels, self.max_depth = jump, min_pixels, max_depth
+
+    def __call__(self, depth: np.ndarray, color=None) -> list[tuple[str, np.ndarray]]:
+        import cv2
+
+        valid = (depth > 0) & (depth < self.max_depth)
+        dz = np.zeros_like(depth, dtype=bool)
+        rel = lambda a, b: np.abs(a - b) > self.jump * np.maximum(a, b)  # noqa: E731
+        dz[:, 1:] |= rel(depth[:, 1:], depth[:, :-1])
+        dz[1:, :] |= rel(depth[1:, :], depth[:-1, :])
+        free = (valid & ~dz).astype(np.uint8)
+        n, labels = cv2.connectedComponents(free, connectivity=4)
+        out = []
+        for k in range(1, n):
+            m = (labels == k).astype(np.uint8)
+            if m.sum() >= self.min_pixels:
+                out.append(("object", m))
+        return out
+
+
 def _largest_cluster(points, colors, eps, min_points):
     import open3d as o3d
 
@@ -90,12 +131,23 @@ def _largest_cluster(points, colors, eps, min_points):
 
 
 class Mapper:
-    def __init__(self, seq: ReplicaSequence, cfg: MapperConfig | None = None):
-        from ..synth.render import Renderer
-        from ..io.gt import read_ply_with_face_ids
+    """`segmenter=None`: the simulated detector over the sequence's semantic mesh. Otherwise a
+    callable `segmenter(depth, color) -> [(class_name, mask), ...]` (e.g. `DepthEdgeSegmenter`)."""
 
+    def __init__(self, seq: ReplicaSequence, cfg: MapperConfig | None = None, segmenter=None):
         self.seq = seq
         self.cfg = cfg or MapperConfig()
+        self.rng = np.random.default_rng(self.cfg.seed)
+        self.objects: list[MapObject] = []
+        self.frames_done = 0
+        self.segmenter = segmenter
+        if segmenter is not None:
+            self.names = {}
+            self.class_ft = _class_features(getattr(segmenter, "vocabulary", ["object"]))
+            return
+        from ..io.gt import read_ply_with_face_ids
+        from ..synth.render import Renderer
+
         if not seq.semantic_mesh.exists():
             raise FileNotFoundError(f"{seq.semantic_mesh}: the oracle segmenter needs the semantic mesh")
         verts, faces, ids = read_ply_with_face_ids(seq.semantic_mesh)
@@ -107,14 +159,7 @@ class Mapper:
         classes = {c["id"]: c["name"] for c in info.get("classes", [])}
         self.names = {int(o["id"]): o.get("class_name") or classes.get(o.get("class_id"), "object")
                       for o in info.get("objects", [])}
-        self.rng = np.random.default_rng(self.cfg.seed)
-        frng = np.random.default_rng(12345)
-        self.class_ft = {}
-        for n in sorted(set(self.names.values())):
-            v = frng.normal(size=1024)
-            self.class_ft[n] = v / np.linalg.norm(v)
-        self.objects: list[MapObject] = []
-        self.frames_done = 0
+        self.class_ft = _class_features(self.names.values())
 
     # -- perception ------------------------------------------------------------------------
     def masks(self, inst: np.ndarray) -> list[tuple[int, np.ndarray]]:
@@ -165,11 +210,15 @@ class Mapper:
         pose = self.seq.poses[i]
         depth = self.seq.depth(i)
         color = self.seq.color(i).astype(np.float64) / 255.0
-        _, inst, _ = self.renderer.render(cam, pose)
+        if self.segmenter is not None:
+            labelled = self.segmenter(depth, color)
+        else:
+            _, inst, _ = self.renderer.render(cam, pose)
+            labelled = [(self.names.get(int(oid), "object"), m) for oid, m in self.masks(inst)]
         vv, uu = np.mgrid[0:cam.height:cfg.pixel_step, 0:cam.width:cfg.pixel_step]
         vocabulary = sorted(self.class_ft)
         out = []
-        for oid, mask in self.masks(inst):
+        for name, mask in labelled:
             sel = mask[vv, uu].astype(bool) & (depth[vv, uu] > 0) & (depth[vv, uu] < cfg.max_depth)
             if sel.sum() < cfg.dbscan_min_points:
                 continue
@@ -182,8 +231,7 @@ class Mapper:
             pts, cols = _largest_cluster(pts, cols, cfg.dbscan_eps, cfg.dbscan_min_points)
             if len(pts) < 5:
                 continue
-            name = self.names.get(int(oid), "object")
-            if self.rng.uniform() < cfg.wrong_class_rate:
+            if self.segmenter is None and self.rng.uniform() < cfg.wrong_class_rate:
                 name = vocabulary[int(self.rng.integers(len(vocabulary)))]
             ft = self.class_ft[name] + self.rng.normal(scale=cfg.feature_noise / 32.0, size=1024)
             out.append(MapObject(name, pts, cols, ft / np.linalg.norm(ft), 1, [int(i)]))
