@@ -2,8 +2,9 @@
 PYTHON ?= python3
 PIP := $(PYTHON) -m pip
 DEMO_DIR ?= demo_out
+EXAMPLE_DIR ?= example_out
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo demo-example bench clean
 
 install:
 	bash .ci/install_system_deps.sh
@@ -16,15 +17,28 @@ install:
 test:
 	$(PYTHON) -m pytest -q
 
-demo:
-	$(PYTHON) -m conceptgraphs_refobj.synth.example out=$(DEMO_DIR)
-	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/refs out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png hydra.run.dir=$(DEMO_DIR)/run
-	$(PYTHON) -m conceptgraphs_refobj.synth.truth $(DEMO_DIR)
-	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/gt.npz out=$(DEMO_DIR)/metrics_before.json hydra.run.dir=$(DEMO_DIR)/run_eval
-	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map_refined.pkl.gz gt=$(DEMO_DIR)/gt.npz out=$(DEMO_DIR)/metrics_after.json hydra.run.dir=$(DEMO_DIR)/run_eval
+demo: $(DEMO_DIR)/room0_like/traj.txt
+	$(PYTHON) -m conceptgraphs_refobj.map dataset=$(DEMO_DIR)/room0_like stride=4 out=$(DEMO_DIR)/map.pkl.gz
+	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/room0_like/refs out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png obj_json=$(DEMO_DIR)/obj_json_refined.json hydra.run.dir=$(DEMO_DIR)/run
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_before.json hydra.run.dir=$(DEMO_DIR)/run_eval > $(DEMO_DIR)/metrics_before.txt
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map_refined.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_after.json hydra.run.dir=$(DEMO_DIR)/run_eval
+	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(DEMO_DIR)/metrics_before.json $(DEMO_DIR)/metrics_after.json
+
+# the default scene, rendered once and cached: 400 frames at half Replica resolution (100 mapped)
+$(DEMO_DIR)/room0_like/traj.txt:
+	$(PYTHON) -m conceptgraphs_refobj.synth out=$(DEMO_DIR)/room0_like scene=room0_like seed=0 frames=400 scale=0.5
+
+# the small hand-made example: a map with partial objects, a distractor chair, and its ground truth
+demo-example:
+	$(PYTHON) -m conceptgraphs_refobj.synth.example out=$(EXAMPLE_DIR)
+	$(PYTHON) -m conceptgraphs_refobj.refine map=$(EXAMPLE_DIR)/map.pkl.gz refs=$(EXAMPLE_DIR)/refs out=$(EXAMPLE_DIR)/map_refined.pkl.gz overwrite=true render=$(EXAMPLE_DIR)/before_after.png hydra.run.dir=$(EXAMPLE_DIR)/run
+	$(PYTHON) -m conceptgraphs_refobj.synth.truth $(EXAMPLE_DIR)
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_before.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval > $(EXAMPLE_DIR)/metrics_before.txt
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map_refined.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_after.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval
+	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(EXAMPLE_DIR)/metrics_before.json $(EXAMPLE_DIR)/metrics_after.json
 
 bench:
 	$(PYTHON) bench/pose_accuracy.py
 
 clean:
-	rm -rf $(DEMO_DIR) outputs multirun .pytest_cache
+	rm -rf $(DEMO_DIR) $(EXAMPLE_DIR) outputs multirun .pytest_cache

@@ -17,6 +17,11 @@ def summary_rows(report: RefineReport, refs) -> list[dict]:
         for d in decs:
             if not d.accepted:
                 parts.append(f"obj {d.object_index} rejected: {d.reason}")
+        if not parts and report.match is not None:
+            ref_index = next((k for k, r in enumerate(refs) if r.id == ref.id), None)
+            gated = [r for r in report.match.rejected if r.ref_index == ref_index]
+            gated.sort(key=lambda r: -r.similarity)
+            parts = [f"obj {r.object_index} not a candidate (similarity {r.similarity:.2f}): {r.reason}" for r in gated[:2]]
         result = "; ".join(parts) if parts else "no candidate"
         rows.append({
             "reference": ref.id, "label": ref.label, "candidates": len(decs), "result": result,

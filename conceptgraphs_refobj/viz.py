@@ -15,6 +15,8 @@ def _scatter_inputs(objects: list[dict], highlight: set[int], max_points: int, s
     cmap = matplotlib.colormaps["tab20"]
     pts, cols = [], []
     for i, o in enumerate(objects):
+        if o.get("is_background") and i not in highlight:
+            continue  # floor, walls and ceiling would hide the objects
         p = np.asarray(o.get("pcd_np", np.zeros((0, 3))), float)
         if len(p) == 0 or not np.isfinite(p).all():
             continue
@@ -40,7 +42,8 @@ def render_before_after(before: list[dict], after: list[dict], refined: dict[int
 
     hl = set(refined)
     fig = plt.figure(figsize=(13, 11))
-    allp = np.concatenate([np.asarray(o["pcd_np"], float) for o in before + after if len(o.get("pcd_np", []))])
+    allp = np.concatenate([np.asarray(o["pcd_np"], float) for o in before + after
+                           if len(o.get("pcd_np", [])) and not o.get("is_background")] or [np.zeros((1, 3))])
     lo, hi = np.percentile(allp, 0.5, axis=0), np.percentile(allp, 99.5, axis=0)
     for col, (objs, title) in enumerate(((before, "before"), (after, "after refinement"))):
         pts, cols = _scatter_inputs(objs, hl, max_points)
@@ -64,7 +67,7 @@ def render_before_after(before: list[dict], after: list[dict], refined: dict[int
         ax3.view_init(elev=30, azim=-60)
         ax3.set_box_aspect(np.maximum(hi - lo, 1e-3))
         ax3.set_title(f"{title}: perspective")
-    fig.suptitle("objects coloured by instance; refined objects bright and labelled")
+    fig.suptitle("objects coloured by instance (background hidden); refined objects bright and labelled")
     fig.tight_layout()
     path = Path(path)
     with atomic_write(path, "wb") as fh:

@@ -42,9 +42,9 @@ class MapperConfig:
     erode_pixels: int = 2             # masks shrink by this many pixels ...
     bleed_probability: float = 0.1    # ... or, this often, grow by as many (bleeding into the background)
     miss_probability: float = 0.1     # detections dropped at random
-    split_probability: float = 0.05   # over-segmentation: a mask cut in two along its long axis
-    merge_probability: float = 0.05   # under-segmentation: a mask fused with a touching one
-    wrong_class_rate: float = 0.05    # a detection labelled with another vocabulary class
+    split_probability: float = 0.03   # over-segmentation: a mask cut in two along its long axis
+    merge_probability: float = 0.03   # under-segmentation: a mask fused with a touching one
+    wrong_class_rate: float = 0.03    # a detection labelled with another vocabulary class
     max_depth: float = 6.0
     dbscan_eps: float = 0.06
     dbscan_min_points: int = 8
@@ -55,7 +55,7 @@ class MapperConfig:
     denoise_interval: int = 10        # processed frames between denoise/filter/merge passes
     obj_min_points: int = 30
     obj_min_detections: int = 2
-    merge_overlap: float = 0.5
+    merge_overlap: float = 0.5        # same-class objects overlapping this much are merged
     feature_noise: float = 0.2        # norm of the per-detection noise added to the class feature
     seed: int = 0
 
@@ -69,6 +69,11 @@ class MapObject:
     num_detections: int = 1
     image_idx: list = field(default_factory=list)
     tree: cKDTree | None = None
+    votes: dict = field(default_factory=dict)   # class name -> detections; class_name is the majority
+
+    def __post_init__(self):
+        if not self.votes:
+            self.votes = {self.class_name: self.num_detections}
 
     def kdtree(self) -> cKDTree:
         if self.tree is None:
@@ -263,6 +268,9 @@ class Mapper:
         obj.clip_ft = ft / np.linalg.norm(ft)
         obj.num_detections = n1 + n2
         obj.image_idx += det.image_idx
+        for name, n in det.votes.items():
+            obj.votes[name] = obj.votes.get(name, 0) + n
+        obj.class_name = max(sorted(obj.votes), key=lambda k: obj.votes[k])
         obj.tree = None
 
     def add_frame(self, i: int) -> None:
@@ -293,6 +301,8 @@ class Mapper:
         for obj in sorted(keep, key=lambda o: -len(o.points)):
             target = None
             for m in merged:
+                # same class only: under-segmented detections leave other objects' points in an
+                # object, and a class-blind merge would then swallow the sofa into the wall
                 if m.class_name != obj.class_name:
                     continue
                 d, _ = m.kdtree().query(obj.points, k=1, distance_upper_bound=cfg.overlap_distance)
