@@ -18,7 +18,9 @@ from pathlib import Path
 from .errors import RefobjError
 
 
-def build_map(dataset: str | Path, out: str | Path, progress: bool = True, **overrides) -> dict:
+def build_map(dataset: str | Path, out: str | Path, progress: bool = True, features: str = "sentence",
+              **overrides) -> dict:
+    """`features`: "sentence" (class names embedded by the offline text embedder) or "random"."""
     from .io.atomic import atomic_write
     from .io.replica import load_replica_sequence
     from .mapping.mapper import Mapper, MapperConfig
@@ -37,11 +39,19 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, **ove
         segmenter = DepthEdgeSegmenter(max_depth=cfg.max_depth)
     else:
         seq = load_replica_sequence(dataset)
+    if features not in ("sentence", "random"):
+        raise RefobjError(f"features must be 'sentence' or 'random', got '{features}'")
+    embedder = None
+    if features == "sentence":
+        from .embed.sentence import SentenceEmbedder
+
+        embedder = SentenceEmbedder()
     t0 = time.perf_counter()
-    mapper = Mapper(seq, cfg, segmenter=segmenter)
+    mapper = Mapper(seq, cfg, segmenter=segmenter, embedder=embedder)
     mapper.run(progress=progress)
     data = mapper.to_map()
     data["cfg"]["mapping_time_s"] = round(time.perf_counter() - t0, 3)
+    data["cfg"]["feature_space"] = embedder.space if embedder is not None else "random-per-class"
     with atomic_write(Path(out), "wb") as fh:
         with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
             gz.write(pickle.dumps(data, protocol=4))
@@ -57,8 +67,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     progress = args.pop("progress", "true") != "false"
+    features = args.pop("features", "sentence")
     try:
-        data = build_map(dataset, out, progress=progress, **args)
+        data = build_map(dataset, out, progress=progress, features=features, **args)
     except (RefobjError, FileNotFoundError) as exc:
         print(f"map: error: {exc}", file=sys.stderr)
         return 2

@@ -96,6 +96,8 @@ def test_mapper_makes_partial_objects_that_refinement_completes(tiny_scene, tmp_
     data = build_map(out, tmp_path / "map.pkl.gz", progress=False, stride=3)
     names = [o["class_name"] for o in data["objects"]]
     assert names.count("chair") >= 2 and "table" in names
+    assert data["cfg"]["feature_space"] == "sentence:all-MiniLM-L6-v2"
+    assert all(o["clip_ft"].shape == (384,) and abs(np.linalg.norm(o["clip_ft"]) - 1) < 1e-4 for o in data["objects"])
     base = evaluate_map(tmp_path / "map.pkl.gz", out)
     assert 0.1 < base["miou"] < 0.8, "the mapped objects are partial"
     large = [r for r in base["per_object"] if r["gt_voxels"] > 500]

@@ -12,8 +12,9 @@ Per processed frame (every `stride`-th):
   4. fusion: point union + downsample, detection-weighted feature mean re-normalised, bookkeeping;
   5. every `denoise_interval` frames: DBSCAN denoise, filter and merge overlapping same-class objects.
 The result is a ConceptGraphs map (ali-dev layout) whose objects are as partial as the views were.
-The synthetic maps carry no real CLIP features: `clip_ft` is a fixed random unit vector per
-class (plus per-detection noise), so the refine stage matches them on class names.
+The maps carry no real CLIP features (no CLIP weights offline): `clip_ft` is the configured
+embedder's embedding of the detected class name (plus per-detection noise), or a fixed random
+vector per class without an embedder; the refine stage matches such maps on class names.
 """
 
 from __future__ import annotations
@@ -81,11 +82,15 @@ class MapObject:
         return self.tree
 
 
-def _class_features(names) -> dict[str, np.ndarray]:
-    """A fixed random unit vector per class name (stand-in for CLIP features; see module doc)."""
+def _class_features(names, embedder=None) -> dict[str, np.ndarray]:
+    """One unit vector per class name: the configured embedder's embedding of the name, or (no
+    embedder) a fixed random 1024-d vector, the size of the host's CLIP features."""
+    names = sorted(set(names))
+    if embedder is not None:
+        return dict(zip(names, np.asarray(embedder.embed_texts(names), np.float64)))
     frng = np.random.default_rng(12345)
     out = {}
-    for n in sorted(set(names)):
+    for n in names:
         v = frng.normal(size=1024)
         out[n] = v / np.linalg.norm(v)
     return out
@@ -139,7 +144,7 @@ class Mapper:
     """`segmenter=None`: the simulated detector over the sequence's semantic mesh. Otherwise a
     callable `segmenter(depth, color) -> [(class_name, mask), ...]` (e.g. `DepthEdgeSegmenter`)."""
 
-    def __init__(self, seq: ReplicaSequence, cfg: MapperConfig | None = None, segmenter=None):
+    def __init__(self, seq: ReplicaSequence, cfg: MapperConfig | None = None, segmenter=None, embedder=None):
         self.seq = seq
         self.cfg = cfg or MapperConfig()
         self.rng = np.random.default_rng(self.cfg.seed)
@@ -148,7 +153,7 @@ class Mapper:
         self.segmenter = segmenter
         if segmenter is not None:
             self.names = {}
-            self.class_ft = _class_features(getattr(segmenter, "vocabulary", ["object"]))
+            self.class_ft = _class_features(getattr(segmenter, "vocabulary", ["object"]), embedder)
             return
         from ..io.gt import read_ply_with_face_ids
         from ..synth.render import Renderer
@@ -164,7 +169,7 @@ class Mapper:
         classes = {c["id"]: c["name"] for c in info.get("classes", [])}
         self.names = {int(o["id"]): o.get("class_name") or classes.get(o.get("class_id"), "object")
                       for o in info.get("objects", [])}
-        self.class_ft = _class_features(self.names.values())
+        self.class_ft = _class_features(self.names.values(), embedder)
 
     # -- perception ------------------------------------------------------------------------
     def masks(self, inst: np.ndarray) -> list[tuple[int, np.ndarray]]:
@@ -238,7 +243,8 @@ class Mapper:
                 continue
             if self.segmenter is None and self.rng.uniform() < cfg.wrong_class_rate:
                 name = vocabulary[int(self.rng.integers(len(vocabulary)))]
-            ft = self.class_ft[name] + self.rng.normal(scale=cfg.feature_noise / 32.0, size=1024)
+            base = self.class_ft[name]
+            ft = base + self.rng.normal(scale=cfg.feature_noise / np.sqrt(len(base)), size=len(base))
             out.append(MapObject(name, pts, cols, ft / np.linalg.norm(ft), 1, [int(i)]))
         return out
 
