@@ -8,8 +8,6 @@ ConceptGraphs-like mapper and saves the map in the ali-dev layout, ready for
 
 from __future__ import annotations
 
-import gzip
-import pickle
 import sys
 import time
 from dataclasses import fields
@@ -21,7 +19,7 @@ from .errors import RefobjError
 def build_map(dataset: str | Path, out: str | Path, progress: bool = True, features: str = "sentence",
               **overrides) -> dict:
     """`features`: "sentence" (class names embedded by the offline text embedder) or "random"."""
-    from .io.atomic import atomic_write
+    from .io.mapfile import MapFile, save_map
     from .io.replica import load_replica_sequence
     from .mapping.mapper import Mapper, MapperConfig
 
@@ -52,9 +50,7 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, featu
     data = mapper.to_map()
     data["cfg"]["mapping_time_s"] = round(time.perf_counter() - t0, 3)
     data["cfg"]["feature_space"] = embedder.space if embedder is not None else "random-per-class"
-    with atomic_write(Path(out), "wb") as fh:
-        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
-            gz.write(pickle.dumps(data, protocol=4))
+    save_map(MapFile(data, "ali-dev"), out)
     return data
 
 

@@ -9,7 +9,6 @@ returns T_target_source = T_map_ref like every registrar.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 
 import numpy as np
 import open3d as o3d

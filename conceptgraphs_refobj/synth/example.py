@@ -18,8 +18,6 @@ map whose features come from another encoder.
 
 from __future__ import annotations
 
-import gzip
-import pickle
 import sys
 import uuid
 from pathlib import Path
@@ -30,6 +28,7 @@ import yaml
 
 from ..geometry import random_rotation, rigid, transform_points, voxel_downsample
 from ..io.atomic import atomic_write
+from ..io.mapfile import MapFile, save_map
 from . import shapes
 from .partial import observe_partial, sample_mesh
 
@@ -145,9 +144,7 @@ def build_example(out: str | Path, seed: int = 0) -> Path:
         "class_colors": {str(k): rng.uniform(0, 1, 3).tolist() for k in range(len(class_names))},
         "edges": None,
     }
-    with atomic_write(out / "map.pkl.gz", "wb") as fh:
-        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
-            gz.write(pickle.dumps(data, protocol=4))
+    save_map(MapFile(data, "ali-dev"), out / "map.pkl.gz")
     with atomic_write(out / "gt.npz", "wb") as fh:
         np.savez_compressed(fh, points=np.concatenate(gt_pts), instance=np.concatenate(gt_inst),
                             labels=np.array(gt_lab))

@@ -9,7 +9,6 @@ table (`habitat/info_semantic.json`).
 from __future__ import annotations
 
 import json
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
