@@ -96,3 +96,26 @@ def build_stage(node: DictConfig, embedder=None):
     except (TypeError, ValueError, InstantiationException) as exc:
         cause = exc.__cause__ if isinstance(exc, InstantiationException) and exc.__cause__ else exc
         raise ConfigError(f"invalid stage config: {cause}") from exc
+
+
+def load_stage_library(node: DictConfig, refs_dir):
+    """The reference library, sampled as the stage config says."""
+    from .io.references import Sampling, load_library
+
+    sampling = Sampling(n_points=node.get("reference_points"), density=float(node.get("reference_density", 10000.0)),
+                        max_points=int(node.get("reference_max_points", 200000)))
+    return load_library(refs_dir, seed=int(node.get("seed", 0)), sampling=sampling)
+
+
+def cli_path(cfg: DictConfig, key: str, usage: str):
+    """`cfg[key]` as an absolute path (relative to where the user ran the command)."""
+    from pathlib import Path
+
+    from hydra.utils import to_absolute_path
+    from omegaconf.errors import MissingMandatoryValue
+
+    try:
+        value = cfg[key]
+    except MissingMandatoryValue:
+        raise ConfigError(f"missing required argument {key}=... (usage: {usage})") from None
+    return Path(to_absolute_path(str(value)))

@@ -13,9 +13,8 @@ from pathlib import Path
 import hydra
 import numpy as np
 from omegaconf import DictConfig
-from omegaconf.errors import MissingMandatoryValue
 
-from .errors import ConfigError, InputError, RefobjError
+from .errors import InputError, RefobjError
 
 
 def evaluate_map(pred_path: Path, gt_path: Path, voxel_size: float = 0.02, exclude_classes=None,
@@ -76,14 +75,13 @@ def print_metrics(m: dict) -> None:
                   f"orphans {m['orphans']}/{m['n_pred']}")
 
 
-def _path(cfg, key) -> Path:
-    from hydra.utils import to_absolute_path
+USAGE = "python -m conceptgraphs_refobj.evaluate pred=MAP.pkl.gz gt=GT [voxel_size=0.02] [out=metrics.json]"
 
-    try:
-        return Path(to_absolute_path(str(cfg[key])))
-    except MissingMandatoryValue:
-        raise ConfigError(f"missing required argument {key}=... (usage: python -m conceptgraphs_refobj.evaluate "
-                          "pred=MAP.pkl.gz gt=GT [voxel_size=0.02] [out=metrics.json])") from None
+
+def _path(cfg, key) -> Path:
+    from .config import cli_path
+
+    return cli_path(cfg, key, USAGE)
 
 
 @hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf", config_name="evaluate_app")
@@ -99,10 +97,7 @@ def main(cfg: DictConfig) -> None:
             with atomic_write(out, "w") as fh:
                 json.dump(m, fh, indent=2)
             print(f"wrote {out}")
-    except RefobjError as exc:
-        print(f"evaluate: error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except ValueError as exc:
+    except (RefobjError, ValueError) as exc:
         print(f"evaluate: error: {exc}", file=sys.stderr)
         sys.exit(2)
 

@@ -17,27 +17,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from .io.mapfile import SUPPORT_CLASSES, SceneObject
+from .io.mapfile import SceneObject, scene_object
 
 
 def scene_objects_from_live(objects) -> list[SceneObject]:
-    """Views of live objects (open3d `pcd`), without copying more than the arrays."""
+    """Views of live objects (open3d `pcd`, torch `clip_ft`), read like serialised ones."""
     out = []
     for i, obj in enumerate(objects):
         pcd = obj.get("pcd")
-        pts = np.asarray(pcd.points, dtype=np.float64) if pcd is not None else np.zeros((0, 3))
-        cols = np.asarray(pcd.colors, dtype=np.float64) if pcd is not None and pcd.has_colors() else None
         clip = obj.get("clip_ft")
         if clip is not None and hasattr(clip, "detach"):
             clip = clip.detach().cpu().numpy()
-        name = obj.get("class_name") if isinstance(obj.get("class_name"), str) else ""
-        caps = obj.get("captions") or []
-        caps = [c for c in caps if isinstance(c, str)] if isinstance(caps, list) else []
-        usable = len(pts) > 0 and bool(np.isfinite(pts).all())
-        out.append(SceneObject(i, str(obj.get("id", i)), name, caps, pts, cols,
-                               None if clip is None else np.asarray(clip, np.float32).reshape(-1),
-                               bool(obj.get("is_background", False)) or name.lower() in SUPPORT_CLASSES,
-                               usable, "" if usable else "no finite points"))
+        view = dict(obj, clip_ft=clip,
+                    pcd_np=np.asarray(pcd.points) if pcd is not None else np.zeros((0, 3)),
+                    pcd_color_np=np.asarray(pcd.colors) if pcd is not None and pcd.has_colors() else None)
+        out.append(scene_object(i, view, None))
     return out
 
 
@@ -73,9 +67,8 @@ def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_toke
     `refine_cfg.refs`. With `clip_model`/`clip_tokenizer` (the host's open_clip
     objects) reference labels are embedded in the map's CLIP space.
     """
-    from .config import build_stage
+    from .config import build_stage, load_stage_library
     from .embed.openclip import OpenClipEmbedder
-    from .io.references import Sampling, load_library
 
     if not refine_cfg.get("enabled", True):
         return None
@@ -91,9 +84,7 @@ def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_toke
             from .errors import ConfigError
 
             raise ConfigError("refine.refs is not set: pass refine.refs=/path/to/library (a folder with refs.yaml)")
-        library = load_library(refine_cfg.refs, seed=int(refine_cfg.get("seed", 0)),
-                               sampling=Sampling(n_points=refine_cfg.get("reference_points"),
-                                                 density=float(refine_cfg.get("reference_density", 10000.0))))
+        library = load_stage_library(refine_cfg, refine_cfg.refs)
     voxel = float(map_voxel or refine_cfg.get("output_voxel_size") or refine_cfg.get("fallback_voxel_size", 0.01))
     report = stage.run(scene_objects_from_live(objects), library, map_voxel=voxel)
     apply_in_place(objects, report)

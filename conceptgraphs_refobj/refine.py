@@ -14,31 +14,27 @@ from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
-from omegaconf.errors import MissingMandatoryValue
 
-from .errors import ConfigError, InputError, RefobjError
+from .errors import InputError, RefobjError
 
 log = logging.getLogger("conceptgraphs_refobj.refine")
 
 
-def _path(cfg: DictConfig, key: str) -> Path:
-    from hydra.utils import to_absolute_path
+USAGE = "python -m conceptgraphs_refobj.refine map=IN.pkl.gz refs=DIR out=OUT.pkl.gz"
 
-    try:
-        value = cfg[key]
-    except MissingMandatoryValue:
-        raise ConfigError(f"missing required argument {key}=... "
-                          "(usage: python -m conceptgraphs_refobj.refine map=IN.pkl.gz refs=DIR out=OUT.pkl.gz)") from None
-    return Path(to_absolute_path(str(value)))
+
+def _path(cfg: DictConfig, key: str) -> Path:
+    from .config import cli_path
+
+    return cli_path(cfg, key, USAGE)
 
 
 def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
 
-    from .config import build_stage
+    from .config import build_stage, load_stage_library
     from .io.mapfile import apply_report, load_map, save_map
-    from .io.references import Sampling, load_library
     from .report import print_summary
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -48,9 +44,7 @@ def run(cfg: DictConfig) -> dict:
     if out_path.is_dir():
         raise InputError(out_path, "out is a directory; give a file name such as refined.pkl.gz")
     mapfile = load_map(map_path)
-    sampling = Sampling(n_points=cfg.get("reference_points"), density=float(cfg.get("reference_density", 10000.0)),
-                        max_points=int(cfg.get("reference_max_points", 200000)))
-    library = load_library(refs_path, seed=int(cfg.get("seed", 0)), sampling=sampling)
+    library = load_stage_library(cfg, refs_path)
     log.info("map %s: %d objects (%s layout); %d references", map_path, len(mapfile.objects),
              mapfile.layout, len(library))
     if not cfg.get("enabled", True):

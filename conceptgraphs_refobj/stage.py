@@ -48,6 +48,12 @@ class Decision:
     runtime_s: float = 0.0
     points: np.ndarray | None = None   # placed reference, resampled at the map's voxel
     colors: np.ndarray | None = None
+    _tree: cKDTree | None = field(default=None, repr=False, compare=False)
+
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return self._tree
 
     def record(self) -> dict:
         rec = {
@@ -212,7 +218,7 @@ class RefineStage:
                 return (f"placed model collides with other map objects ({frac:.0%} of its points, "
                         f"> {self.collision_max:.0%})")
         for other in accepted:
-            d, _ = cKDTree(other.points).query(placed, k=1, distance_upper_bound=thr)
+            d, _ = other.tree().query(placed, k=1, distance_upper_bound=thr)
             frac = float(np.isfinite(d).mean())
             if frac > self.duplicate_max:
                 return (f"duplicates the placement of '{other.ref.id}' on object {other.object_index} "

@@ -78,7 +78,7 @@ class MapFile:
         return MapFile(copy.deepcopy(self.data), self.layout, self.path, list(self.warnings))
 
     def scene_objects(self) -> list[SceneObject]:
-        return [_scene_object(i, o, self.path) for i, o in enumerate(self.objects)]
+        return [scene_object(i, o, self.path) for i, o in enumerate(self.objects)]
 
 
 def _as_text_list(value) -> list[str]:
@@ -97,7 +97,8 @@ def _as_text_list(value) -> list[str]:
     return out
 
 
-def _scene_object(index: int, obj: dict, path: Path | None) -> SceneObject:
+def scene_object(index: int, obj: dict, path: Path | None) -> SceneObject:
+    """The stage's view of one object dict (serialised keys); unusable objects say why."""
     oid = str(obj.get("id", f"object_{index}"))
     name = obj.get("class_name")
     if not isinstance(name, str):
