@@ -1,0 +1,211 @@
+"""The embedded realtime-mapping pipeline, in the host's phase order, with the stage in its slot.
+
+    frames (detect, associate, fuse; periodic denoise/filter/merge)
+      -> refine      (our stage, only when `cfg.refine` is an enabled stage node)
+      -> captions    (consolidate each object's captions)
+      -> save        (pcd_<suffix>.pkl.gz and obj_json_<suffix>.json, as upstream names them)
+
+This is what `python -m conceptgraphs.slam.rerun_realtime_mapping` runs when upstream
+ConceptGraphs is not installed. Outputs go where upstream puts them:
+`<dataset_root>/<scene_id>/exps/<exp_suffix>/`. The saved `cfg` leaves out the `refine`
+node (the map-level `refobj` record carries the stage's settings), so a run with
+`refine=off` writes byte-identical files to a run that never heard of the stage.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from .errors import ConfigError, InputError
+
+log = logging.getLogger("conceptgraphs_refobj.pipeline")
+
+SYNTHETIC_SCENES = ("room0_like", "room2_like")
+
+
+@dataclass
+class PipelineRun:
+    """What one run did, in order: `events` names each phase as it ran."""
+
+    exp_dir: Path
+    pcd_path: Path | None = None
+    obj_json_path: Path | None = None
+    render_path: Path | None = None
+    rerun_path: Path | None = None
+    report: object | None = None
+    library: object | None = None
+    events: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def dataset_dir(cfg: DictConfig) -> Path:
+    from hydra.utils import to_absolute_path
+
+    return Path(to_absolute_path(str(cfg.dataset_root))) / str(cfg.scene_id)
+
+
+def ensure_dataset(cfg: DictConfig) -> Path:
+    """The sequence folder; the embedded default scene is rendered once when it is missing."""
+    root = dataset_dir(cfg)
+    if (root / "traj.txt").exists() or (root / "trajectory.log").exists():
+        return root
+    gen = cfg.get("generate_missing", {}) or {}
+    if str(cfg.scene_id) in SYNTHETIC_SCENES and gen.get("enabled", True):
+        from .synth.render import Camera
+        from .synth.replica import extract_references, write_sequence
+        from .synth.scene import build_scene
+
+        log.info("%s is missing: rendering the synthetic scene '%s' there (%d frames, scale %s)",
+                 root, cfg.scene_id, int(gen.get("frames", 400)), gen.get("scale", 0.5))
+        scene = build_scene(str(cfg.scene_id), seed=int(gen.get("seed", 0)))
+        write_sequence(scene, root, int(gen.get("frames", 400)), Camera().scaled(float(gen.get("scale", 0.5))),
+                       progress=bool(cfg.get("progress", True)))
+        extract_references(scene, root / "refs", list(gen.get("refs", ["chair", "table", "sofa"])),
+                           seed=int(gen.get("seed", 0)))
+        return root
+    raise InputError(root, "no sequence here (expected traj.txt + results/ in Replica layout, or trajectory.log); "
+                           f"set dataset_root= and scene_id=, or scene_id= one of {list(SYNTHETIC_SCENES)} "
+                           "to render the embedded scene")
+
+
+def consolidate_captions(objects: list[dict]) -> None:
+    """Upstream asks an LLM; offline we keep each object's most frequent caption."""
+    for obj in objects:
+        caps = [c for c in obj.get("captions") or [] if isinstance(c, str) and c]
+        obj["consolidated_caption"] = Counter(caps).most_common(1)[0][0] if caps else ""
+
+
+def _saved_cfg(cfg: DictConfig) -> dict:
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    plain.pop("refine", None)
+    return plain
+
+
+def _refs_dir(node: DictConfig, root: Path) -> Path:
+    from hydra.utils import to_absolute_path
+
+    if node.get("refs"):
+        return Path(to_absolute_path(str(node.refs)))
+    if (root / "refs" / "refs.yaml").exists():
+        return root / "refs"
+    raise ConfigError(f"refine.refs is not set and {root / 'refs'} holds no refs.yaml: "
+                      "pass refine.refs=/path/to/library")
+
+
+def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
+    """Map the sequence, refine (when configured), consolidate captions, save; see the module doc."""
+    import open3d as o3d
+
+    from .config import build_stage, load_stage_library, stage_node
+    from .io.mapfile import MapFile, apply_report, save_map
+    from .io.objjson import write_obj_json
+    from .io.replica import load_replica_sequence
+    from .mapping.mapper import Mapper, MapperConfig
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    progress = bool(cfg.get("progress", True)) if progress is None else progress
+    node = stage_node(cfg)                       # fails loudly on `refine` as a plain string
+    root = ensure_dataset(cfg)
+    exp_dir = root / "exps" / str(cfg.exp_suffix)
+    run = PipelineRun(exp_dir=exp_dir)
+
+    known = set(MapperConfig.__dataclass_fields__)
+    extra = OmegaConf.to_container(cfg.mapper, resolve=True) if cfg.get("mapper") is not None else {}
+    unknown = set(extra) - known
+    if unknown:
+        raise ConfigError(f"unknown mapper option(s) {sorted(unknown)}; known: {sorted(known)}")
+    mcfg = MapperConfig(**{**extra, "stride": int(cfg.stride), "voxel_size": float(cfg.downsample_voxel_size),
+                           "seed": int(cfg.get("seed", 0))})
+    seq = load_replica_sequence(root)
+    embedder = None
+    if cfg.get("features", "sentence") == "sentence":
+        from .embed.sentence import SentenceEmbedder
+
+        embedder = SentenceEmbedder()
+    t0 = time.perf_counter()
+    mapper = Mapper(seq, mcfg, embedder=embedder)
+    mapper.run(progress=progress)
+    data = mapper.to_map()
+    data["cfg"].update(_saved_cfg(cfg))
+    run.timings["mapping_s"] = time.perf_counter() - t0
+    run.events.append("frames")
+    mapfile = MapFile(data, "ali-dev")
+
+    if node is not None and node.get("enabled", True):
+        t1 = time.perf_counter()
+        shared = embedder if embedder is not None and str(node.embedder.get("_target_", "")).endswith(
+            "SentenceEmbedder") else None                     # one text model in memory, not two
+        stage = build_stage(node, embedder=shared)
+        library = load_stage_library(node, _refs_dir(node, root))
+        report = stage.run(mapfile.scene_objects(), library, map_voxel=float(cfg.downsample_voxel_size))
+        before = mapfile
+        mapfile = apply_report(mapfile, report)
+        run.report, run.library = report, library
+        run.timings["refine_s"] = time.perf_counter() - t1
+        run.events.append("refine")
+        _visualise(node, before, mapfile, report, exp_dir, run)
+
+    consolidate_captions(mapfile.objects)
+    run.events.append("captions")
+
+    if cfg.get("save_pcd", True):
+        run.pcd_path = save_map(mapfile, exp_dir / f"pcd_{cfg.exp_suffix}.pkl.gz")
+    if cfg.get("save_json", True):
+        run.obj_json_path = write_obj_json(exp_dir / f"obj_json_{cfg.exp_suffix}.json", mapfile.objects,
+                                           mapfile.data.get("refobj"))
+    run.events.append("save")
+    return run
+
+
+def _visualise(node: DictConfig, before, after, report, exp_dir: Path, run: PipelineRun) -> None:
+    labels = {d.object_index: d.ref.label for d in report.placements}
+    if node.get("render_png", False):
+        from .viz import render_before_after
+
+        run.render_path = render_before_after(before.objects, after.objects, labels, exp_dir / "refine_before_after.png")
+    rr_cfg = node.get("rerun", {}) or {}
+    if rr_cfg.get("enabled", False):
+        from .viz_rerun import log_refinement
+
+        save = rr_cfg.get("save") or str(exp_dir / "refine.rrd")
+        run.rerun_path = log_refinement(before.objects, after.objects, report, save=save,
+                                        spawn=bool(rr_cfg.get("spawn", False)))
+
+
+def _print_run(run: PipelineRun) -> None:
+    if run.report is not None:
+        from .report import print_summary
+
+        print_summary(run.report, run.library)
+    for label, path in (("map", run.pcd_path), ("scene graph", run.obj_json_path),
+                        ("render", run.render_path), ("rerun recording", run.rerun_path)):
+        if path is not None:
+            print(f"wrote {label}: {path}")
+    times = ", ".join(f"{k.removesuffix('_s')} {v:.1f} s" for k, v in run.timings.items())
+    print(f"phases: {' -> '.join(run.events)} ({times})")
+
+
+def _embedded(cfg: DictConfig) -> None:
+    import sys
+
+    from .errors import RefobjError
+
+    try:
+        _print_run(run_pipeline(cfg))
+    except RefobjError as exc:
+        print(f"rerun_realtime_mapping: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+def embedded_main() -> None:
+    """The Hydra app behind `python -m conceptgraphs.slam.rerun_realtime_mapping` without upstream."""
+    import hydra
+
+    hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf",
+               config_name="embedded_mapping")(_embedded)()

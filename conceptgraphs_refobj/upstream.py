@@ -1,0 +1,170 @@
+"""Running upstream ConceptGraphs' realtime pipeline with the stage in it, without editing upstream.
+
+`install_hooks(module)` wraps three functions *in the namespace of*
+`conceptgraph.slam.rerun_realtime_mapping` (the names its `main()` looks up at call time):
+
+* `consolidate_captions` (where the version has it): the first call happens right after the
+  frame loop; before passing it on, the hook runs the stage once on `main()`'s local
+  `objects` (and hands over its `clip_model` / `clip_tokenizer` when present).
+* `save_pointcloud(..., cfg=..., objects=..., exp_out_path=..., exp_suffix=...)`: runs the stage
+  (if captions did not already) before saving; after upstream wrote
+  `pcd_<suffix>.pkl.gz`, the map-level `refobj` record is added to that file (atomically).
+* `save_obj_json`: after upstream wrote `obj_json_<suffix>.json`, each refined
+  `object_N` entry gains `reference` (id, label, description, affordances, pose, fitness).
+
+The stage runs at most once per `main()` call. Objects are refined in place (same dicts,
+same order, no new key), so upstream's `MapEdgeMapping` indices stay valid and later merges
+still work. What this relies on in upstream is listed in `third_party/README.md`.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("conceptgraphs_refobj.upstream")
+
+UPSTREAM_MODULE = "conceptgraph.slam.rerun_realtime_mapping"
+
+
+class StageHook:
+    """Per-job state: a Hydra multirun calls upstream's task function once per job in one
+    process, so the state resets whenever a new job's `cfg` object shows up."""
+
+    def __init__(self):
+        self._job_cfg = None
+        self.jobs = 0
+        self._reset()
+
+    def _reset(self) -> None:
+        self.ran = False
+        self.report = None
+        self.calls = 0          # how many times the stage ran in this job (0 or 1)
+        self.trigger = None     # the upstream function whose first call ran it
+
+    def begin(self, cfg) -> None:
+        if cfg is not None and cfg is not self._job_cfg:
+            self._job_cfg = cfg  # a strong reference: no other job's cfg can reuse its id
+            self.jobs += 1
+            self._reset()
+
+    def run_once(self, objects, cfg, clip_model=None, clip_tokenizer=None, trigger: str = "") -> None:
+        from .config import stage_node
+        from .host import refine_objects
+
+        self.begin(cfg)
+        if self.ran or objects is None or cfg is None:
+            return
+        self.ran = True
+        node = stage_node(cfg)
+        if node is None or not node.get("enabled", True):
+            return
+        self.calls += 1
+        self.trigger = trigger
+        voxel = cfg.get("downsample_voxel_size") if hasattr(cfg, "get") else None
+        self.report = refine_objects(objects, node, clip_model=clip_model, clip_tokenizer=clip_tokenizer,
+                                     map_voxel=voxel)
+        log.info("refine: %d reference(s) placed", len(self.report.placements))
+
+    def record_into_saved_map(self, path: Path) -> None:
+        from .io.mapfile import load_map, save_map
+
+        if self.report is None or not path.exists():
+            return
+        mapfile = load_map(path)
+        mapfile.data["refobj"] = self.report.refobj_record()
+        save_map(mapfile, path)
+
+    def record_into_obj_json(self, path: Path) -> None:
+        from .io.atomic import atomic_write
+
+        if self.report is None or not path.exists():
+            return
+        entries = json.loads(path.read_text())
+        for d in self.report.placements:
+            key = f"object_{d.object_index + 1}"
+            if key not in entries:
+                log.warning("%s has no entry %s for refined object %d", path, key, d.object_index)
+                continue
+            rec = d.record()
+            entries[key]["reference"] = {"id": rec["ref_id"], "label": rec["ref_label"],
+                                         "description": rec["description"], "affordances": rec["affordances"],
+                                         "T_map_ref": rec["T_map_ref"], "fitness": rec["fitness"]}
+        with atomic_write(path, "w") as fh:
+            json.dump(entries, fh, indent=2)
+
+
+def install_hooks(module) -> StageHook:
+    """Wrap the module's captioning and saving functions; returns the hook (for its report)."""
+    hook = StageHook()
+    ns = module.__dict__
+
+    if callable(ns.get("consolidate_captions")):
+        original_captions = ns["consolidate_captions"]
+
+        @functools.wraps(original_captions)
+        def consolidate_captions(*args, **kwargs):
+            if not hook.ran:
+                caller = sys._getframe(1).f_locals
+                hook.run_once(caller.get("objects"), caller.get("cfg"), caller.get("clip_model"),
+                              caller.get("clip_tokenizer"), trigger="consolidate_captions")
+            return original_captions(*args, **kwargs)
+
+        ns["consolidate_captions"] = consolidate_captions
+
+    if callable(ns.get("save_pointcloud")):
+        original_save = ns["save_pointcloud"]
+
+        @functools.wraps(original_save)
+        def save_pointcloud(*args, **kwargs):
+            caller = sys._getframe(1).f_locals
+            given = dict(zip(("exp_suffix", "exp_out_path", "cfg", "objects"), args)) | kwargs
+            hook.run_once(given.get("objects", caller.get("objects")), given.get("cfg", caller.get("cfg")),
+                          caller.get("clip_model"), caller.get("clip_tokenizer"), trigger="save_pointcloud")
+            out = original_save(*args, **kwargs)
+            exp_out, suffix = given.get("exp_out_path"), given.get("exp_suffix")
+            if exp_out is not None and suffix is not None:
+                hook.record_into_saved_map(Path(exp_out) / f"pcd_{suffix}.pkl.gz")
+            return out
+
+        ns["save_pointcloud"] = save_pointcloud
+
+    if callable(ns.get("save_obj_json")):
+        original_json = ns["save_obj_json"]
+
+        @functools.wraps(original_json)
+        def save_obj_json(*args, **kwargs):
+            hook.begin(sys._getframe(1).f_locals.get("cfg"))
+            out = original_json(*args, **kwargs)
+            names = ("exp_suffix", "exp_out_path")
+            given = dict(zip(names, args)) | {k: v for k, v in kwargs.items() if k in names}
+            if "exp_out_path" in given and "exp_suffix" in given:
+                hook.record_into_obj_json(Path(given["exp_out_path"]) / f"obj_json_{given['exp_suffix']}.json")
+            return out
+
+        ns["save_obj_json"] = save_obj_json
+
+    if not any(callable(ns.get(n)) for n in ("consolidate_captions", "save_pointcloud")):
+        log.warning("%s has neither consolidate_captions nor save_pointcloud: the stage cannot hook in; "
+                    "call conceptgraphs_refobj.host.refine_objects explicitly", module.__name__)
+    return hook
+
+
+def run_upstream() -> StageHook:
+    """Import upstream's realtime mapping module, hook the stage in, run its Hydra `main()`."""
+    import importlib
+
+    module = importlib.import_module(UPSTREAM_MODULE)
+    hook = install_hooks(module)
+    # Hydra resolves `config_path="../hydra_configs/"` relative to the *file* when the task
+    # function's module is "__main__" (how `python -m conceptgraph.slam...` runs it) and as a
+    # Python package otherwise, which upstream's hydra_configs (no __init__.py) is not. Run it
+    # as upstream's own command would.
+    task = getattr(module.main, "__wrapped__", None)
+    if task is not None:
+        task.__module__ = "__main__"
+    module.main()
+    return hook
