@@ -71,7 +71,9 @@ def build_matcher(node: DictConfig):
 def build_scorer(node: DictConfig):
     from .registration.base import Scorer
 
-    return Scorer(**OmegaConf.to_container(node.get("scorer", {}), resolve=True))
+    kw = OmegaConf.to_container(node.get("scorer", {}), resolve=True)
+    kw.setdefault("cache_dir", node.get("cache_dir"))
+    return Scorer(**kw)
 
 
 def build_stage(node: DictConfig, embedder=None):
@@ -92,6 +94,7 @@ def build_stage(node: DictConfig, embedder=None):
             duplicate_max=float(node.get("duplicate_max", 0.5)),
             output_voxel_size=node.get("output_voxel_size"),
             progress=bool(node.get("progress", True)),
+            workers=int(node.get("workers", 1)),
         )
     except (TypeError, ValueError, InstantiationException) as exc:
         cause = exc.__cause__ if isinstance(exc, InstantiationException) and exc.__cause__ else exc

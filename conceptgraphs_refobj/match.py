@@ -116,15 +116,19 @@ class Matcher:
             return sims, "clip"
         if self.feature == "auto":
             log.info("matching on text (class names%s): %s", " and captions" if self.use_captions else "", why)
-        ref_vec = embedder.embed_texts(labels)
-        sims = np.full((len(refs), len(objects)), -1.0, np.float32)
-        for j, o in enumerate(objects):
+        per_object = []
+        for o in objects:
             texts = [o.class_name] if o.class_name else []
             if self.use_captions:
                 texts += o.captions[:5]
-            if not o.usable or not texts:
-                continue
-            sims[:, j] = (ref_vec @ embedder.embed_texts(texts).T).max(axis=1)
+            per_object.append(texts if o.usable else [])
+        # one batched encoder call for every distinct text (the embedder memoises them)
+        embedder.embed_texts(list(dict.fromkeys([*labels, *(t for texts in per_object for t in texts)])))
+        ref_vec = embedder.embed_texts(labels)
+        sims = np.full((len(refs), len(objects)), -1.0, np.float32)
+        for j, texts in enumerate(per_object):
+            if texts:
+                sims[:, j] = (ref_vec @ embedder.embed_texts(texts).T).max(axis=1)
         return sims, "text"
 
     # -- geometry ------------------------------------------------------------------------

@@ -108,9 +108,13 @@ class RefineStage:
     def __init__(self, embedder, matcher: Matcher, registrars: list, strategy: Strategy,
                  scorer: Scorer, seed: int = 0, collision_max: float = 0.2,
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
-                 progress: bool = True):
+                 progress: bool = True, workers: int = 1):
         if not registrars:
             raise ValueError("RefineStage needs at least one registrar")
+        if int(workers) < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = int(workers)
+        self._outcomes: dict = {}
         self.embedder = embedder
         self.matcher = matcher
         self.registrars = list(registrars)
@@ -138,6 +142,10 @@ class RefineStage:
         owners, tree = self._scene_index(objects)
         pairs = sorted(match.candidates, key=lambda c: (-c.similarity, c.ref_index, c.object_index))
         placed_by_object: dict[int, Decision] = {}
+        # registration outcomes are pure functions of (pair, seed): with workers they are all
+        # computed up front in parallel, then every decision is taken in the same order as
+        # with one worker, so the map does not depend on the worker count
+        self._outcomes = self._parallel_outcomes(pairs, refs, objects) if self.workers > 1 and len(pairs) > 1 else {}
         iterator = pairs
         if self.progress and pairs:
             from tqdm import tqdm
@@ -161,6 +169,35 @@ class RefineStage:
         report.runtime_s = time.perf_counter() - t0
         return report
 
+    def _parallel_outcomes(self, pairs, refs, objects) -> dict:
+        """Outcome per (ref_index, object_index), from `workers` processes (spawned: Open3D
+        holds the GIL, so threads would not run in parallel, and fork is unsafe with OpenMP)."""
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ref_ids = sorted({c.ref_index for c in pairs})
+        obj_ids = sorted({c.object_index for c in pairs})
+        payload = {"registrars": self.registrars, "strategy": self.strategy, "scorer": self.scorer,
+                   "seed": self.seed, "refs": {i: refs[i].points for i in ref_ids},
+                   "objects": {j: objects[j].points for j in obj_ids},
+                   "extents": {i: self._extent(refs[i]) for i in ref_ids}}
+        # biggest observations first, so the pool does not end on one long pair
+        order = sorted(pairs, key=lambda c: -len(objects[c.object_index].points))
+        keys = [(c.ref_index, c.object_index) for c in order]
+        with ProcessPoolExecutor(max_workers=min(self.workers, len(keys)), mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init, initargs=(payload,)) as pool:
+            results = list(pool.map(_worker_pair, keys, chunksize=1))
+        return dict(zip(keys, results))
+
+    def _extent(self, ref: Reference) -> float:
+        from .geometry import pca_extents, points_digest
+
+        cache = self.__dict__.setdefault("_extents", {})
+        key = points_digest(ref.points)
+        if key not in cache:
+            cache[key] = float(pca_extents(ref.points)[0])
+        return cache[key]
+
     # ------------------------------------------------------------------------------
     @staticmethod
     def _scene_index(objects):
@@ -177,8 +214,11 @@ class RefineStage:
                        same_label: set[int], accepted: list[Decision]) -> Decision:
         t0 = time.perf_counter()
         thr = self.scorer.threshold(obj.points, ref.points)
-        outcome: Outcome = self.strategy.run(self.registrars, ref.points, obj.points, self.scorer,
-                                             self.seed, (cand.ref_index, cand.object_index), threshold=thr)
+        outcome = self._outcomes.get((cand.ref_index, cand.object_index))
+        if outcome is None:
+            outcome = self.strategy.run(self.registrars, ref.points, obj.points, self.scorer,
+                                        self.seed, (cand.ref_index, cand.object_index), threshold=thr,
+                                        extent=self._extent(ref))
         best = outcome.chosen
         d = Decision(obj.index, obj.object_id, ref, cand.similarity, False, attempts=len(outcome.attempts))
         if best is None:
@@ -231,3 +271,23 @@ class RefineStage:
             return np.full((len(points), 3), 0.5)
         _, idx = cKDTree(obj.points).query(points, k=1)
         return obj.colors[idx]
+
+
+# -- worker processes ------------------------------------------------------------------------
+_WORKER: dict = {}
+
+
+def _worker_init(payload: dict) -> None:
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    _WORKER.clear()
+    _WORKER.update(payload)
+
+
+def _worker_pair(key: tuple[int, int]) -> Outcome:
+    w = _WORKER
+    ref, obs = w["refs"][key[0]], w["objects"][key[1]]
+    thr = w["scorer"].threshold(obs, ref)
+    return w["strategy"].run(w["registrars"], ref, obs, w["scorer"], w["seed"], key, threshold=thr,
+                             extent=w["extents"][key[0]])

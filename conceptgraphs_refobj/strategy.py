@@ -4,6 +4,12 @@
 `retries` times, and keep the first result whose fitness passes the threshold.
 `best_of` tries the whole schedule and keeps the highest fitness, stopping early
 once a result reaches `stop_fitness` (a placement that good is not improved on).
+
+Voxel sizes: `voxel_mode: fixed` uses the registrars' (or `voxel_sizes`) values in metres;
+`voxel_mode: relative` reads them as fractions of the reference's largest extent
+(0.04 -> 4 cm for a 1 m chair, 8 cm for a 2 m bed), clipped to [min_voxel, max_voxel], so
+every object is registered at about the same number of points: small objects keep their
+detail, large ones stop costing RANSAC seconds.
 Fitness is always the shared `Scorer`'s: observed -> placed reference, higher is better.
 """
 
@@ -16,6 +22,7 @@ import numpy as np
 from .registration.base import RegistrationResult, Score
 
 MODES = ("first_accept", "best_of")
+VOXEL_MODES = ("fixed", "relative")
 
 
 @dataclass
@@ -34,6 +41,7 @@ class Attempt:
 class Outcome:
     attempts: list[Attempt] = field(default_factory=list)
     chosen: Attempt | None = None
+    stopped: str = ""          # why the schedule ended early ("stop_fitness", "first_accept", "consensus")
 
     @property
     def accepted(self) -> bool:
@@ -53,9 +61,15 @@ def attempt_seed(base_seed: int, *keys: int) -> int:
 class Strategy:
     def __init__(self, mode: str = "best_of", retries: int = 3, fitness_threshold: float = 0.9,
                  stop_fitness: float | None = 0.95, voxel_sizes: list[float] | None = None,
-                 min_coverage: float = 0.15):
+                 min_coverage: float = 0.15, voxel_mode: str = "fixed", min_voxel: float = 0.015,
+                 max_voxel: float = 0.12, consensus_stop: bool = False, consensus_rotation_deg: float = 2.0,
+                 consensus_translation: float = 0.02):
         if mode not in MODES:
             raise ValueError(f"strategy.mode must be one of {MODES}, got '{mode}'")
+        if voxel_mode not in VOXEL_MODES:
+            raise ValueError(f"strategy.voxel_mode must be one of {VOXEL_MODES}, got '{voxel_mode}'")
+        if not 0 < min_voxel <= max_voxel:
+            raise ValueError("strategy needs 0 < min_voxel <= max_voxel")
         if retries < 1:
             raise ValueError("strategy.retries must be >= 1")
         if not 0 < fitness_threshold <= 1:
@@ -66,13 +80,41 @@ class Strategy:
         self.stop_fitness = None if stop_fitness is None else float(stop_fitness)
         self.voxel_sizes = None if voxel_sizes is None else [float(v) for v in voxel_sizes]
         self.min_coverage = float(min_coverage)
+        self.voxel_mode = voxel_mode
+        self.min_voxel = float(min_voxel)
+        self.max_voxel = float(max_voxel)
+        self.consensus_stop = bool(consensus_stop)
+        self.consensus_rotation_deg = float(consensus_rotation_deg)
+        self.consensus_translation = float(consensus_translation)
 
-    def schedule(self, registrars: list) -> list:
-        """The registrar instances in the order they are tried (one per voxel size)."""
+    def schedule(self, registrars: list, extent: float | None = None) -> list:
+        """The registrar instances in the order they are tried (one per voxel size).
+
+        `extent`: the reference's largest extent in metres (used by `voxel_mode: relative`)."""
         if self.voxel_sizes is None:
-            return list(registrars)
-        families = list({r.name: r for r in reversed(registrars)}.values())[::-1]  # first of each kind
-        return [r.with_voxel_size(v) for r in families for v in self.voxel_sizes]
+            plan = [(r, r.voxel_size) for r in registrars]
+        else:
+            families = list({r.name: r for r in reversed(registrars)}.values())[::-1]  # first of each kind
+            plan = [(r, v) for r in families for v in self.voxel_sizes]
+        if self.voxel_mode == "relative":
+            if extent is None:
+                raise ValueError("voxel_mode 'relative' needs the reference's extent")
+            plan = [(r, float(np.clip(round(v * extent, 4), self.min_voxel, self.max_voxel))) for r, v in plan]
+        out, seen = [], set()
+        for r, v in plan:
+            if (r.name, v) in seen:       # clipping can make two entries equal
+                continue
+            seen.add((r.name, v))
+            out.append(r if v == r.voxel_size else r.with_voxel_size(v))
+        return out
+
+    def _same_pose(self, a: Attempt, b: Attempt, reference: np.ndarray) -> bool:
+        Ta, Tb = a.result.transformation, b.result.transformation
+        R = Ta[:3, :3].T @ Tb[:3, :3]
+        angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+        c = reference.mean(axis=0)
+        shift = np.linalg.norm((Ta[:3, :3] @ c + Ta[:3, 3]) - (Tb[:3, :3] @ c + Tb[:3, 3]))
+        return angle <= self.consensus_rotation_deg and shift <= self.consensus_translation
 
     def judge(self, score: Score) -> tuple[bool, str]:
         if score.fitness < self.fitness_threshold:
@@ -82,10 +124,14 @@ class Strategy:
         return True, ""
 
     def run(self, registrars: list, reference: np.ndarray, observed: np.ndarray, scorer,
-            base_seed: int, pair_key: tuple[int, int], threshold=None) -> Outcome:
+            base_seed: int, pair_key: tuple[int, int], threshold=None, extent: float | None = None) -> Outcome:
         """Try the schedule on one pair; `threshold` is the scorer's (fitness, coverage) distances."""
         out = Outcome()
-        for k, reg in enumerate(self.schedule(registrars)):
+        if extent is None and self.voxel_mode == "relative":
+            from .geometry import pca_extents
+
+            extent = float(pca_extents(reference)[0])
+        for k, reg in enumerate(self.schedule(registrars, extent)):
             for retry in range(self.retries):
                 seed = attempt_seed(base_seed, *pair_key, k, retry)
                 res = reg.register(reference, observed, seed=seed)
@@ -107,5 +153,11 @@ class Strategy:
                         and score.fitness >= self.stop_fitness:
                     out.chosen = att
                     return out
+                if self.mode == "best_of" and passed and self.consensus_stop:
+                    agree = [a for a in out.attempts[:-1] if a.passed and self._same_pose(a, att, reference)]
+                    if agree:  # two independent attempts found this placement: more tries repeat it
+                        out.chosen = out.best()
+                        out.stopped = "consensus"
+                        return out
         out.chosen = out.best()
         return out

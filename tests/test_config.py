@@ -41,7 +41,7 @@ def test_registrar_and_strategy_options_instantiate(registrar, strategy):
     assert regs and all(isinstance(r, FPFHRegistrar) for r in regs)
     strat = build_strategy(cfg)
     assert isinstance(strat, Strategy)
-    assert strat.schedule(regs)
+    assert strat.schedule(regs, extent=1.0)
 
 
 @pytest.mark.parametrize("embedder", options("embedder"))

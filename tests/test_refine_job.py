@@ -162,7 +162,7 @@ def test_cli_bad_input_exits_nonzero_naming_the_file(example_copy, tmp_path, cas
 def test_cli_multirun_sweep(example_copy, tmp_path):
     sweep = tmp_path / "sweep"
     p = cli("-m", f"map={example_copy / 'map.pkl.gz'}", f"refs={example_copy / 'refs'}",
-            "out=${hydra:runtime.output_dir}/refined.pkl.gz", "registrar.voxel_size=0.03,0.05",
+            "out=${hydra:runtime.output_dir}/refined.pkl.gz", "registrar.voxel_size=0.03,0.05", "strategy.voxel_mode=fixed",
             f"hydra.sweep.dir={sweep}", "progress=false")
     assert p.returncode == 0, p.stderr
     outs = sorted(sweep.glob("*/refined.pkl.gz"))

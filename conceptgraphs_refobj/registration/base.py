@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry import point_spacing, points_digest, transform_points
+from ..geometry import point_spacing, points_digest
 
 
 @dataclass(frozen=True)
@@ -96,48 +96,80 @@ class Scorer:
     """
 
     def __init__(self, distance_factor: float = 2.0, min_distance: float = 0.015,
-                 max_distance: float = 0.1):
+                 max_distance: float = 0.1, coverage_points: int = 8000, cache_dir: str | None = None):
+        self.cache_dir = cache_dir
         self.distance_factor = float(distance_factor)
         self.min_distance = float(min_distance)
         self.max_distance = float(max_distance)
-        self._model_cache: dict[str, tuple[float, np.ndarray]] = {}
+        self.coverage_points = int(coverage_points)
+        self._model_cache: dict[str, _Model] = {}
+
+    def __getstate__(self):
+        """Pickled (for worker processes) without the per-reference cache."""
+        return {**self.__dict__, "_model_cache": {}}
 
     def _clip(self, value: float) -> float:
         return float(np.clip(value, self.min_distance, self.max_distance))
 
-    def _model(self, reference: np.ndarray) -> tuple[float, np.ndarray]:
+    def _model(self, reference: np.ndarray) -> "_Model":
         key = points_digest(reference)
         if key not in self._model_cache:
-            spacing = point_spacing(reference)
-            self._model_cache[key] = (spacing, estimate_normals(reference, spacing))
+            from .cache import DiskCache, cached
+
+            disk = DiskCache(self.cache_dir) if self.cache_dir else None
+
+            def compute():
+                spacing = point_spacing(reference)
+                return {"spacing": np.array(spacing), "normals": estimate_normals(reference, spacing)}
+
+            arrays = cached(disk, reference, "scorer", {"normals_radius": "4 spacing", "max_nn": 30}, compute)
+            spacing, normals = float(arrays["spacing"]), arrays["normals"]
+            rng = np.random.default_rng(0)
+            sub = reference if len(reference) <= self.coverage_points else \
+                reference[np.sort(rng.choice(len(reference), self.coverage_points, replace=False))]
+            self._model_cache[key] = _Model(spacing, normals, cKDTree(reference), sub)
         return self._model_cache[key]
 
     def threshold(self, observed: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
         """(fitness distance, coverage distance) in metres for this pair."""
-        s_obs, (s_ref, _) = point_spacing(observed), self._model(reference)
+        s_obs, s_ref = point_spacing(observed), self._model(reference).spacing
         return (self._clip(self.distance_factor * 0.5 * s_obs),
                 self._clip(self.distance_factor * max(s_ref, s_obs)))
 
     def score(self, observed: np.ndarray, reference: np.ndarray, T_map_ref: np.ndarray,
               threshold: tuple[float, float] | None = None) -> Score:
+        """Computed in the reference's frame (the observation is moved, not the model), so the
+        model's KD-tree and normals are built once per reference. Coverage is estimated on a
+        fixed random subset of `coverage_points` model points."""
         d_fit, d_cov = self.threshold(observed, reference) if threshold is None else threshold
-        s_ref, normals = self._model(reference)
-        R = np.asarray(T_map_ref)[:3, :3]
-        placed = transform_points(T_map_ref, reference)
+        model = self._model(reference)
+        s_ref = model.spacing
+        T = np.asarray(T_map_ref, dtype=np.float64)
+        obs_ref = (observed - T[:3, 3]) @ T[:3, :3]          # R^T (p - t): observed in the model frame
         reach = d_fit + 2.0 * s_ref
-        d_nn, idx = cKDTree(placed).query(observed, k=1, distance_upper_bound=reach)
+        d_nn, idx = model.tree.query(obs_ref, k=1, distance_upper_bound=reach)
         near = np.isfinite(d_nn)
         dist = np.full(len(observed), np.inf)
         if near.any():
             q = idx[near]
-            delta = observed[near] - placed[q]
-            n = normals[q] @ R.T
-            normal_off = np.abs(np.einsum("ij,ij->i", delta, n))
+            delta = obs_ref[near] - reference[q]
+            normal_off = np.abs(np.einsum("ij,ij->i", delta, model.normals[q]))
             tangential = np.sqrt(np.maximum(d_nn[near] ** 2 - normal_off ** 2, 0.0))
             dist[near] = np.sqrt(normal_off ** 2 + np.maximum(tangential - s_ref, 0.0) ** 2)
         inl = dist <= d_fit
         fitness = float(inl.mean()) if len(observed) else 0.0
         rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("inf")
-        d_ref, _ = cKDTree(observed).query(placed, k=1, distance_upper_bound=d_cov)
-        coverage = float(np.isfinite(d_ref).mean()) if len(placed) else 0.0
+        if len(observed):
+            d_ref, _ = cKDTree(obs_ref).query(model.coverage_sample, k=1, distance_upper_bound=d_cov)
+            coverage = float(np.isfinite(d_ref).mean())
+        else:
+            coverage = 0.0
         return Score(fitness, rmse, coverage, d_fit)
+
+
+@dataclass(frozen=True)
+class _Model:
+    spacing: float
+    normals: np.ndarray
+    tree: cKDTree
+    coverage_sample: np.ndarray

@@ -29,17 +29,36 @@ def icp_schedule(voxel_size: float, fine_voxel: float) -> list[tuple[float, floa
     return stages
 
 
+def fixed_cloud(points: np.ndarray, voxel: float, normals_radius: float, disk=None) -> o3d.geometry.PointCloud:
+    """The reference side of an ICP stage (downsampled, with normals), memoised on disk when given."""
+    from .cache import cached
+
+    def compute():
+        pcd = make_cloud(points, voxel, normals_radius=normals_radius)
+        return {"points": np.asarray(pcd.points), "normals": np.asarray(pcd.normals)}
+
+    arrays = cached(disk, points, "icp", {"voxel": round(voxel, 6), "normals_radius": round(normals_radius, 6),
+                                          "max_nn": 30}, compute)
+    pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(arrays["points"]))
+    pcd.normals = o3d.utility.Vector3dVector(arrays["normals"])
+    return pcd
+
+
 def refine_icp(moving: np.ndarray, fixed: np.ndarray, init: np.ndarray, voxel_size: float,
-               fine_voxel: float, max_iteration: int = 30, fixed_cache: dict | None = None):
-    """Align `moving` (observed) onto `fixed` (reference); returns (T_fixed_moving, o3d result)."""
+               fine_voxel: float, max_iteration: int = 30, fixed_cache: dict | None = None,
+               stages: list[tuple[float, float]] | None = None, disk=None):
+    """Align `moving` (observed) onto `fixed` (reference); returns (T_fixed_moving, o3d result).
+
+    `stages`: explicit (voxel, max distance) pairs instead of the coarse-to-fine schedule;
+    voxel 0 means the full-resolution cloud."""
     T = np.asarray(init, dtype=np.float64).copy()
     result = None
-    for vox, dist in icp_schedule(voxel_size, fine_voxel):
+    for vox, dist in (stages if stages is not None else icp_schedule(voxel_size, fine_voxel)):
         key = ("icp", round(vox, 6))
         if fixed_cache is not None and key in fixed_cache:
             fixed_pcd = fixed_cache[key]
         else:
-            fixed_pcd = make_cloud(fixed, vox, normals_radius=2.5 * vox)
+            fixed_pcd = fixed_cloud(fixed, vox, 2.5 * max(vox, dist / 2.0), disk=disk)
             if fixed_cache is not None:
                 fixed_cache[key] = fixed_pcd
         moving_pcd = make_cloud(moving, vox)

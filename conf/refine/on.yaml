@@ -16,6 +16,8 @@ fallback_voxel_size: 0.01     # ... or this when the map has none
 collision_max: 0.2            # reject if more of the placed model than this lies on other objects
 duplicate_max: 0.5            # reject if it overlaps an accepted placement this much
 progress: true
+cache_dir: null               # folder for reference features on disk (keyed by content + parameters)
+workers: 1                    # processes registering candidate pairs in parallel (same map for any count)
 # host pipelines only (the refine app has its own render=/obj_json= paths):
 render_png: false             # write exps/<suffix>/refine_before_after.png (top + perspective, before/after)
 rerun:                        # rerun-sdk logging (pip install 'conceptgraphs_refobj[viz]')

@@ -1,6 +1,6 @@
 # FPFH + RANSAC + ICP (Open3D). voxel_size may be one value or a list: one registrar per value.
 _target_: conceptgraphs_refobj.registration.fpfh.FPFHRegistrar
-voxel_size: [0.04, 0.03, 0.05]   # tried in this order; 0.04 first succeeded most often on ~1 m objects
+voxel_size: [0.04, 0.03, 0.05]   # tried in this order (m; with strategy.voxel_mode=relative: for a 1 m reference)
 normal_radius_factor: 2.0
 feature_radius_factor: 5.0
 max_nn_normal: 30
@@ -13,3 +13,6 @@ mutual_filter: false          # mutual NN filtering lost correct matches on thin
 icp_fine_voxel: 0.015
 icp_max_iteration: 30
 min_points: 20
+icp_mode: coarse_to_fine      # or full: one ICP on full-resolution clouds (the naive recipe)
+cache: true                   # reuse reference features across pairs and retries (false: recompute every attempt)
+cache_dir: ${..cache_dir}     # the stage's cache_dir: reference features also kept on disk

@@ -7,3 +7,4 @@ fitness_threshold: 0.7
 stop_fitness: null
 voxel_sizes: [0.02, 0.1]
 min_coverage: 0.0
+voxel_mode: fixed

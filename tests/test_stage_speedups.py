@@ -1,0 +1,98 @@
+"""The stage's speed-ups change nothing but speed: disk cache, in-memory caches, worker processes,
+extent-relative voxels and the consensus stop (real registrations on the example map)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+from hydra import compose, initialize_config_module
+
+from conceptgraphs_refobj.config import build_stage, load_stage_library
+from conceptgraphs_refobj.io.mapfile import load_map
+
+
+def stage_cfg(overrides=()):
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        return compose(config_name="refine_app", overrides=["map=m", "refs=r", "out=o", "progress=false", *overrides])
+
+
+def run(example, overrides=(), embedder=None, refs=None):
+    cfg = stage_cfg(overrides)
+    mapfile = load_map(example / "map.pkl.gz")
+    library = load_stage_library(cfg, refs or example / "refs")
+    report = build_stage(cfg, embedder=embedder).run(mapfile.scene_objects(), library, map_voxel=0.02)
+    return report
+
+
+def signature(report) -> list:
+    return [(d.ref.id, d.object_index, d.accepted, d.reason, d.attempts,
+             None if d.T_map_ref is None else np.asarray(d.T_map_ref).round(12).tobytes()) for d in report.decisions]
+
+
+def test_cached_and_uncached_runs_give_identical_maps(example_dir, embedder, tmp_path):
+    cache = tmp_path / "features"
+    plain = run(example_dir, ["registrar.cache=false"], embedder)
+    cold = run(example_dir, [f"cache_dir={cache}"], embedder)
+    n_files = len(list(cache.iterdir()))
+    warm = run(example_dir, [f"cache_dir={cache}"], embedder)
+    assert n_files > 0 and len(list(cache.iterdir())) == n_files          # the warm run only read
+    assert len(plain.placements) == 4
+    assert signature(plain) == signature(cold) == signature(warm)
+    for a, b in zip(cold.placements, warm.placements):
+        np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_cache_is_invalidated_by_a_parameter_or_a_reference_file_change(example_copy, embedder, tmp_path):
+    cache = tmp_path / "features"
+    run(example_copy, [f"cache_dir={cache}"], embedder)
+    first = {p.name for p in cache.iterdir()}
+    run(example_copy, [f"cache_dir={cache}", "registrar.feature_radius_factor=5.5"], embedder)
+    second = {p.name for p in cache.iterdir()}
+    new_fpfh = {n for n in second - first if n.startswith("fpfh-")}
+    assert new_fpfh and not {n for n in second - first if n.startswith(("icp-", "scorer-"))}
+    # edit one reference model on disk: its entries are recomputed under new keys
+    manifest = yaml.safe_load((example_copy / "refs" / "refs.yaml").read_text())["references"]
+    model = example_copy / "refs" / manifest[0]["file"]
+    mesh = trimesh.load(model, force="mesh")
+    mesh.apply_scale(1.02)
+    mesh.export(model)
+    run(example_copy, [f"cache_dir={cache}"], embedder)
+    third = {p.name for p in cache.iterdir()}
+    kinds = {n.split("-")[0] for n in third - second}
+    assert {"fpfh", "icp", "scorer"} <= kinds
+
+
+def test_one_and_two_workers_give_identical_maps(example_dir, embedder):
+    one = run(example_dir, ["workers=1"], embedder)
+    two = run(example_dir, ["workers=2"], embedder)
+    assert len(one.placements) == 4 and signature(one) == signature(two)
+    for a, b in zip(one.placements, two.placements):
+        np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_relative_voxels_follow_the_reference_extent():
+    from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
+    from conceptgraphs_refobj.strategy import Strategy
+
+    regs = [FPFHRegistrar(voxel_size=v) for v in (0.04, 0.03, 0.05)]
+    s = Strategy(voxel_mode="relative", min_voxel=0.015, max_voxel=0.12)
+    assert [r.voxel_size for r in s.schedule(regs, extent=1.0)] == [0.04, 0.03, 0.05]
+    assert [r.voxel_size for r in s.schedule(regs, extent=2.0)] == [0.08, 0.06, 0.1]
+    assert [r.voxel_size for r in s.schedule(regs, extent=0.3)] == [0.015]       # clipped, then deduplicated
+    assert [r.voxel_size for r in Strategy().schedule(regs, extent=2.0)] == [0.04, 0.03, 0.05]   # fixed
+    with pytest.raises(ValueError, match="voxel_mode"):
+        Strategy(voxel_mode="auto")
+
+
+def test_consensus_stop_ends_the_schedule_early_and_keeps_the_pose(example_dir, embedder):
+    full = run(example_dir, ["strategy.consensus_stop=false", "strategy.stop_fitness=null"], embedder)
+    quick = run(example_dir, ["strategy.consensus_stop=true", "strategy.stop_fitness=null"], embedder)
+    assert quick.n_attempts < full.n_attempts
+    by_pair = {(d.ref.id, d.object_index): d for d in full.placements}
+    assert len(quick.placements) == len(full.placements) == 4
+    for d in quick.placements:
+        ref = by_pair[(d.ref.id, d.object_index)]
+        R = np.asarray(d.T_map_ref)[:3, :3].T @ np.asarray(ref.T_map_ref)[:3, :3]
+        assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 2.0
