@@ -1,0 +1,189 @@
+"""`python -m conceptgraphs_refobj.experiment [-m] scene=... stride=... method=...`: one cell of the grid.
+
+Each job runs four cached stages; a stage reruns only when its inputs or settings change:
+
+    scene    <work>/scenes/<scene>-seed<s>-f<frames>-x<scale>/    (synthetic scenes: rendered once)
+    map      <work>/maps/<scene>_s<stride>_<key>.pkl.gz            (the embedded mapper)
+    refine   <work>/refined/<scene>_s<stride>_<method>_<key>.pkl.gz (+ .json: the stage's record)
+    metrics  <work>/metrics/<refined name>_v<eval voxel>.json
+
+Keys are hashes of everything the stage depends on (the upstream stage's key and this
+stage's resolved settings), so two methods with the same settings share outputs and a
+changed setting never reads a stale file. Every write is atomic, so parallel jobs (joblib,
+SLURM) can share one work_dir. The job's result, one row of Table 2, goes to
+`<work>/results/<scene>__s<stride>__<method>.json`; `conceptgraphs_refobj.aggregate` turns them
+into the paper's tables and figures.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from .errors import ConfigError, InputError, RefobjError
+
+log = logging.getLogger("conceptgraphs_refobj.experiment")
+
+SYNTHETIC = ("room0_like", "room2_like")
+# settings that change how fast or how loudly a stage runs, not what it computes
+NOT_PART_OF_KEY = ("progress", "workers", "cache_dir", "render_png", "rerun")
+
+
+def digest(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(json.dumps(p, sort_keys=True, default=str).encode())
+        h.update(b"\0")
+    return h.hexdigest()[:12]
+
+
+def _write_json(path: Path, data: dict) -> None:
+    from .io.atomic import atomic_write
+
+    with atomic_write(path, "w") as fh:
+        json.dump(data, fh, indent=2, default=float)
+
+
+def scene_dir(cfg: DictConfig, work: Path) -> tuple[Path, str]:
+    """The scene folder and its key; synthetic scenes are rendered into the cache once."""
+    from hydra.utils import to_absolute_path
+
+    name = str(cfg.scene)
+    if name not in SYNTHETIC:
+        path = Path(to_absolute_path(name))
+        if not (path / "traj.txt").exists():
+            raise InputError(path, f"not a Replica-layout scene (no traj.txt), and not one of {list(SYNTHETIC)}")
+        return path, digest("scene", str(path))
+    key = f"{name}-seed{int(cfg.seed)}-f{int(cfg.frames)}-x{float(cfg.scale):g}"
+    out = work / "scenes" / key
+    if (out / "traj.txt").exists() and (out / "refs" / "refs.yaml").exists():
+        return out, key
+    from .synth.render import Camera
+    from .synth.replica import extract_references, write_sequence
+    from .synth.scene import build_scene
+
+    log.info("rendering %s into %s", key, out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=out.parent))
+    scene = build_scene(name, seed=int(cfg.seed))
+    write_sequence(scene, tmp, int(cfg.frames), Camera().scaled(float(cfg.scale)), progress=bool(cfg.progress))
+    extract_references(scene, tmp / "refs", ["chair", "table", "sofa"], seed=int(cfg.seed))
+    try:
+        tmp.rename(out)                   # atomic; a parallel job that won the race keeps its copy
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out, key
+
+
+def map_stage(cfg: DictConfig, work: Path, scene: Path, scene_key: str) -> tuple[Path, str, dict]:
+    from .map import build_map
+
+    mapper = OmegaConf.to_container(cfg.mapper, resolve=True) if cfg.get("mapper") is not None else {}
+    settings = {"stride": int(cfg.stride), "voxel_size": float(cfg.voxel_size), "seed": int(cfg.seed), **mapper}
+    key = digest("map", scene_key, settings)
+    out = work / "maps" / f"{Path(str(cfg.scene)).name}_s{int(cfg.stride)}_{key}.pkl.gz"
+    meta = out.with_suffix("").with_suffix(".json")
+    if out.exists() and meta.exists():
+        return out, key, json.loads(meta.read_text())
+    data = build_map(scene, out, progress=bool(cfg.progress), **{k: v for k, v in settings.items()})
+    info = {"mapping_s": data["cfg"]["mapping_time_s"], "objects": len(data["objects"]), "settings": settings}
+    _write_json(meta, info)
+    return out, key, info
+
+
+def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs: Path) -> tuple[Path, str, dict]:
+    from .config import build_stage, load_stage_library
+    from .io.mapfile import apply_report, load_map, save_map
+
+    node = cfg.refine
+    if not node.get("enabled", True):
+        return map_path, map_key, {"placed": 0, "attempts": 0, "refine_s": 0.0, "pairs": 0}
+    settings = {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if k not in NOT_PART_OF_KEY}
+    settings["refs"] = str(refs)
+    key = digest("refine", map_key, settings, _library_digest(refs))
+    out = work / "refined" / f"{map_path.name.split('.')[0]}_{cfg.method_name}_{key}.pkl.gz"
+    meta = out.with_suffix("").with_suffix(".json")
+    if out.exists() and meta.exists():
+        return out, key, json.loads(meta.read_text())
+    mapfile = load_map(map_path)
+    library = load_stage_library(node, refs)
+    t0 = time.perf_counter()
+    report = build_stage(node).run(mapfile.scene_objects(), library, map_voxel=mapfile.voxel_size(0.02))
+    info = {"refine_s": time.perf_counter() - t0, "placed": len(report.placements), "attempts": report.n_attempts,
+            "pairs": len(report.decisions), "rule": report.rule,
+            "placements": [{k: p[k] for k in ("object_index", "ref_id", "fitness", "registrar", "voxel_size")}
+                           for p in report.refobj_record()["placements"]]}
+    save_map(apply_report(mapfile, report), out)
+    _write_json(meta, info)
+    return out, key, info
+
+
+def _library_digest(refs: Path) -> str:
+    """Content hash of refs.yaml and every file beside it: an edited model is a new library."""
+    h = hashlib.sha256()
+    for p in sorted(refs.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(refs)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def metrics_stage(cfg: DictConfig, work: Path, pred: Path, gt: Path) -> dict:
+    from .evaluate import evaluate_map
+
+    out = work / "metrics" / f"{pred.name.split('.')[0]}_v{float(cfg.eval_voxel):g}.json"
+    if out.exists():
+        return json.loads(out.read_text())
+    m = evaluate_map(pred, gt, voxel_size=float(cfg.eval_voxel))
+    _write_json(out, m)
+    return m
+
+
+def run_job(cfg: DictConfig) -> dict:
+    from hydra.utils import to_absolute_path
+
+    if not cfg.get("method_name"):
+        raise ConfigError("method_name is not set: choose a method (method=baseline|fpfh_0.02|fpfh_0.10|ours|...)")
+    work = Path(to_absolute_path(str(cfg.work_dir)))
+    t0 = time.perf_counter()
+    scene, scene_key = scene_dir(cfg, work)
+    refs = Path(to_absolute_path(str(cfg.refs))) if cfg.get("refs") else scene / "refs"
+    gt = Path(to_absolute_path(str(cfg.gt))) if cfg.get("gt") else scene
+    map_path, map_key, map_info = map_stage(cfg, work, scene, scene_key)
+    pred, _, ref_info = refine_stage(cfg, work, map_path, map_key, refs)
+    m = metrics_stage(cfg, work, pred, gt)
+    row = {"scene": Path(str(cfg.scene)).name, "stride": int(cfg.stride), "method": str(cfg.method_name),
+           "miou": m["miou"], "giou": m["giou"], "unmatched": m["unmatched"], "orphans": m["orphans"],
+           "n_gt": m.get("n_gt"), "n_pred": m.get("n_pred"), "placed": ref_info.get("placed", 0),
+           "attempts": ref_info.get("attempts", 0), "refine_s": ref_info.get("refine_s", 0.0),
+           "mapping_s": map_info.get("mapping_s"), "map": str(map_path), "pred": str(pred), "gt": str(gt),
+           "job_s": time.perf_counter() - t0}
+    _write_json(work / "results" / f"{row['scene']}__s{row['stride']}__{row['method']}.json", row)
+    return row
+
+
+@hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf", config_name="experiment")
+def main(cfg: DictConfig) -> None:
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        row = run_job(cfg)
+    except RefobjError as exc:
+        print(f"experiment: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    print(f"{row['scene']} stride {row['stride']} {row['method']}: mIoU {row['miou']:.3f} gIoU {row['giou']:.3f} "
+          f"unmatched {row['unmatched']} orphans {row['orphans']} placed {row['placed']} ({row['job_s']:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

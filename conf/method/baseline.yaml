@@ -1,0 +1,5 @@
+# @package _global_
+# Baseline ConceptGraphs: the map as mapped, no refinement.
+method_name: baseline
+refine:
+  enabled: false

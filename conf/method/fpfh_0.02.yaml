@@ -1,0 +1,8 @@
+# @package _global_
+# The paper's FPFH configuration at voxel_down_sample 0.02: three tries, first fitness >= 0.7 wins.
+defaults:
+  - override /strategy@refine.strategy: paper
+method_name: fpfh_0.02
+refine:
+  strategy:
+    voxel_sizes: [0.02]

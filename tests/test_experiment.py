@@ -1,0 +1,135 @@
+"""The experiment grid: config composition for every method and launcher, real cached runs on a
+small synthetic scene, and the aggregate tables and figures made from them."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+from conceptgraphs_refobj.config import build_stage
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = sorted(p.stem for p in (ROOT / "conf" / "method").glob("*.yaml"))
+LAUNCHERS = {"basic": None, "joblib": "hydra_plugins.hydra_joblib_launcher",
+             "submitit_local": "hydra_plugins.hydra_submitit_launcher",
+             "submitit_slurm": "hydra_plugins.hydra_submitit_launcher",
+             "ray": "hydra_plugins.hydra_ray_launcher"}
+SMALL = ["scene=room0_like", "frames=60", "scale=0.3"]
+
+
+def compose_exp(overrides, hydra_cfg=False):
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        return compose(config_name="experiment", overrides=list(overrides), return_hydra_config=hydra_cfg)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_composes_into_a_stage(method):
+    cfg = compose_exp([f"method={method}"])
+    assert cfg.method_name == method
+    if method == "baseline":
+        assert cfg.refine.enabled is False
+    else:
+        stage = build_stage(cfg.refine)
+        assert stage.registrars
+        if method.startswith("fpfh_"):
+            voxel = float(method.split("_")[1])
+            assert [r.voxel_size for r in stage.strategy.schedule(stage.registrars, extent=1.0)] == [voxel]
+            assert stage.strategy.mode == "first_accept" and stage.strategy.fitness_threshold == 0.7
+
+
+@pytest.mark.parametrize("launcher", sorted(LAUNCHERS))
+def test_the_sweep_composes_with_every_launcher(launcher):
+    plugin = LAUNCHERS[launcher]
+    if plugin and importlib.util.find_spec(plugin) is None:
+        pytest.skip(f"{plugin} is not installed (pip install 'conceptgraphs_refobj[cluster]')")
+    over = [] if launcher == "basic" else [f"hydra/launcher={launcher}"]
+    cfg = compose_exp([*over, "method=fpfh_0.10", "stride=8"], hydra_cfg=True)
+    target = cfg.hydra.launcher._target_
+    expected = {"basic": "BasicLauncher", "joblib": "JoblibLauncher", "submitit_local": "LocalLauncher",
+                "submitit_slurm": "SlurmLauncher", "ray": "RayLauncher"}[launcher]
+    assert target.endswith(expected)
+    from omegaconf import OmegaConf
+
+    assert "job.num" in OmegaConf.to_container(cfg.hydra.sweep, resolve=False)["subdir"]  # a folder per job
+
+
+def run_sweep(work: Path, *extra, check=True):
+    p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.experiment", "-m", *SMALL, f"work_dir={work}",
+                        *extra], capture_output=True, text=True, timeout=900, cwd=work.parent)
+    if check:
+        assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory) -> Path:
+    work = tmp_path_factory.mktemp("exp") / "work"
+    run_sweep(work, "stride=4,8", "method=baseline,fpfh_0.10")
+    return work
+
+
+def test_sweep_writes_one_result_per_cell(grid):
+    rows = [json.loads(p.read_text()) for p in sorted((grid / "results").glob("*.json"))]
+    assert {(r["stride"], r["method"]) for r in rows} == {(4, "baseline"), (4, "fpfh_0.10"), (8, "baseline"),
+                                                          (8, "fpfh_0.10")}
+    for r in rows:
+        assert 0 <= r["miou"] <= 1 and 0 <= r["giou"] <= 1 and r["n_gt"] > 0
+    base = {r["stride"]: r for r in rows if r["method"] == "baseline"}
+    for r in rows:
+        assert r["map"] == base[r["stride"]]["map"]            # methods share the stride's cached map
+        if r["method"] == "baseline":
+            assert r["pred"] == r["map"] and r["placed"] == 0
+
+
+def test_rerun_only_does_what_changed(grid):
+    maps = {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")}
+    refined = {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")}
+    run_sweep(grid, "stride=4,8", "method=baseline,fpfh_0.10")
+    assert {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")} == maps
+    assert {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")} == refined
+    # a changed refine setting refines again, from the cached map
+    run_sweep(grid, "stride=8", "method=fpfh_0.10", "refine.strategy.fitness_threshold=0.8")
+    now = set((grid / "refined").glob("*.pkl.gz"))
+    assert len(now - set(refined)) == 1
+    assert {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")} == maps
+
+
+def test_joblib_launcher_runs_the_jobs_in_parallel_processes(grid):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    p = run_sweep(grid, "stride=4,8", "method=baseline", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
+    assert "Joblib" in p.stdout + p.stderr
+    assert len(list((grid / "results").glob("*baseline.json"))) == 2
+
+
+def test_aggregate_writes_tables_and_figures(grid, tmp_path):
+    out = tmp_path / "report"
+    p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.aggregate", f"work_dir={grid}", f"out={out}"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    t1 = (out / "table1.md").read_text()
+    assert "room0_like stride 4" in t1 and "room0_like stride 8" in t1
+    lines = {l.split("|")[1].strip(): l for l in t1.splitlines() if l.startswith("| ") and "method" not in l}
+    assert set(lines) == {"baseline", "fpfh_0.10"} and all(l.count("/") == 2 for l in lines.values())
+    with open(out / "table2.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 4 and all(float(r["giou"]) >= 0 for r in rows)
+    results = {(json.loads(f.read_text())["stride"], json.loads(f.read_text())["method"]): json.loads(f.read_text())
+               for f in (grid / "results").glob("*.json")}
+    for r in rows:           # the table holds the jobs' numbers, not something else
+        assert abs(float(r["miou"]) - results[(int(r["stride"]), r["method"])]["miou"]) < 1e-9
+    assert (out / "fig8_room0_like.png").stat().st_size > 10_000
+    assert (out / "overlap_room0_like_s4_fpfh_0.10.png").stat().st_size > 10_000
+
+
+def test_aggregate_without_results_is_a_clear_error(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.aggregate", f"work_dir={tmp_path}"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "no experiment results here" in p.stderr
