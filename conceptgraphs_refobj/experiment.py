@@ -91,7 +91,7 @@ def map_stage(cfg: DictConfig, work: Path, scene: Path, scene_key: str) -> tuple
     settings = {"stride": int(cfg.stride), "voxel_size": float(cfg.voxel_size), "seed": int(cfg.seed), **mapper}
     key = digest("map", scene_key, settings)
     out = work / "maps" / f"{Path(str(cfg.scene)).name}_s{int(cfg.stride)}_{key}.pkl.gz"
-    meta = out.with_suffix("").with_suffix(".json")
+    meta = out.parent / (out.name[:-len(".pkl.gz")] + ".json")
     if out.exists() and meta.exists():
         return out, key, json.loads(meta.read_text())
     data = build_map(scene, out, progress=bool(cfg.progress), **{k: v for k, v in settings.items()})
@@ -110,8 +110,8 @@ def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs
     settings = {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if k not in NOT_PART_OF_KEY}
     settings["refs"] = str(refs)
     key = digest("refine", map_key, settings, _library_digest(refs))
-    out = work / "refined" / f"{map_path.name.split('.')[0]}_{cfg.method_name}_{key}.pkl.gz"
-    meta = out.with_suffix("").with_suffix(".json")
+    out = work / "refined" / f"{map_path.name[:-len('.pkl.gz')]}_{cfg.method_name}_{key}.pkl.gz"
+    meta = out.parent / (out.name[:-len(".pkl.gz")] + ".json")
     if out.exists() and meta.exists():
         return out, key, json.loads(meta.read_text())
     mapfile = load_map(map_path)
@@ -140,7 +140,9 @@ def _library_digest(refs: Path) -> str:
 def metrics_stage(cfg: DictConfig, work: Path, pred: Path, gt: Path) -> dict:
     from .evaluate import evaluate_map
 
-    out = work / "metrics" / f"{pred.name.split('.')[0]}_v{float(cfg.eval_voxel):g}.json"
+    stem = pred.name[:-len(".pkl.gz")] if pred.name.endswith(".pkl.gz") else pred.stem
+    key = digest("metrics", str(pred), str(gt), float(cfg.eval_voxel))
+    out = work / "metrics" / f"{stem}_v{float(cfg.eval_voxel):g}_{key}.json"
     if out.exists():
         return json.loads(out.read_text())
     m = evaluate_map(pred, gt, voxel_size=float(cfg.eval_voxel))

@@ -72,14 +72,16 @@ def run_sweep(work: Path, *extra, check=True):
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory) -> Path:
     work = tmp_path_factory.mktemp("exp") / "work"
-    run_sweep(work, "stride=4,8", "method=baseline,fpfh_0.10")
+    run_sweep(work, "stride=4,8", "method=baseline,fpfh_0.10,fpfh_0.02")
     return work
 
 
 def test_sweep_writes_one_result_per_cell(grid):
     rows = [json.loads(p.read_text()) for p in sorted((grid / "results").glob("*.json"))]
-    assert {(r["stride"], r["method"]) for r in rows} == {(4, "baseline"), (4, "fpfh_0.10"), (8, "baseline"),
-                                                          (8, "fpfh_0.10")}
+    assert {(r["stride"], r["method"]) for r in rows} == {(s, m) for s in (4, 8)
+                                                          for m in ("baseline", "fpfh_0.10", "fpfh_0.02")}
+    # every distinct prediction has its own metrics (method names contain dots)
+    assert len({r["pred"] for r in rows}) == len(list((grid / "metrics").glob("*.json"))) == 6
     for r in rows:
         assert 0 <= r["miou"] <= 1 and 0 <= r["giou"] <= 1 and r["n_gt"] > 0
     base = {r["stride"]: r for r in rows if r["method"] == "baseline"}
@@ -92,7 +94,7 @@ def test_sweep_writes_one_result_per_cell(grid):
 def test_rerun_only_does_what_changed(grid):
     maps = {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")}
     refined = {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")}
-    run_sweep(grid, "stride=4,8", "method=baseline,fpfh_0.10")
+    run_sweep(grid, "stride=4,8", "method=baseline,fpfh_0.10,fpfh_0.02")
     assert {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")} == maps
     assert {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")} == refined
     # a changed refine setting refines again, from the cached map
@@ -117,10 +119,10 @@ def test_aggregate_writes_tables_and_figures(grid, tmp_path):
     t1 = (out / "table1.md").read_text()
     assert "room0_like stride 4" in t1 and "room0_like stride 8" in t1
     lines = {l.split("|")[1].strip(): l for l in t1.splitlines() if l.startswith("| ") and "method" not in l}
-    assert set(lines) == {"baseline", "fpfh_0.10"} and all(l.count("/") == 2 for l in lines.values())
+    assert set(lines) == {"baseline", "fpfh_0.10", "fpfh_0.02"} and all(l.count("/") == 2 for l in lines.values())
     with open(out / "table2.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 4 and all(float(r["giou"]) >= 0 for r in rows)
+    assert len(rows) == 6 and all(float(r["giou"]) >= 0 for r in rows)
     results = {(json.loads(f.read_text())["stride"], json.loads(f.read_text())["method"]): json.loads(f.read_text())
                for f in (grid / "results").glob("*.json")}
     for r in rows:           # the table holds the jobs' numbers, not something else
