@@ -43,17 +43,36 @@ def build_embedder(node: DictConfig):
 
 
 def build_registrars(node: DictConfig) -> list:
-    """One registrar per configured voxel size (`voxel_size` may be a number or a list)."""
+    """One registrar per configured voxel size (`voxel_size` may be a number or a list).
+
+    A registrar node with `members: [a, b]` combines the registrars configured under its keys
+    `a` and `b`, tried in that order (e.g. `registrar=combined`: FPFH, then PREDATOR). A member
+    whose `cache_dir` is null uses the stage's `cache_dir`."""
+    reg_cfg = _required(node, "registrar")
+    members = reg_cfg.get("members")
+    if members is not None:
+        if not members:
+            raise ConfigError("registrar.members is an empty list")
+        out = []
+        for name in members:
+            if name not in reg_cfg or not isinstance(reg_cfg[name], DictConfig):
+                raise ConfigError(f"registrar.members names '{name}', but registrar.{name} is not a registrar config")
+            out += _build_family(reg_cfg[name], node.get("cache_dir"))
+        return out
+    return _build_family(reg_cfg, node.get("cache_dir"))
+
+
+def _build_family(reg_cfg: DictConfig, cache_dir) -> list:
     from hydra.utils import instantiate
 
-    reg_cfg = _required(node, "registrar")
+    extra = {"cache_dir": cache_dir} if "cache_dir" in reg_cfg and reg_cfg.get("cache_dir") is None and cache_dir else {}
     voxels = reg_cfg.get("voxel_size")
     if isinstance(voxels, (ListConfig, list, tuple)):
         values = [float(v) for v in voxels]
         if not values:
             raise ConfigError("registrar.voxel_size is an empty list")
-        return [instantiate(reg_cfg, voxel_size=v) for v in values]
-    return [instantiate(reg_cfg)]
+        return [instantiate(reg_cfg, voxel_size=v, **extra) for v in values]
+    return [instantiate(reg_cfg, **extra)]
 
 
 def build_strategy(node: DictConfig):

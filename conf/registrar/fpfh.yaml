@@ -15,4 +15,4 @@ icp_max_iteration: 30
 min_points: 20
 icp_mode: coarse_to_fine      # or full: one ICP on full-resolution clouds (the naive recipe)
 cache: true                   # reuse reference features across pairs and retries (false: recompute every attempt)
-cache_dir: ${..cache_dir}     # the stage's cache_dir: reference features also kept on disk
+cache_dir: null               # null: the stage's cache_dir (reference features kept on disk there)
