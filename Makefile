@@ -3,8 +3,9 @@ PYTHON ?= python3
 PIP := $(PYTHON) -m pip
 DEMO_DIR ?= demo_out
 EXAMPLE_DIR ?= example_out
+METHODS ?= baseline,fpfh_0.02,fpfh_0.10,ours
 
-.PHONY: install test demo demo-example bench clean
+.PHONY: install test demo demo-example bench experiments clean
 
 install:
 	bash .ci/install_system_deps.sh
@@ -39,6 +40,12 @@ demo-example:
 
 bench:
 	$(PYTHON) bench/pose_accuracy.py
+	$(PYTHON) bench/stage_perf.py --mapper
+
+# the paper's grid on both synthetic scenes (cached in experiments/), then its tables and figures
+experiments:
+	$(PYTHON) -m conceptgraphs_refobj.experiment -m scene=room0_like,room2_like stride=1,4,8 method=$(METHODS) work_dir=experiments
+	$(PYTHON) -m conceptgraphs_refobj.aggregate work_dir=experiments
 
 clean:
-	rm -rf $(DEMO_DIR) $(EXAMPLE_DIR) outputs multirun .pytest_cache
+	rm -rf $(DEMO_DIR) $(EXAMPLE_DIR) outputs multirun experiments data .pytest_cache

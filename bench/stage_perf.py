@@ -15,6 +15,7 @@ Schedules, each run in a fresh process (peak RSS is that process's):
            features, coarse-to-fine ICP); disk cache cold on the first run, warm after
   ours-N   the same with `workers=N` processes
 
+The paper-faithful schedule runs `--paper-runs` times (default 1: it is slow); ours `--runs`.
 Reported per schedule (median over runs): stage wall time (matching + registration +
 verification, the embedder already loaded), time per candidate pair, registrations
 attempted, placements, peak RSS, gIoU / mIoU after refinement (before: the input map).
@@ -111,7 +112,7 @@ def baseline(work: Path) -> dict:
     return {"giou": m["giou"], "miou": m["miou"]}
 
 
-def measure(name: str, schedules: dict, runs: int, table: list) -> None:
+def measure(name: str, schedules: dict, runs: int, table: list, paper_runs: int = 1) -> None:
     from tqdm import tqdm
 
     work = workload(name)
@@ -121,10 +122,11 @@ def measure(name: str, schedules: dict, runs: int, table: list) -> None:
     rows = {}
     for sched, overrides in schedules.items():
         extra = [f"cache_dir={disk}"] if sched.startswith("ours") else []
-        results = [run_child(work, [*overrides, *extra]) for _ in tqdm(range(runs), desc=f"{name}/{sched}", leave=False)]
+        n = paper_runs if sched == "paper" else runs
+        results = [run_child(work, [*overrides, *extra]) for _ in tqdm(range(n), desc=f"{name}/{sched}", leave=False)]
         med = {k: statistics.median(r[k] for r in results) for k in results[0]}
         med["cold_stage_s"] = results[0]["stage_s"]
-        med["runs"] = runs
+        med["runs"] = n
         rows[sched] = med
     for sched, med in rows.items():
         ratio = rows["paper"]["stage_s"] / med["stage_s"] if "paper" in rows else float("nan")
@@ -157,7 +159,7 @@ def print_table(rows: list[dict]) -> None:
     cols = [("workload", "{}"), ("schedule", "{}"), ("objects", "{:.0f}"), ("points", "{:.0f}"), ("pairs", "{:.0f}"),
             ("attempts", "{:.0f}"), ("placed", "{:.0f}"), ("stage_s", "{:.2f}"), ("cold_stage_s", "{:.2f}"),
             ("s_per_pair", "{:.3f}"), ("peak_rss_mb", "{:.0f}"), ("giou_before", "{:.3f}"), ("giou", "{:.3f}"),
-            ("miou", "{:.3f}"), ("speedup_vs_paper", "{:.1f}x")]
+            ("miou", "{:.3f}"), ("speedup_vs_paper", "{:.1f}x"), ("runs", "{:.0f}")]
     for r in rows:
         r["s_per_pair"] = r["stage_s"] / max(r["pairs"], 1)
     print("| " + " | ".join(c for c, _ in cols) + " |")
@@ -174,6 +176,7 @@ def main() -> int:
     ap.add_argument("--house", action="store_true", help="also the 10-room house (slow)")
     ap.add_argument("--mapper", action="store_true", help="also the stage's share of embedded mapping time")
     ap.add_argument("--workers", type=int, default=2, help="also run ours with this many workers (0: skip)")
+    ap.add_argument("--paper-runs", type=int, default=1, help="runs of the (slow) paper-faithful schedule")
     ap.add_argument("--json", type=Path, default=None, help="write all rows here")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
@@ -189,9 +192,9 @@ def main() -> int:
     rows: list[dict] = []
     print(f"machine: {os.cpu_count()} cores; python {sys.version.split()[0]}; {runs} run(s) per cell, medians")
     for name in names:
-        measure(name, schedules, runs, rows)
+        measure(name, schedules, runs, rows, args.paper_runs)
     if args.house:
-        measure("house", schedules, 1, rows)
+        measure("house", schedules, 1, rows, 1)
     print_table(rows)
     if args.mapper:
         share = mapper_share(1 if args.quick else 3)
