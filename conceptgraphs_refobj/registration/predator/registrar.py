@@ -1,0 +1,193 @@
+"""PREDATOR registrar: learned overlap-aware features + correspondence RANSAC + ICP.
+
+Like `FPFHRegistrar`, the *observed* cloud is aligned onto the *reference*
+internally and the result inverted, so `register` returns T_target_source.
+
+Scale: the network was trained at `first_subsampling_dl` (2.5 cm for the shipped
+model). At another `voxel_size` both clouds are scaled by first_dl / voxel_size
+before the network sees them, so the network always works at the resolution
+it was trained for; RANSAC and ICP run in metres.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from ...geometry import points_digest
+from ..base import RegistrationResult
+from ..icp import refine_icp
+from .neighbors import cloud_pyramid, grid_subsample, stack_pyramids
+
+reg = o3d.pipelines.registration
+
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small_refobj.pt"
+
+
+class PredatorRegistrar:
+    """PREDATOR at one voxel size.
+
+    weights: path of a checkpoint (ours, or official with `preset`); None = the shipped small model.
+    network: an in-memory `Predator` instead of `weights` (not a config option).
+    n_points: points sampled per cloud by overlap x matchability before mutual matching.
+    max_points: cap on the points per cloud the network sees (a seeded random subset).
+    """
+
+    name = "predator"
+
+    def __init__(self, voxel_size: float = 0.025, weights: str | None = None, preset: str | None = None,
+                 n_points: int = 1000, max_points: int = 3000, mutual: bool = True,
+                 ransac_distance_factor: float = 2.0, ransac_max_iteration: int = 50000,
+                 ransac_confidence: float = 0.999, edge_length_threshold: float = 0.9,
+                 icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30, min_points: int = 20,
+                 device: str = "cpu", network=None):
+        if isinstance(voxel_size, (list, tuple)):
+            raise TypeError("PredatorRegistrar takes one voxel_size; build one registrar per voxel size")
+        if voxel_size <= 0:
+            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        if not 0 < ransac_confidence < 1:
+            raise ValueError("ransac_confidence must be in (0, 1): 1.0 disables RANSAC's early stop")
+        self.voxel_size = float(voxel_size)
+        self.weights = Path(weights).expanduser() if weights else SHIPPED_WEIGHTS
+        if network is None and not self.weights.is_file():
+            from .checkpoint import CheckpointError
+
+            raise CheckpointError(self.weights, "PREDATOR weights file not found")
+        self.preset = preset
+        self.n_points = int(n_points)
+        self.max_points = int(max_points)
+        self.mutual = bool(mutual)
+        self.ransac_distance_factor = float(ransac_distance_factor)
+        self.ransac_max_iteration = int(ransac_max_iteration)
+        self.ransac_confidence = float(ransac_confidence)
+        self.edge_length_threshold = float(edge_length_threshold)
+        self.icp_fine_voxel = min(float(icp_fine_voxel), self.voxel_size)
+        self.icp_max_iteration = int(icp_max_iteration)
+        self.min_points = int(min_points)
+        self.device = device
+        self._shared = {"model": None if network is None else network.eval(),
+                        "cfg": None if network is None else network.cfg}
+        self._cache: dict[str, dict] = {}
+
+    @classmethod
+    def from_model(cls, model, voxel_size: float = 0.025, **kwargs) -> "PredatorRegistrar":
+        """A registrar around an in-memory network (validation during training)."""
+        return cls(voxel_size, network=model, **kwargs)
+
+    def with_voxel_size(self, voxel_size: float) -> "PredatorRegistrar":
+        clone = object.__new__(PredatorRegistrar)
+        clone.__dict__.update(self.__dict__)
+        clone.voxel_size = float(voxel_size)
+        clone.icp_fine_voxel = min(self.icp_fine_voxel, float(voxel_size))
+        return clone  # model and caches are shared: cache entries are keyed by voxel size
+
+    def __repr__(self) -> str:
+        return f"PredatorRegistrar(voxel_size={self.voxel_size}, weights={self.weights.name})"
+
+    # -- network -------------------------------------------------------------------
+    def model(self):
+        if self._shared["model"] is None:
+            from .checkpoint import load_model
+
+            self._shared["model"], self._shared["cfg"] = load_model(self.weights, self.preset, self.device)
+        return self._shared["model"], self._shared["cfg"]
+
+    def _prepare(self, points: np.ndarray, seed: int) -> dict:
+        """Network-scale subsampled points, their pyramid and the metric points."""
+        _, cfg = self.model()
+        scale = cfg.first_subsampling_dl / self.voxel_size
+        sub = grid_subsample(np.asarray(points, float) * scale, cfg.first_subsampling_dl)
+        if len(sub) > self.max_points:
+            keep = np.random.default_rng(seed).choice(len(sub), self.max_points, replace=False)
+            sub = sub[np.sort(keep)]
+        pyr = cloud_pyramid(sub, cfg.num_layers, cfg.first_subsampling_dl, cfg.conv_radius, cfg.neighbor_limits)
+        coarse = len(pyr["points"][-1])
+        return {"pyramid": pyr, "metric": sub / scale, "coarse": coarse}
+
+    def _reference_entry(self, points: np.ndarray) -> tuple[dict, tuple]:
+        key = points_digest(points)
+        entry = self._cache.setdefault(key, {})
+        pkey = ("predator", round(self.voxel_size, 6), self.max_points)
+        if pkey not in entry:
+            entry[pkey] = self._prepare(points, seed=0)
+        return entry, pkey
+
+    def infer(self, ref: dict, obs: dict):
+        """(ref feats, ref scores, obs feats, obs scores) as numpy; scores = overlap x matchability."""
+        import torch
+
+        from .neighbors import to_torch_batch
+
+        model, _ = self.model()
+        batch = to_torch_batch(stack_pyramids(ref["pyramid"], obs["pyramid"]), self.device)
+        with torch.no_grad():
+            feats, overlap, match = model(batch)
+        n = len(ref["metric"])
+        feats, score = feats.cpu().numpy().astype(np.float64), (overlap * match).cpu().numpy().astype(np.float64)
+        return feats[:n], score[:n], feats[n:], score[n:]
+
+    # -- correspondences -----------------------------------------------------------
+    def _sample(self, score: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        n = min(self.n_points, len(score))
+        p = score + 1e-12
+        return np.sort(rng.choice(len(score), n, replace=False, p=p / p.sum()))
+
+    def correspondences(self, ref_f, ref_s, obs_f, obs_s, seed: int) -> np.ndarray:
+        """(K, 2) [obs index, ref index] pairs: mutual nearest neighbours in feature space."""
+        rng = np.random.default_rng(seed)
+        io, ir = self._sample(obs_s, rng), self._sample(ref_s, rng)
+        sim = obs_f[io] @ ref_f[ir].T
+        o2r = sim.argmax(axis=1)
+        r2o = sim.argmax(axis=0)
+        pairs = np.stack([np.arange(len(io)), o2r], axis=1)
+        if self.mutual:
+            mutual = r2o[o2r] == np.arange(len(io))
+            if mutual.sum() >= 3:
+                pairs = pairs[mutual]
+        return np.stack([io[pairs[:, 0]], ir[pairs[:, 1]]], axis=1)
+
+    # -- registration --------------------------------------------------------------
+    def register(self, source: np.ndarray, target: np.ndarray, *, init: np.ndarray | None = None,
+                 seed: int = 0) -> RegistrationResult:
+        """Align `source` (reference) to `target` (observed); returns T_target_source."""
+        t0 = time.perf_counter()
+        v = self.voxel_size
+        entry, pkey = self._reference_entry(source)
+        info: dict = {}
+        if init is None:
+            ref = entry[pkey]
+            obs = self._prepare(target, seed)
+            if min(len(ref["metric"]), len(obs["metric"])) < self.min_points or min(ref["coarse"], obs["coarse"]) < 2:
+                return RegistrationResult(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0,
+                                          self.name, v, {"reason": f"fewer than {self.min_points} points at voxel {v:g} m"})
+            ref_f, ref_s, obs_f, obs_s = self.infer(ref, obs)
+            corr = self.correspondences(ref_f, ref_s, obs_f, obs_s, seed)
+            obs_pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(obs["metric"]))
+            ref_pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(ref["metric"]))
+            o3d.utility.random.seed(int(seed) % (2**31 - 1))
+            dist = self.ransac_distance_factor * v
+            ransac = reg.registration_ransac_based_on_correspondence(
+                source=obs_pcd, target=ref_pcd, corres=o3d.utility.Vector2iVector(corr.astype(np.int32)),
+                max_correspondence_distance=dist,
+                estimation_method=reg.TransformationEstimationPointToPoint(with_scaling=False),
+                ransac_n=3,
+                checkers=[reg.CorrespondenceCheckerBasedOnEdgeLength(similarity_threshold=self.edge_length_threshold),
+                          reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=dist)],
+                criteria=reg.RANSACConvergenceCriteria(max_iteration=self.ransac_max_iteration,
+                                                       confidence=self.ransac_confidence),
+            )
+            T_ref_obs = np.asarray(ransac.transformation)
+            info = {"ransac_fitness": float(ransac.fitness), "correspondences": int(len(corr))}
+        else:
+            T_ref_obs = np.linalg.inv(np.asarray(init, dtype=np.float64))
+            info = {"ransac_fitness": float("nan")}
+        T_ref_obs, icp = refine_icp(target, source, T_ref_obs, v, self.icp_fine_voxel,
+                                    self.icp_max_iteration, fixed_cache=entry)
+        fitness = float(icp.fitness) if icp is not None else 0.0
+        rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
+        T_target_source = np.round(np.linalg.inv(T_ref_obs), 10)
+        return RegistrationResult(T_target_source, fitness, rmse, icp is not None and fitness > 0,
+                                  time.perf_counter() - t0, self.name, v, info)

@@ -1,0 +1,310 @@
+"""Train or fine-tune PREDATOR on a reference library and the built-in furniture shapes.
+
+    python -m conceptgraphs_refobj.registration.predator.train out=DIR [refs=LIB_DIR] [scene=room0_like]
+        [preset=small] [iterations=3000] [minutes=45] [seed=0] [init=CKPT] [val_every=500] [threads=1]
+
+Every pair is drawn from a generator seeded by (seed, iteration), so a run that
+is resumed (DIR/last.pt exists) continues the same stream. Writes DIR/last.pt
+(resumable: network, optimiser, iteration), DIR/best.pt (best validation
+recall, our weights format) and DIR/log.jsonl.
+
+Losses (Huang et al. 2021, Sec. 3.5): circle loss on the features of ground-truth
+correspondences, class-balanced BCE on the overlap score and on the matchability
+score (does the point's feature nearest neighbour land within
+`matchability_radius` of its true position).
+Validation: registration recall (rotation < 5 deg and centroid translation
+< 5 cm) of the full registrar on held-out views of the scene references.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ...geometry import transform_points
+
+
+@dataclass
+class TrainConfig:
+    out: str = ""
+    refs: str = ""                 # optional reference library folder (refs.yaml)
+    scene: str = "room0_like"      # its chair/table/sofa models join the training set ("" = none)
+    scene_seed: int = 0
+    preset: str = "small"
+    init: str = ""                 # start from these weights (fine-tuning)
+    iterations: int = 3000
+    minutes: float = 45.0          # wall-clock budget; stops (and saves) when spent
+    seed: int = 0
+    lr: float = 1e-3
+    lr_decay: float = 0.5          # multiplied in every `lr_step` iterations
+    lr_step: int = 1000
+    weight_decay: float = 1e-6
+    p_generic: float = 0.4         # share of pairs from the generic shapes
+    val_every: int = 500
+    val_pairs: int = 24
+    save_every: int = 100
+    threads: int = 1
+    # loss (the official indoor values)
+    pos_radius: float = 0.0375
+    safe_radius: float = 0.1
+    overlap_radius: float = 0.0375
+    matchability_radius: float = 0.05
+    pos_margin: float = 0.1
+    neg_margin: float = 1.4
+    log_scale: float = 24.0
+    max_points: int = 256
+    w_circle: float = 1.0
+    w_overlap: float = 1.0
+    w_match: float = 1.0
+
+
+# ----------------------------------------------------------------------------- losses
+def weighted_bce(pred, gt):
+    """Class-balanced BCE: each class weighted by the other's share (the official rule)."""
+    import torch.nn.functional as F
+
+    w_neg = gt.mean()
+    weights = gt * (1 - w_neg) + (1 - gt) * w_neg
+    return (weights * F.binary_cross_entropy(pred.clamp(1e-6, 1 - 1e-6), gt, reduction="none")).mean()
+
+
+def circle_loss(coords_dist, feats_dist, cfg: TrainConfig, pos_optimal: float = 0.1, neg_optimal: float = 1.4):
+    import torch
+    import torch.nn.functional as F
+
+    pos = coords_dist < cfg.pos_radius
+    neg = coords_dist > cfg.safe_radius
+    row = (pos.sum(-1) > 0) & (neg.sum(-1) > 0)
+    col = (pos.sum(-2) > 0) & (neg.sum(-2) > 0)
+    pos_w = torch.clamp(feats_dist - 1e5 * (~pos).float() - pos_optimal, min=0).detach()
+    neg_w = torch.clamp(neg_optimal - (feats_dist + 1e5 * (~neg).float()), min=0).detach()
+    lp = cfg.log_scale * (feats_dist - cfg.pos_margin) * pos_w
+    ln = cfg.log_scale * (cfg.neg_margin - feats_dist) * neg_w
+    loss_row = F.softplus(torch.logsumexp(lp, -1) + torch.logsumexp(ln, -1)) / cfg.log_scale
+    loss_col = F.softplus(torch.logsumexp(lp, -2) + torch.logsumexp(ln, -2)) / cfg.log_scale
+    if not row.any() or not col.any():
+        return None
+    return (loss_row[row].mean() + loss_col[col].mean()) / 2
+
+
+def pair_losses(feats, overlap, match, source, target, T, cfg: TrainConfig, rng) -> dict | None:
+    """Losses of one stacked pair (source first); None when the clouds do not overlap."""
+    import torch
+
+    n = len(source)
+    src_w = transform_points(T, source)
+    pairs = cKDTree(src_w).sparse_distance_matrix(cKDTree(target), cfg.overlap_radius, output_type="ndarray")
+    if len(pairs) < 8:
+        return None
+    si, ti = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+    gt_over = np.zeros(len(source) + len(target), dtype=np.float32)
+    gt_over[si] = 1.0
+    gt_over[n + ti] = 1.0
+    out = {"overlap": weighted_bce(overlap, torch.from_numpy(gt_over))}
+
+    # matchability: does the feature NN among the other cloud's overlapping points land near the truth
+    us, ut = np.unique(si), np.unique(ti)
+    with torch.no_grad():
+        fs, ft = feats[:n][us], feats[n:][ut]
+        sim = fs @ ft.t()
+        nn_t = sim.argmax(1).numpy()
+        nn_s = sim.argmax(0).numpy()
+    d1 = np.linalg.norm(src_w[us] - target[ut][nn_t], axis=1)
+    d2 = np.linalg.norm(target[ut] - src_w[us][nn_s], axis=1)
+    gt_match = torch.from_numpy(np.concatenate([d1, d2]) < cfg.matchability_radius).float()
+    out["match"] = weighted_bce(torch.cat([match[:n][us], match[n:][ut]]), gt_match)
+
+    # circle loss on at most max_points true correspondences
+    close = pairs["v"] < cfg.pos_radius - 0.001
+    si, ti = si[close], ti[close]
+    if len(si) > cfg.max_points:
+        pick = rng.choice(len(si), cfg.max_points, replace=False)
+        si, ti = si[pick], ti[pick]
+    coords = torch.cdist(torch.from_numpy(src_w[si]).float(), torch.from_numpy(target[ti]).float())
+    fd = torch.sqrt(torch.clamp(2 - 2 * feats[:n][si] @ feats[n:][ti].t(), min=1e-12))
+    c = circle_loss(coords, fd, cfg)
+    if c is None:
+        return None
+    out["circle"] = c
+    out["feature_match_recall"] = float((d1 < cfg.matchability_radius).mean())
+    return out
+
+
+# ----------------------------------------------------------------------------- validation
+def validation_trials(n: int, seed: int = 0):
+    """Held-out (reference, observed, truth) trials of the default scene's chair/table/sofa models."""
+    from ...synth.trials import make_trial
+
+    models = [("chair", None), ("chair", {"arms": True, "back_h": 0.3, "seat_h": 0.48, "seat": 0.5}),
+              ("table", None), ("sofa", None)]
+    trials = []
+    for i in range(n):
+        kind, variant = models[i % len(models)]
+        keep = (0.1, 0.2, 0.3, 0.5, 0.7)[(i // len(models)) % 5]
+        trials.append(make_trial(kind, 900_000 + seed * 1000 + i, keep_fraction=keep, noise=0.005, variant=variant))
+    return trials
+
+
+def registration_recall(registrar, trials, rot_deg: float = 5.0, trans_m: float = 0.05) -> tuple[float, list]:
+    from ...synth.trials import pose_error
+
+    errs = []
+    for i, t in enumerate(trials):
+        res = registrar.register(t.reference, t.observed, seed=i)
+        errs.append(pose_error(res.transformation, t.T_map_ref, t.reference))
+    ok = [r < rot_deg and d < trans_m for r, d in errs]
+    return float(np.mean(ok)), errs
+
+
+# ----------------------------------------------------------------------------- training
+def _library(cfg: TrainConfig) -> dict:
+    from .data import load_reference_meshes, scene_references
+
+    lib = {}
+    if cfg.scene:
+        lib.update(scene_references(cfg.scene, cfg.scene_seed))
+    if cfg.refs:
+        lib.update({f"refs/{k}": v for k, v in load_reference_meshes(cfg.refs).items()})
+    return lib
+
+
+def train(cfg: TrainConfig) -> dict:
+    import torch
+    from tqdm import tqdm
+
+    from . import checkpoint
+    from .data import PairRecipe, generic_shape, make_pair
+    from .model import Predator, preset
+    from .neighbors import build_pyramid, to_torch_batch
+    from .registrar import PredatorRegistrar
+
+    if not cfg.out:
+        raise SystemExit("missing required argument out=DIR")
+    torch.set_num_threads(max(int(cfg.threads), 1))
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    library = _library(cfg)
+    if not library and cfg.p_generic < 1:
+        raise SystemExit("no references: give refs=DIR and/or scene=NAME, or p_generic=1")
+    names = sorted(library)
+
+    if cfg.init:
+        model, _ = checkpoint.load_model(cfg.init, None if cfg.preset == "small" else cfg.preset)
+        model.train()
+    else:
+        model = Predator(preset(cfg.preset))
+    recipe = PairRecipe(dl=model.cfg.first_subsampling_dl)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_decay)
+    start, best, elapsed = 0, -1.0, 0.0
+    last = out / "last.pt"
+    if last.is_file():
+        data = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(data["state_dict"])
+        opt.load_state_dict(data["optimizer"])
+        sched.load_state_dict(data["scheduler"])
+        start, best, elapsed = int(data["iteration"]), float(data["best"]), float(data["elapsed_s"])
+        print(f"resuming {last} at iteration {start}")
+    trials = validation_trials(cfg.val_pairs, cfg.seed)
+    log = open(out / "log.jsonl", "a")
+    meta = {"train": asdict(cfg), "library": names, "generic_kinds": "synth.shapes (all)"}
+
+    def save_last(it):
+        checkpoint.save(last, model, meta, {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                                            "iteration": it, "best": best, "elapsed_s": elapsed})
+
+    def validate(it):
+        nonlocal best
+        model.eval()
+        rec, errs = registration_recall(PredatorRegistrar.from_model(model, model.cfg.first_subsampling_dl), trials)
+        model.train()
+        row = {"iteration": it, "val_recall": rec, "val_median_rot": float(np.median([e[0] for e in errs])),
+               "elapsed_s": round(elapsed, 1)}
+        log.write(json.dumps(row) + "\n")
+        log.flush()
+        if rec > best:
+            best = rec
+            checkpoint.save(out / "best.pt", model, dict(meta, iteration=it, val_recall=rec))
+        return rec
+
+    t_budget = cfg.minutes * 60.0
+    bar = tqdm(range(start, cfg.iterations), initial=start, total=cfg.iterations, desc="predator train")
+    model.train()
+    it = start
+    running: dict = {}
+    for it in bar:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([cfg.seed, it])
+        mesh = generic_shape(rng) if (rng.random() < cfg.p_generic or not names) else library[names[rng.integers(len(names))]]
+        pair = make_pair(mesh, rng, recipe)
+        mc = model.cfg
+        batch = to_torch_batch(build_pyramid(pair["source"], pair["target"], mc.num_layers,
+                                             mc.first_subsampling_dl, mc.conv_radius, mc.neighbor_limits))
+        if min(len(p) for p in batch["points"][-1:]) < 4 or int(batch["lengths"][-1].min()) < 2:
+            continue
+        feats, overlap, match = model(batch)
+        losses = pair_losses(feats, overlap, match, pair["source"], pair["target"], pair["T"], cfg, rng)
+        if losses is not None:
+            loss = cfg.w_circle * losses["circle"] + cfg.w_overlap * losses["overlap"] + cfg.w_match * losses["match"]
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            for k in ("circle", "overlap", "match"):
+                value = float(losses[k].detach())
+                running[k] = 0.95 * running.get(k, value) + 0.05 * value
+            running["fmr"] = 0.95 * running.get("fmr", losses["feature_match_recall"]) + 0.05 * losses["feature_match_recall"]
+            bar.set_postfix({k: f"{v:.3f}" for k, v in running.items()})
+        sched.step()
+        elapsed += time.perf_counter() - t0
+        done = it + 1
+        if done % 50 == 0:
+            log.write(json.dumps({"iteration": done, **{k: round(v, 4) for k, v in running.items()},
+                                  "lr": sched.get_last_lr()[0], "elapsed_s": round(elapsed, 1)}) + "\n")
+            log.flush()
+        if done % cfg.val_every == 0:
+            validate(done)
+        if done % cfg.save_every == 0:
+            save_last(done)
+        if elapsed > t_budget:
+            print(f"time budget of {cfg.minutes} min spent at iteration {done}")
+            break
+    else:
+        done = cfg.iterations
+    if done % cfg.val_every != 0:
+        validate(done)
+    save_last(done)
+    log.close()
+    return {"iterations": done, "best_val_recall": best, "elapsed_s": elapsed}
+
+
+def parse_args(argv: list[str]) -> TrainConfig:
+    known = {f.name: f.type for f in fields(TrainConfig)}
+    values = {}
+    for arg in argv:
+        if "=" not in arg:
+            raise SystemExit(f"arguments are key=value, got '{arg}' (keys: {', '.join(known)})")
+        key, value = arg.split("=", 1)
+        if key not in known:
+            raise SystemExit(f"unknown argument '{key}' (keys: {', '.join(known)})")
+        default = getattr(TrainConfig, key)
+        values[key] = type(default)(value) if not isinstance(default, str) else value
+    return TrainConfig(**values)
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_args(sys.argv[1:] if argv is None else argv)
+    summary = train(cfg)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
