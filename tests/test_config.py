@@ -12,9 +12,11 @@ from conceptgraphs_refobj.config import build_registrars, build_stage, build_str
 from conceptgraphs_refobj.embed.openclip import OpenClipEmbedder
 from conceptgraphs_refobj.errors import ConfigError
 from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
+from conceptgraphs_refobj.registration.predator.registrar import PredatorRegistrar
 from conceptgraphs_refobj.strategy import Strategy
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
+REGISTRAR_TYPES = {"fpfh": FPFHRegistrar, "predator": PredatorRegistrar}
 
 
 def options(group: str) -> list[str]:
@@ -27,7 +29,7 @@ def compose_app(overrides=()):
 
 
 def test_groups_are_not_empty():
-    assert options("registrar") == ["fpfh"]
+    assert {"fpfh", "predator"} <= set(options("registrar"))
     assert {"default", "paper"} <= set(options("strategy"))
     assert {"sentence", "openclip"} <= set(options("embedder"))
     assert {"on", "off"} <= set(options("refine"))
@@ -38,7 +40,7 @@ def test_groups_are_not_empty():
 def test_registrar_and_strategy_options_instantiate(registrar, strategy):
     cfg = compose_app([f"registrar={registrar}", f"strategy={strategy}", "map=a", "refs=b", "out=c"])
     regs = build_registrars(cfg)
-    assert regs and all(isinstance(r, FPFHRegistrar) for r in regs)
+    assert regs and all(isinstance(r, REGISTRAR_TYPES[registrar]) for r in regs)
     strat = build_strategy(cfg)
     assert isinstance(strat, Strategy)
     assert strat.schedule(regs)
