@@ -15,3 +15,4 @@ icp_fine_voxel: 0.01
 icp_max_iteration: 30
 min_points: 20
 device: cpu
+threads: 1                    # torch threads for the forward pass (restored after); null: torch default

@@ -31,6 +31,8 @@ class PredatorRegistrar:
     """PREDATOR at one voxel size.
 
     weights: path of a checkpoint (ours, or official with `preset`); None = the shipped small model.
+    threads: torch intra-op threads during the forward pass (restored afterwards); None = torch's
+        setting. One thread is much faster than two on a shared, loaded CPU and gives the same result.
     network: an in-memory `Predator` instead of `weights` (not a config option).
     n_points: points sampled per cloud by overlap x matchability before mutual matching.
     max_points: cap on the points per cloud the network sees (a seeded random subset).
@@ -43,7 +45,7 @@ class PredatorRegistrar:
                  ransac_distance_factor: float = 2.0, ransac_max_iteration: int = 50000,
                  ransac_confidence: float = 0.999, edge_length_threshold: float = 0.9,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30, min_points: int = 20,
-                 device: str = "cpu", network=None):
+                 device: str = "cpu", threads: int | None = 1, network=None):
         if isinstance(voxel_size, (list, tuple)):
             raise TypeError("PredatorRegistrar takes one voxel_size; build one registrar per voxel size")
         if voxel_size <= 0:
@@ -68,6 +70,7 @@ class PredatorRegistrar:
         self.icp_max_iteration = int(icp_max_iteration)
         self.min_points = int(min_points)
         self.device = device
+        self.threads = None if threads is None else int(threads)
         self._shared = {"model": None if network is None else network.eval(),
                         "cfg": None if network is None else network.cfg}
         self._cache: dict[str, dict] = {}
@@ -123,8 +126,14 @@ class PredatorRegistrar:
 
         model, _ = self.model()
         batch = to_torch_batch(stack_pyramids(ref["pyramid"], obs["pyramid"]), self.device)
-        with torch.no_grad():
-            feats, overlap, match = model(batch)
+        previous = torch.get_num_threads()
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        try:
+            with torch.no_grad():
+                feats, overlap, match = model(batch)
+        finally:
+            torch.set_num_threads(previous)
         n = len(ref["metric"])
         feats, score = feats.cpu().numpy().astype(np.float64), (overlap * match).cpu().numpy().astype(np.float64)
         return feats[:n], score[:n], feats[n:], score[n:]
@@ -165,6 +174,12 @@ class PredatorRegistrar:
                                           self.name, v, {"reason": f"fewer than {self.min_points} points at voxel {v:g} m"})
             ref_f, ref_s, obs_f, obs_s = self.infer(ref, obs)
             corr = self.correspondences(ref_f, ref_s, obs_f, obs_s, seed)
+            if len(corr) < 3:
+                return RegistrationResult(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0,
+                                          self.name, v, {"reason": f"{len(corr)} feature correspondences (< 3)"})
+            # a few mutual matches have few distinct triplets: drawing each ~5 times is enough
+            n = len(corr)
+            iterations = int(min(self.ransac_max_iteration, max(1000, 5 * n * (n - 1) * (n - 2) // 6)))
             obs_pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(obs["metric"]))
             ref_pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(ref["metric"]))
             o3d.utility.random.seed(int(seed) % (2**31 - 1))
@@ -176,8 +191,7 @@ class PredatorRegistrar:
                 ransac_n=3,
                 checkers=[reg.CorrespondenceCheckerBasedOnEdgeLength(similarity_threshold=self.edge_length_threshold),
                           reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=dist)],
-                criteria=reg.RANSACConvergenceCriteria(max_iteration=self.ransac_max_iteration,
-                                                       confidence=self.ransac_confidence),
+                criteria=reg.RANSACConvergenceCriteria(max_iteration=iterations, confidence=self.ransac_confidence),
             )
             T_ref_obs = np.asarray(ransac.transformation)
             info = {"ransac_fitness": float(ransac.fitness), "correspondences": int(len(corr))}
