@@ -1,0 +1,266 @@
+"""PREDATOR: the network's blocks, checkpoints (official layout and ours), the registrar with the
+shipped model against FPFH at low overlap, and the Hydra/CLI wiring."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar  # noqa: E402
+from conceptgraphs_refobj.registration.predator import checkpoint  # noqa: E402
+from conceptgraphs_refobj.registration.predator.data import PairRecipe, make_pair, scene_references  # noqa: E402
+from conceptgraphs_refobj.registration.predator.model import (  # noqa: E402
+    NearestUpsample, Predator, ResnetBottleneckBlock, SimpleBlock, Unary, count_parameters, preset)
+from conceptgraphs_refobj.registration.predator.neighbors import (  # noqa: E402
+    batch_radius_neighbors, build_pyramid, grid_subsample, to_torch_batch)
+from conceptgraphs_refobj.registration.predator.registrar import SHIPPED_WEIGHTS, PredatorRegistrar  # noqa: E402
+from conceptgraphs_refobj.synth.trials import make_trial, pose_error  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CHAIR_B = {"arms": True, "back_h": 0.3, "seat_h": 0.48, "seat": 0.5}
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """One intra-op thread (restored after): much faster than two on a loaded 2-core machine."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    mesh = scene_references()["chair_a"]
+    return make_pair(mesh, np.random.default_rng(7), PairRecipe(max_points=1500))
+
+
+def _batch(p, cfg):
+    return to_torch_batch(build_pyramid(p["source"], p["target"], cfg.num_layers, cfg.first_subsampling_dl,
+                                        cfg.conv_radius, cfg.neighbor_limits))
+
+
+# ----------------------------------------------------------------------------- neighbours
+def test_grid_subsample_and_radius_neighbours_are_exact():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 1, (1500, 3))
+    sub = grid_subsample(pts, 0.1)
+    cells = np.unique(np.floor((pts - pts.min(0)) / 0.1).astype(int), axis=0)
+    assert len(sub) == len(cells)
+    nb = batch_radius_neighbors(pts, pts, [500, 1000], [500, 1000], 0.1, 200)
+    # brute force: every neighbour within the radius, in the same cloud, nearest first, padded with 1500
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    for i in (0, 5, 499, 500, 1499):
+        lo, hi = (0, 500) if i < 500 else (500, 1500)
+        true = set(np.flatnonzero(d[i, lo:hi] <= 0.1) + lo)
+        got = nb[i][nb[i] < 1500]
+        assert set(got) == true
+        assert np.all(np.diff(d[i, got]) >= -1e-12) and got[0] == i
+        assert np.all(nb[i][len(got):] == 1500)
+
+
+# ----------------------------------------------------------------------------- network
+def test_presets_match_the_official_sizes():
+    indoor = Predator(preset("indoor"))
+    assert count_parameters(indoor) == 7_424_900 and len(indoor.state_dict()) == 74
+    assert count_parameters(Predator(preset("small"))) < 1_000_000
+    cfg = preset("indoor")
+    assert (cfg.first_subsampling_dl, cfg.num_layers, cfg.first_feats_dim, cfg.final_feats_dim, cfg.gnn_feats_dim,
+            cfg.conv_radius, cfg.num_kernel_points, cfg.KP_extent, cfg.dgcnn_k, cfg.num_head) == \
+        (0.025, 4, 128, 32, 256, 2.5, 15, 2.0, 10, 4)
+
+
+def test_every_block_keeps_the_declared_shapes(pair):
+    torch.manual_seed(0)
+    cfg = preset("small")
+    model = Predator(cfg)
+    batch = _batch(pair, cfg)
+    n_level = [len(p) for p in batch["points"]]
+    seen = []
+
+    def hook(module, args, out):
+        seen.append((module, out.shape))
+
+    for m in list(model.encoder) + list(model.decoder):
+        m.register_forward_hook(hook)
+    with torch.no_grad():
+        feats, overlap, match = model(batch)
+    assert len(seen) == len(model.encoder) + len(model.decoder)
+    for module, shape in seen[:len(model.encoder)]:
+        level = module.layer + (1 if module.strided else 0)
+        width = module.conv.weights.shape[2] if isinstance(module, SimpleBlock) else module.unary2.linear.out_features
+        assert isinstance(module, (SimpleBlock, ResnetBottleneckBlock))
+        assert tuple(shape) == (n_level[level], width)
+    for module, shape in seen[len(model.encoder):]:
+        if isinstance(module, NearestUpsample):
+            assert shape[0] == n_level[module.layer - 1]
+        else:
+            assert isinstance(module, Unary) and shape[1] == module.linear.out_features
+    n = n_level[0]
+    assert feats.shape == (n, cfg.final_feats_dim) and overlap.shape == (n,) and match.shape == (n,)
+    assert torch.allclose(feats.norm(dim=1), torch.ones(n), atol=1e-4)
+    assert float(overlap.min()) >= 0 and float(overlap.max()) <= 1
+    assert float(match.min()) >= 0 and float(match.max()) <= 1
+    assert float(overlap.std()) > 0  # not a constant head
+
+
+def test_same_seed_same_network_and_output(pair):
+    cfg = preset("small")
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        model = Predator(cfg).eval()
+        with torch.no_grad():
+            outs.append(model(_batch(pair, cfg)))
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
+    torch.manual_seed(4)
+    with torch.no_grad():
+        other = Predator(cfg).eval()(_batch(pair, cfg))
+    assert not torch.equal(other[0], outs[0][0])
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def _official_state(model) -> dict:
+    gen = torch.Generator().manual_seed(0)
+    return {checkpoint.ours_to_official(k): torch.randn(v.shape, generator=gen) for k, v in model.state_dict().items()}
+
+
+def test_official_layout_loads_and_corruption_is_named(tmp_path):
+    model = Predator(preset("indoor"))
+    official = _official_state(model)
+    assert len(official) == 74
+    assert {"epsilon", "bottle.weight", "gnn.layers.1.attn.proj.2.bias", "proj_gnn.weight", "proj_score.bias",
+            "encoder_blocks.0.KPConv.kernel_points", "encoder_blocks.1.unary_shortcut.mlp.weight",
+            "decoder_blocks.5.mlp.weight"} <= set(official)
+    path = tmp_path / "model_best_loss.pth"
+    torch.save({"state_dict": official, "epoch": 3}, path)
+    loaded, cfg = checkpoint.load_model(path, preset="indoor")
+    assert cfg.gnn_feats_dim == 256
+    assert torch.equal(loaded.temperature_logit, official["epsilon"])
+    assert torch.equal(loaded.encoder[0].conv.kernel_points, official["encoder_blocks.0.KPConv.kernel_points"])
+    assert torch.equal(loaded.attention.layers[1].attn.proj[2].bias, official["gnn.layers.1.attn.proj.2.bias"])
+
+    bad = dict(official, **{"decoder_blocks.5.mlp.weight": torch.zeros(34, 191)})
+    with pytest.raises(checkpoint.CheckpointError, match=r"decoder_blocks\.5\.mlp\.weight.*shape") as e:
+        checkpoint.official_to_ours(bad, model.state_dict(), path)
+    assert path.name in str(e.value)
+    bad = dict(official, **{"encoder_blocks.2.deformable_offsets": torch.zeros(3)})
+    with pytest.raises(checkpoint.CheckpointError, match=r"unknown key 'encoder_blocks\.2\.deformable_offsets'"):
+        checkpoint.official_to_ours(bad, model.state_dict(), path)
+    bad = {k: v for k, v in official.items() if k != "gnn.layers.0.conv2.weight"}
+    torch.save({"state_dict": bad}, tmp_path / "missing.pth")
+    with pytest.raises(checkpoint.CheckpointError, match=r"missing key 'gnn\.layers\.0\.conv2\.weight'.*") as e:
+        checkpoint.load_model(tmp_path / "missing.pth", preset="indoor")
+    assert "missing.pth" in str(e.value)
+    # the official indoor weights do not fit the small network
+    with pytest.raises(checkpoint.CheckpointError, match="shape"):
+        checkpoint.load_model(path, preset="small")
+
+
+def test_our_format_roundtrips_and_missing_weights_are_named(tmp_path):
+    torch.manual_seed(1)
+    model = Predator(preset("small"))
+    path = checkpoint.save(tmp_path / "ours.pt", model, {"note": "test"})
+    loaded, cfg = checkpoint.load_model(path)
+    assert cfg == model.cfg
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+    with pytest.raises(checkpoint.CheckpointError, match="nowhere.pt"):
+        PredatorRegistrar(weights=str(tmp_path / "nowhere.pt"))
+
+
+def test_torch_is_not_imported_by_the_rest_of_the_package():
+    code = ("import sys; import conceptgraphs_refobj.config, conceptgraphs_refobj.strategy, "
+            "conceptgraphs_refobj.stage, conceptgraphs_refobj.registration.fpfh, "
+            "conceptgraphs_refobj.registration.predator.registrar, conceptgraphs_refobj.registration.predator.checkpoint; "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+
+
+# ----------------------------------------------------------------------------- the shipped model
+#: (kind, variant, keep fraction, seed): the default scene's chair_a, chair_b, table and sofa at 10, 20, 30 %
+MODELS = [("chair", None), ("chair", CHAIR_B), ("table", None), ("sofa", None)]
+LOW_OVERLAP = [(*MODELS[i % 4], (0.1, 0.2, 0.3)[i // 4], i) for i in range(12)]
+
+
+@pytest.fixture(scope="module")
+def low_overlap_results():
+    pred, fpfh = PredatorRegistrar(voxel_size=0.025), FPFHRegistrar(voxel_size=0.04)
+    out = {"predator": [], "fpfh": []}
+    for kind, variant, keep, seed in LOW_OVERLAP:
+        trial = make_trial(kind, 500 + seed, keep_fraction=keep, noise=0.005, variant=variant)
+        for name, reg in (("predator", pred), ("fpfh", fpfh)):
+            res = reg.register(trial.reference, trial.observed, seed=seed)
+            rot, trans = pose_error(res.transformation, trial.T_map_ref, trial.reference)
+            out[name].append(rot < 5 and trans < 0.05)
+    return out
+
+
+def test_shipped_model_is_packaged():
+    assert SHIPPED_WEIGHTS.is_file() and SHIPPED_WEIGHTS.stat().st_size < 8_000_000
+    model, cfg = checkpoint.load_model(SHIPPED_WEIGHTS)
+    assert cfg.num_layers == 3 and count_parameters(model) < 1_000_000
+
+
+def test_shipped_model_registers_some_low_overlap_views(low_overlap_results):
+    """Held-out views (10-30 % of the surface) of the references the model was trained for.
+
+    The shipped model is weak (45 CPU minutes of training, docs/PREDATOR.md): at the time
+    of writing it places 1 of these 12 views within 5 deg / 5 cm, FPFH 2 of 12."""
+    pred, fpfh = np.mean(low_overlap_results["predator"]), np.mean(low_overlap_results["fpfh"])
+    print(f"low overlap success at 5 deg / 5 cm: predator {pred:.0%}, fpfh {fpfh:.0%}")
+    assert pred > 0
+
+
+@pytest.mark.xfail(strict=True, reason="the shipped small model does not beat FPFH at low overlap yet "
+                                       "(1/12 vs 2/12); a better model turns this into a failure to notice")
+def test_shipped_model_beats_fpfh_at_low_overlap(low_overlap_results):
+    assert np.mean(low_overlap_results["predator"]) > np.mean(low_overlap_results["fpfh"])
+
+
+def test_registrar_is_deterministic_under_a_seed():
+    trial = make_trial("chair", 77, keep_fraction=0.5)
+    reg = PredatorRegistrar(voxel_size=0.025)
+    a = reg.register(trial.reference, trial.observed, seed=5)
+    b = PredatorRegistrar(voxel_size=0.025).register(trial.reference, trial.observed, seed=5)
+    assert np.array_equal(a.transformation, b.transformation) and a.converged
+    few = reg.register(trial.reference, trial.observed[:10], seed=0)
+    assert not few.converged and "fewer than" in few.info["reason"]
+
+
+# ----------------------------------------------------------------------------- Hydra and the CLI
+def test_registrar_predator_composes_through_hydra():
+    from hydra import compose, initialize_config_module
+
+    from conceptgraphs_refobj.config import build_registrars
+
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        cfg = compose(config_name="refine_app", overrides=["registrar=predator", "map=a", "refs=b", "out=c"])
+    regs = build_registrars(cfg)
+    assert [type(r).__name__ for r in regs] == ["PredatorRegistrar"] * 2
+    assert [r.voxel_size for r in regs] == [0.025, 0.08]
+    assert regs[0].weights == SHIPPED_WEIGHTS
+
+
+def test_refine_cli_runs_with_predator(example_copy, tmp_path):
+    env = dict(os.environ, PYTHONWARNINGS="ignore",
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    out = tmp_path / "refined.pkl.gz"
+    p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", f"map={example_copy / 'map.pkl.gz'}",
+                        f"refs={example_copy / 'refs'}", f"out={out}", "registrar=predator", "progress=false",
+                        "registrar.voxel_size=0.025", "strategy.retries=1",
+                        f"hydra.run.dir={tmp_path / 'run'}"],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "Reference refinement" in p.stdout and out.exists()
+    assert "predator" in p.stdout
