@@ -264,3 +264,17 @@ def test_refine_cli_runs_with_predator(example_copy, tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     assert "Reference refinement" in p.stdout and out.exists()
     assert "predator" in p.stdout
+
+
+def test_registrar_runs_on_an_official_layout_checkpoint(tmp_path):
+    torch.manual_seed(2)
+    model = Predator(preset("indoor"))
+    path = tmp_path / "official.pth"
+    torch.save({"state_dict": {checkpoint.ours_to_official(k): v for k, v in model.state_dict().items()}}, path)
+    trial = make_trial("chair", 3, keep_fraction=0.6)
+    reg = PredatorRegistrar(voxel_size=0.025, weights=str(path), preset="indoor", max_points=800)
+    res = reg.register(trial.reference, trial.observed, seed=0)
+    assert res.registrar == "predator" and res.transformation.shape == (4, 4)
+    assert np.allclose(res.transformation[:3, :3] @ res.transformation[:3, :3].T, np.eye(3), atol=1e-6)
+    _, cfg = reg.model()
+    assert cfg.first_feats_dim == 128

@@ -27,6 +27,19 @@ reg = o3d.pipelines.registration
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small_refobj.pt"
 
 
+def _resolve(path) -> Path:
+    """A relative weights path is relative to where the user ran the command, also under Hydra
+    (whose run directory may be the working directory by then)."""
+    p = Path(path).expanduser()
+    if not p.is_absolute():
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.utils import to_absolute_path
+
+        if HydraConfig.initialized():
+            p = Path(to_absolute_path(str(p)))
+    return p
+
+
 class PredatorRegistrar:
     """PREDATOR at one voxel size.
 
@@ -53,7 +66,7 @@ class PredatorRegistrar:
         if not 0 < ransac_confidence < 1:
             raise ValueError("ransac_confidence must be in (0, 1): 1.0 disables RANSAC's early stop")
         self.voxel_size = float(voxel_size)
-        self.weights = Path(weights).expanduser() if weights else SHIPPED_WEIGHTS
+        self.weights = _resolve(weights) if weights else SHIPPED_WEIGHTS
         if network is None and not self.weights.is_file():
             from .checkpoint import CheckpointError
 
