@@ -278,3 +278,20 @@ def test_registrar_runs_on_an_official_layout_checkpoint(tmp_path):
     assert np.allclose(res.transformation[:3, :3] @ res.transformation[:3, :3].T, np.eye(3), atol=1e-6)
     _, cfg = reg.model()
     assert cfg.first_feats_dim == 128
+
+
+def test_training_reads_a_reference_library_and_makes_overlapping_pairs(example_dir):
+    from conceptgraphs_refobj.geometry import transform_points
+    from conceptgraphs_refobj.registration.predator.data import load_reference_meshes
+    from scipy.spatial import cKDTree
+
+    meshes = load_reference_meshes(example_dir / "refs")
+    assert meshes and all(len(m.faces) for m in meshes.values())
+    rng = np.random.default_rng(0)
+    for mesh in meshes.values():
+        p = make_pair(mesh, rng, PairRecipe(max_points=100_000, p_partial_source=0.0, noise=(0.0, 0.002)))
+        d, _ = cKDTree(transform_points(p["T"], p["source"])).query(p["target"])
+        # the target is a view of the complete source: nearly all of it lies on the moved source
+        assert np.mean(d < 0.0375) > 0.9, np.mean(d < 0.0375)
+        wrong, _ = cKDTree(p["source"]).query(p["target"])  # without the true transform: no overlap
+        assert np.mean(wrong < 0.0375) < 0.5

@@ -37,19 +37,29 @@ def scene_references(scene: str = "room0_like", seed: int = 0, classes=("chair",
 
 
 def load_reference_meshes(refs_dir) -> dict:
-    """{id: mesh} from a reference library folder (`refs.yaml`, mesh files only)."""
+    """{id: mesh in metres, centred} from a reference library folder (`refs.yaml`).
+
+    Training renders views from surfaces, so every entry must be a mesh; a point-cloud
+    entry is an error naming the file."""
     from pathlib import Path
 
     import yaml
 
+    from ...errors import InputError
+
     refs_dir = Path(refs_dir)
-    manifest = yaml.safe_load((refs_dir / "refs.yaml").read_text())
+    manifest = refs_dir / "refs.yaml"
+    if not manifest.is_file():
+        raise InputError(manifest, "reference library manifest not found")
     out = {}
-    for entry in manifest.get("references", []):
-        mesh = trimesh.load(refs_dir / entry["file"], force="mesh")
-        if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces):
-            mesh.apply_translation(-mesh.bounding_box.centroid)
-            out[str(entry["id"])] = mesh
+    for entry in (yaml.safe_load(manifest.read_text()) or {}).get("references", []):
+        path = refs_dir / entry["file"]
+        mesh = trimesh.load(path, force="mesh")
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise InputError(path, "PREDATOR training needs a mesh (faces), not a point cloud")
+        mesh.apply_scale(float(entry.get("scale", 1.0)))
+        mesh.apply_translation(-mesh.bounding_box.centroid)
+        out[str(entry["id"])] = mesh
     return out
 
 
