@@ -16,7 +16,7 @@ from conceptgraphs_refobj.registration.predator.registrar import PredatorRegistr
 from conceptgraphs_refobj.strategy import Strategy
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-REGISTRAR_TYPES = {"fpfh": FPFHRegistrar, "predator": PredatorRegistrar}
+REGISTRAR_TYPES = {"fpfh": FPFHRegistrar, "predator": PredatorRegistrar, "combined": (FPFHRegistrar, PredatorRegistrar)}
 
 
 def options(group: str) -> list[str]:
@@ -29,7 +29,7 @@ def compose_app(overrides=()):
 
 
 def test_groups_are_not_empty():
-    assert {"fpfh", "predator"} <= set(options("registrar"))
+    assert {"fpfh", "predator", "combined"} <= set(options("registrar"))
     assert {"default", "paper"} <= set(options("strategy"))
     assert {"sentence", "openclip"} <= set(options("embedder"))
     assert {"on", "off"} <= set(options("refine"))
@@ -90,3 +90,13 @@ def test_refine_string_means_the_group_was_not_found():
             stage_node(OmegaConf.create({"refine": value}))
     assert stage_node(OmegaConf.create({"other": 1})) is None
     assert stage_node(OmegaConf.create({"refine": {"enabled": True}})).enabled
+
+
+def test_combined_registrar_is_fpfh_then_predator_and_bad_members_fail():
+    cfg = compose_app(["registrar=combined", "map=a", "refs=b", "out=c"])
+    regs = build_registrars(cfg)
+    assert [r.name for r in regs] == ["fpfh"] * 3 + ["predator"] * 2
+    assert [r.voxel_size for r in regs[3:]] == [0.025, 0.08]
+    bad = compose_app(["registrar=combined", "registrar.members=[fpfh,icp]", "map=a", "refs=b", "out=c"])
+    with pytest.raises(ConfigError, match="registrar.icp is not a registrar config"):
+        build_registrars(bad)

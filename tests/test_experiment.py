@@ -39,9 +39,13 @@ def test_every_method_composes_into_a_stage(method):
     else:
         stage = build_stage(cfg.refine)
         assert stage.registrars
-        if method.startswith("fpfh_"):
-            voxel = float(method.split("_")[1])
-            assert [r.voxel_size for r in stage.strategy.schedule(stage.registrars, extent=1.0)] == [voxel]
+        plan = [(r.name, r.voxel_size) for r in stage.strategy.schedule(stage.registrars, extent=1.0)]
+        if method.startswith(("fpfh_", "predator_")):
+            family, voxel = method.split("_")
+            assert plan == [(family, float(voxel))]
+        if method == "combined":
+            assert plan == [("fpfh", 0.02), ("fpfh", 0.1), ("predator", 0.025), ("predator", 0.08)]
+        if method != "ours":
             assert stage.strategy.mode == "first_accept" and stage.strategy.fitness_threshold == 0.7
 
 

@@ -295,3 +295,25 @@ def test_training_reads_a_reference_library_and_makes_overlapping_pairs(example_
         assert np.mean(d < 0.0375) > 0.9, np.mean(d < 0.0375)
         wrong, _ = cKDTree(p["source"]).query(p["target"])  # without the true transform: no overlap
         assert np.mean(wrong < 0.0375) < 0.5
+
+
+def test_combined_is_never_worse_than_fpfh_alone_at_high_overlap():
+    """FPFH and PREDATOR attempts under the default strategy vs FPFH alone, held-out high-overlap views."""
+    from hydra import compose, initialize_config_module
+
+    from conceptgraphs_refobj.config import build_registrars, build_scorer, build_strategy
+
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        cfgs = {name: compose(config_name="refine_app", overrides=[f"registrar={name}", "map=a", "refs=b", "out=c"])
+                for name in ("fpfh", "combined")}
+    ok = {}
+    for name, cfg in cfgs.items():
+        regs, strat, scorer = build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
+        ok[name] = []
+        for k, kind in enumerate(("chair", "table", "sofa", "desk")):
+            trial = make_trial(kind, 900 + k, keep_fraction=0.7, noise=0.005)
+            out = strat.run(regs, trial.reference, trial.observed, scorer, 0, (0, k),
+                            threshold=scorer.threshold(trial.observed, trial.reference))
+            rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
+            ok[name].append(out.accepted and rot < 5 and trans < 0.05)
+    assert sum(ok["combined"]) >= sum(ok["fpfh"]) >= 3, ok
