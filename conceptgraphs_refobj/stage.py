@@ -184,9 +184,17 @@ class RefineStage:
         # biggest observations first, so the pool does not end on one long pair
         order = sorted(pairs, key=lambda c: -len(objects[c.object_index].points))
         keys = [(c.ref_index, c.object_index) for c in order]
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(keys)), mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init, initargs=(payload,)) as pool:
-            results = list(pool.map(_worker_pair, keys, chunksize=1))
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            with ProcessPoolExecutor(max_workers=min(self.workers, len(keys)), mp_context=mp.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(payload,)) as pool:
+                results = list(pool.map(_worker_pair, keys, chunksize=1))
+        except BrokenProcessPool as exc:
+            raise RuntimeError(
+                f"a registration worker process died ({exc}); with workers > 1 a script that runs the stage "
+                "must guard its entry point with `if __name__ == \"__main__\":` (Python's spawn start method "
+                "imports the main module in every worker), or use workers=1") from exc
         return dict(zip(keys, results))
 
     def _extent(self, ref: Reference) -> float:
