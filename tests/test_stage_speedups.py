@@ -96,3 +96,22 @@ def test_consensus_stop_ends_the_schedule_early_and_keeps_the_pose(example_dir, 
         ref = by_pair[(d.ref.id, d.object_index)]
         R = np.asarray(d.T_map_ref)[:3, :3].T @ np.asarray(ref.T_map_ref)[:3, :3]
         assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 2.0
+
+
+def test_benchmark_workload_has_its_references_and_truth(tmp_path):
+    from scipy.spatial import cKDTree
+
+    from conceptgraphs_refobj.io.references import load_library
+    from conceptgraphs_refobj.synth.workload import build_workload
+
+    out = build_workload(tmp_path / "w", rooms=2, objects_per_room=24, seed=0)
+    objects = load_map(out / "map.pkl.gz").objects
+    assert len(objects) == 2 * (24 + 3)                                  # + floor and two walls per room
+    lib = load_library(out / "refs", seed=0)
+    truth = yaml.safe_load((out / "truth.yaml").read_text())["placements"]
+    assert len(lib) == 10 and len(truth) == 40                           # 10 references x 2 instances x 2 rooms
+    refs = {r.id: r for r in lib}
+    for t in truth[:6]:                                                  # the true pose puts the model on its object
+        placed = (np.asarray(t["T_map_ref"])[:3, :3] @ refs[t["ref_id"]].points.T).T + np.asarray(t["T_map_ref"])[:3, 3]
+        d, _ = cKDTree(placed).query(objects[t["object_index"]]["pcd_np"])
+        assert np.median(d) < 0.02

@@ -15,7 +15,6 @@ example (`map.pkl.gz`, `refs/refs.yaml` + models, `gt.npz`, `truth.yaml`):
 
 from __future__ import annotations
 
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ from ..geometry import random_rotation, rigid, transform_points, voxel_downsampl
 from ..io.atomic import atomic_write
 from ..io.mapfile import MapFile, save_map
 from . import shapes
+from .example import _serial
 from .partial import observe_partial, sample_mesh
 
 VOXEL = 0.02
@@ -49,10 +49,6 @@ DISTRACTORS = [     # same label as a reference, a different model
 CLUTTER = ("box", "book", "cup", "plant")
 
 
-def _uuid(rng) -> uuid.UUID:
-    return uuid.UUID(int=int(rng.integers(0, 2**63)) << 64 | int(rng.integers(0, 2**63)), version=4)
-
-
 def _clutter(kind: str, rng) -> trimesh.Trimesh:
     if kind == "cup":
         m = trimesh.creation.cylinder(radius=rng.uniform(0.035, 0.05), height=rng.uniform(0.08, 0.12), sections=16)
@@ -65,20 +61,6 @@ def _clutter(kind: str, rng) -> trimesh.Trimesh:
     colour = (rng.uniform(60, 220, 3)).astype(int).tolist() + [255]
     m.visual.face_colors = np.tile(colour, (len(m.faces), 1))
     return m
-
-
-def _serial(i, cls, cls_id, pts, cols, clip, rng, background=False) -> dict:
-    from ..geometry import box_corners
-
-    return {
-        "id": _uuid(rng), "class_name": cls, "class_id": [cls_id], "num_detections": int(rng.integers(3, 30)),
-        "n_points": int(len(pts)), "num_obj_in_class": 1, "curr_obj_num": i, "new_counter": 0,
-        "image_idx": [int(rng.integers(0, 2000))], "mask_idx": [0], "color_path": [f"results/frame{i:06d}.jpg"],
-        "mask": [], "xyxy": [], "conf": [float(rng.uniform(0.3, 0.9))], "captions": [f"a {cls}"],
-        "inst_color": rng.uniform(0, 1, 3), "is_background": background,
-        "pcd_np": pts.astype(np.float64), "pcd_color_np": cols.astype(np.float64),
-        "bbox_np": box_corners(pts, axis_aligned=True), "clip_ft": clip.astype(np.float32),
-    }
 
 
 def _room_items(objects_per_room: int, rng) -> list[tuple]:
