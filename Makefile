@@ -3,7 +3,7 @@ PYTHON ?= python3
 PIP := $(PYTHON) -m pip
 DEMO_DIR ?= demo_out
 EXAMPLE_DIR ?= example_out
-METHODS ?= baseline,fpfh_0.02,fpfh_0.10,ours
+METHODS ?= baseline,fpfh_0.02,fpfh_0.10,predator_0.025,predator_0.08,combined,ours
 
 .PHONY: install test demo demo-example bench experiments clean
 

@@ -53,7 +53,8 @@ def test_every_method_composes_into_a_stage(method):
 def test_the_sweep_composes_with_every_launcher(launcher):
     plugin = LAUNCHERS[launcher]
     if plugin and importlib.util.find_spec(plugin) is None:
-        pytest.skip(f"{plugin} is not installed (pip install 'conceptgraphs_refobj[cluster]')")
+        extra = "ray" if launcher == "ray" else "cluster"
+        pytest.skip(f"{plugin} is not installed (pip install 'conceptgraphs_refobj[{extra}]')")
     over = [] if launcher == "basic" else [f"hydra/launcher={launcher}"]
     cfg = compose_exp([*over, "method=fpfh_0.10", "stride=8"], hydra_cfg=True)
     target = cfg.hydra.launcher._target_
