@@ -33,13 +33,22 @@ def load_results(work: Path) -> list[dict]:
     files = sorted((work / "results").glob("*.json"))
     if not files:
         raise InputError(work / "results", "no experiment results here: run `python -m conceptgraphs_refobj.experiment -m ...` first")
-    rows = []
+    latest: dict[tuple, tuple[float, Path, dict]] = {}
     for f in files:
         try:
-            rows.append(json.loads(f.read_text()))
+            row = json.loads(f.read_text())
         except json.JSONDecodeError as exc:
             raise InputError(f, f"not valid JSON ({exc})") from exc
-    return rows
+        cell = (row["scene"], row["stride"], row["method"])
+        if cell in latest:
+            older, newer = sorted([latest[cell][:2], (f.stat().st_mtime, f)])
+            print(f"aggregate: {cell[0]} stride {cell[1]} {cell[2]} has several configurations; using the "
+                  f"latest, {newer[1].name} (not {older[1].name}); use a separate work_dir per setting to keep both",
+                  file=sys.stderr)
+            if f.stat().st_mtime < latest[cell][0]:
+                continue
+        latest[cell] = (f.stat().st_mtime, f, row)
+    return [v[2] for v in latest.values()]
 
 
 def _method_key(m: str):
@@ -118,7 +127,10 @@ def figure8(rows: list[dict], out: Path) -> list[Path]:
         fig.suptitle(f"{scene}: metrics against frame subsampling")
         fig.tight_layout()
         path = out / f"fig8_{scene}.png"
-        fig.savefig(path, dpi=110)
+        from .io.atomic import atomic_write
+
+        with atomic_write(path, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=110)
         plt.close(fig)
         paths.append(path)
     return paths

@@ -62,7 +62,7 @@ def scene_dir(cfg: DictConfig, work: Path) -> tuple[Path, str]:
         path = Path(to_absolute_path(name))
         if not (path / "traj.txt").exists():
             raise InputError(path, f"not a Replica-layout scene (no traj.txt), and not one of {list(SYNTHETIC)}")
-        return path, digest("scene", str(path))
+        return path, digest("scene", str(path), _folder_digest(path))
     key = f"{name}-seed{int(cfg.seed)}-f{int(cfg.frames)}-x{float(cfg.scale):g}"
     out = work / "scenes" / key
     if (out / "traj.txt").exists() and (out / "refs" / "refs.yaml").exists():
@@ -127,6 +127,16 @@ def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs
     return out, key, info
 
 
+def _folder_digest(path: Path) -> str:
+    """Cheap fingerprint of a sequence or GT folder: every file's name, size and mtime."""
+    if path.is_file():
+        st = path.stat()
+        return digest(path.name, st.st_size, st.st_mtime_ns)
+    rows = [(str(p.relative_to(path)), p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(path.rglob("*")) if p.is_file() and "exps" not in p.relative_to(path).parts]
+    return digest(rows)
+
+
 def _library_digest(refs: Path) -> str:
     """Content hash of refs.yaml and every file beside it: an edited model is a new library."""
     h = hashlib.sha256()
@@ -141,7 +151,7 @@ def metrics_stage(cfg: DictConfig, work: Path, pred: Path, gt: Path) -> dict:
     from .evaluate import evaluate_map
 
     stem = pred.name[:-len(".pkl.gz")] if pred.name.endswith(".pkl.gz") else pred.stem
-    key = digest("metrics", str(pred), str(gt), float(cfg.eval_voxel))
+    key = digest("metrics", str(pred), str(gt), _folder_digest(gt), float(cfg.eval_voxel))
     out = work / "metrics" / f"{stem}_v{float(cfg.eval_voxel):g}_{key}.json"
     if out.exists():
         return json.loads(out.read_text())
@@ -161,15 +171,17 @@ def run_job(cfg: DictConfig) -> dict:
     refs = Path(to_absolute_path(str(cfg.refs))) if cfg.get("refs") else scene / "refs"
     gt = Path(to_absolute_path(str(cfg.gt))) if cfg.get("gt") else scene
     map_path, map_key, map_info = map_stage(cfg, work, scene, scene_key)
-    pred, _, ref_info = refine_stage(cfg, work, map_path, map_key, refs)
+    pred, pred_key, ref_info = refine_stage(cfg, work, map_path, map_key, refs)
     m = metrics_stage(cfg, work, pred, gt)
     row = {"scene": Path(str(cfg.scene)).name, "stride": int(cfg.stride), "method": str(cfg.method_name),
            "miou": m["miou"], "giou": m["giou"], "unmatched": m["unmatched"], "orphans": m["orphans"],
            "n_gt": m.get("n_gt"), "n_pred": m.get("n_pred"), "placed": ref_info.get("placed", 0),
            "attempts": ref_info.get("attempts", 0), "refine_s": ref_info.get("refine_s", 0.0),
            "mapping_s": map_info.get("mapping_s"), "map": str(map_path), "pred": str(pred), "gt": str(gt),
-           "job_s": time.perf_counter() - t0}
-    _write_json(work / "results" / f"{row['scene']}__s{row['stride']}__{row['method']}.json", row)
+           "job_s": time.perf_counter() - t0,
+           "key": digest("result", pred_key, str(gt), float(cfg.eval_voxel))}
+    # one file per distinct configuration: a sweep over seeds or refine settings never overwrites
+    _write_json(work / "results" / f"{row['scene']}__s{row['stride']}__{row['method']}__{row['key']}.json", row)
     return row
 
 

@@ -53,21 +53,35 @@ def dataset_dir(cfg: DictConfig) -> Path:
 def ensure_dataset(cfg: DictConfig) -> Path:
     """The sequence folder; the embedded default scene is rendered once when it is missing."""
     root = dataset_dir(cfg)
-    if (root / "traj.txt").exists() or (root / "trajectory.log").exists():
-        return root
     gen = cfg.get("generate_missing", {}) or {}
-    if str(cfg.scene_id) in SYNTHETIC_SCENES and gen.get("enabled", True):
+    synthetic = str(cfg.scene_id) in SYNTHETIC_SCENES and gen.get("enabled", True)
+    complete = (root / "traj.txt").exists() or (root / "trajectory.log").exists()
+    if complete and not (synthetic and not (root / "refs" / "refs.yaml").exists()):
+        return root
+    if synthetic and complete and any(root.iterdir()):
+        raise InputError(root, "looks like an interrupted render (no refs/refs.yaml): delete the folder "
+                               "and run again to render it afresh")
+    if synthetic:
         from .synth.render import Camera
         from .synth.replica import extract_references, write_sequence
         from .synth.scene import build_scene
 
         log.info("%s is missing: rendering the synthetic scene '%s' there (%d frames, scale %s)",
                  root, cfg.scene_id, int(gen.get("frames", 400)), gen.get("scale", 0.5))
+        import shutil
+        import tempfile
+
+        root.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))  # rendered aside, then renamed
         scene = build_scene(str(cfg.scene_id), seed=int(gen.get("seed", 0)))
-        write_sequence(scene, root, int(gen.get("frames", 400)), Camera().scaled(float(gen.get("scale", 0.5))),
+        write_sequence(scene, tmp, int(gen.get("frames", 400)), Camera().scaled(float(gen.get("scale", 0.5))),
                        progress=bool(cfg.get("progress", True)))
-        extract_references(scene, root / "refs", list(gen.get("refs", ["chair", "table", "sofa"])),
+        extract_references(scene, tmp / "refs", list(gen.get("refs", ["chair", "table", "sofa"])),
                            seed=int(gen.get("seed", 0)))
+        try:
+            tmp.rename(root)
+        except OSError:                      # another run finished first: keep its copy
+            shutil.rmtree(tmp, ignore_errors=True)
         return root
     raise InputError(root, "no sequence here (expected traj.txt + results/ in Replica layout, or trajectory.log); "
                            f"set dataset_root= and scene_id=, or scene_id= one of {list(SYNTHETIC_SCENES)} "

@@ -53,6 +53,13 @@ class Outcome:
         return max(self.attempts, key=lambda a: (a.passed, a.score.fitness, -a.score.inlier_rmse))
 
 
+def _settings(registrar) -> str:
+    """A registrar's identity apart from its voxel size (public attributes only)."""
+    skip = {"voxel_size", "icp_fine_voxel"}
+    items = sorted((k, repr(v)) for k, v in vars(registrar).items() if not k.startswith("_") and k not in skip)
+    return f"{type(registrar).__name__}:{items}"
+
+
 def attempt_seed(base_seed: int, *keys: int) -> int:
     """A 31-bit seed derived from the config seed and the attempt's coordinates."""
     return int(np.random.SeedSequence([int(base_seed) & 0xFFFFFFFF, *[int(k) for k in keys]]).generate_state(1)[0] % (2**31 - 1))
@@ -102,9 +109,10 @@ class Strategy:
             plan = [(r, float(np.clip(round(v * extent, 4), self.min_voxel, self.max_voxel))) for r, v in plan]
         out, seen = [], set()
         for r, v in plan:
-            if (r.name, v) in seen:       # clipping can make two entries equal
+            key = (_settings(r), v)       # clipping can make two voxels of one registrar family equal
+            if key in seen:
                 continue
-            seen.add((r.name, v))
+            seen.add(key)
             out.append(r if v == r.voxel_size else r.with_voxel_size(v))
         return out
 

@@ -107,8 +107,9 @@ def install_hooks(module) -> StageHook:
 
         @functools.wraps(original_captions)
         def consolidate_captions(*args, **kwargs):
+            caller = sys._getframe(1).f_locals
+            hook.begin(caller.get("cfg"))          # a new multirun job resets the state first
             if not hook.ran:
-                caller = sys._getframe(1).f_locals
                 hook.run_once(caller.get("objects"), caller.get("cfg"), caller.get("clip_model"),
                               caller.get("clip_tokenizer"), trigger="consolidate_captions")
             return original_captions(*args, **kwargs)

@@ -103,9 +103,11 @@ def test_rerun_only_does_what_changed(grid):
     assert {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")} == maps
     assert {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")} == refined
     # a changed refine setting refines again, from the cached map
+    results = set((grid / "results").glob("*.json"))
     run_sweep(grid, "stride=8", "method=fpfh_0.10", "refine.strategy.fitness_threshold=0.8")
     now = set((grid / "refined").glob("*.pkl.gz"))
     assert len(now - set(refined)) == 1
+    assert len(set((grid / "results").glob("*.json")) - results) == 1        # a new row, the old one kept
     assert {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")} == maps
 
 
@@ -113,7 +115,7 @@ def test_joblib_launcher_runs_the_jobs_in_parallel_processes(grid):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     p = run_sweep(grid, "stride=4,8", "method=baseline", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
     assert "Joblib" in p.stdout + p.stderr
-    assert len(list((grid / "results").glob("*baseline.json"))) == 2
+    assert len(list((grid / "results").glob("*__baseline__*.json"))) == 2
 
 
 def test_aggregate_writes_tables_and_figures(grid, tmp_path):
@@ -128,8 +130,11 @@ def test_aggregate_writes_tables_and_figures(grid, tmp_path):
     with open(out / "table2.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 6 and all(float(r["giou"]) >= 0 for r in rows)
-    results = {(json.loads(f.read_text())["stride"], json.loads(f.read_text())["method"]): json.loads(f.read_text())
-               for f in (grid / "results").glob("*.json")}
+    assert "several configurations; using the latest" in p.stderr       # fpfh_0.10 stride 8 was rerun at 0.8
+    results = {}
+    for f in sorted((grid / "results").glob("*.json"), key=lambda f: f.stat().st_mtime):
+        r = json.loads(f.read_text())
+        results[(r["stride"], r["method"])] = r                            # the latest per cell
     for r in rows:           # the table holds the jobs' numbers, not something else
         assert abs(float(r["miou"]) - results[(int(r["stride"]), r["method"])]["miou"]) < 1e-9
     assert (out / "fig8_room0_like.png").stat().st_size > 10_000

@@ -115,3 +115,14 @@ def test_benchmark_workload_has_its_references_and_truth(tmp_path):
         placed = (np.asarray(t["T_map_ref"])[:3, :3] @ refs[t["ref_id"]].points.T).T + np.asarray(t["T_map_ref"])[:3, 3]
         d, _ = cKDTree(placed).query(objects[t["object_index"]]["pcd_np"])
         assert np.median(d) < 0.02
+
+
+def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, tmp_path):
+    cache = tmp_path / "features"
+    first = run(example_dir, [f"cache_dir={cache}"], embedder)
+    entries = sorted(cache.iterdir())
+    entries[0].write_bytes(b"PK\x03\x04 half a file")            # a truncated copy
+    entries[1].write_bytes(b"")
+    again = run(example_dir, [f"cache_dir={cache}"], embedder)
+    assert signature(again) == signature(first)
+    assert entries[0].stat().st_size > 100 and entries[1].stat().st_size > 100   # replaced

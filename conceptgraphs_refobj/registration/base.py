@@ -122,7 +122,8 @@ class Scorer:
                 spacing = point_spacing(reference)
                 return {"spacing": np.array(spacing), "normals": estimate_normals(reference, spacing)}
 
-            arrays = cached(disk, reference, "scorer", {"normals_radius": "4 spacing", "max_nn": 30}, compute)
+            arrays = cached(disk, reference, "scorer", {"normals_radius": "4 spacing", "max_nn": 30}, compute,
+                            required=("spacing", "normals"))
             spacing, normals = float(arrays["spacing"]), arrays["normals"]
             rng = np.random.default_rng(0)
             sub = reference if len(reference) <= self.coverage_points else \

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +42,7 @@ class DiskCache:
     def path(self, key: str, kind: str) -> Path:
         return self.root / f"{kind}-{key}.npz"
 
-    def get(self, key: str, kind: str) -> dict | None:
+    def get(self, key: str, kind: str, required: tuple[str, ...] = ()) -> dict | None:
         p = self.path(key, kind)
         if not p.exists():
             self.misses += 1
@@ -49,7 +50,10 @@ class DiskCache:
         try:
             with np.load(p, allow_pickle=False) as z:
                 out = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError) as exc:
+            missing = [k for k in required if k not in out]
+            if missing:
+                raise KeyError(f"arrays {missing} missing")
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
             log.warning("cache entry %s unreadable (%s): recomputing", p, exc)
             self.misses += 1
             return None
@@ -62,12 +66,14 @@ class DiskCache:
             np.savez(fh, **arrays)
 
 
-def cached(disk: "DiskCache | None", points: np.ndarray, kind: str, params: dict, compute) -> dict:
-    """`compute()` -> dict of arrays, memoised on disk when `disk` is given."""
+def cached(disk: "DiskCache | None", points: np.ndarray, kind: str, params: dict, compute,
+           required: tuple[str, ...] = ()) -> dict:
+    """`compute()` -> dict of arrays, memoised on disk when `disk` is given; an entry lacking one
+    of the `required` arrays (or unreadable) is recomputed and replaced."""
     if disk is None:
         return compute()
     key = cache_key(points, kind, params)
-    hit = disk.get(key, kind)
+    hit = disk.get(key, kind, required)
     if hit is not None:
         return hit
     arrays = compute()

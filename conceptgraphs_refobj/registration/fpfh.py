@@ -114,7 +114,7 @@ class FPFHRegistrar:
         from .cache import cache_key
 
         key = cache_key(points, "fpfh", self._params())
-        hit = disk.get(key, "fpfh")
+        hit = disk.get(key, "fpfh", ("points", "normals", "features"))
         if hit is not None:
             pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(hit["points"]))
             pcd.normals = o3d.utility.Vector3dVector(hit["normals"])

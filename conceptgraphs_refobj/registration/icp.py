@@ -38,7 +38,7 @@ def fixed_cloud(points: np.ndarray, voxel: float, normals_radius: float, disk=No
         return {"points": np.asarray(pcd.points), "normals": np.asarray(pcd.normals)}
 
     arrays = cached(disk, points, "icp", {"voxel": round(voxel, 6), "normals_radius": round(normals_radius, 6),
-                                          "max_nn": 30}, compute)
+                                          "max_nn": 30}, compute, required=("points", "normals"))
     pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(arrays["points"]))
     pcd.normals = o3d.utility.Vector3dVector(arrays["normals"])
     return pcd
