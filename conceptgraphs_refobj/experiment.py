@@ -20,9 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -67,20 +65,10 @@ def scene_dir(cfg: DictConfig, work: Path) -> tuple[Path, str]:
     out = work / "scenes" / key
     if (out / "traj.txt").exists() and (out / "refs" / "refs.yaml").exists():
         return out, key
-    from .synth.render import Camera
-    from .synth.replica import extract_references, write_sequence
-    from .synth.scene import build_scene
+    from .synth.replica import render_scene
 
     log.info("rendering %s into %s", key, out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=out.parent))
-    scene = build_scene(name, seed=int(cfg.seed))
-    write_sequence(scene, tmp, int(cfg.frames), Camera().scaled(float(cfg.scale)), progress=bool(cfg.progress))
-    extract_references(scene, tmp / "refs", ["chair", "table", "sofa"], seed=int(cfg.seed))
-    try:
-        tmp.rename(out)                   # atomic; a parallel job that won the race keeps its copy
-    except OSError:
-        shutil.rmtree(tmp, ignore_errors=True)
+    render_scene(name, out, int(cfg.frames), float(cfg.scale), seed=int(cfg.seed), progress=bool(cfg.progress))
     return out, key
 
 

@@ -62,27 +62,13 @@ def ensure_dataset(cfg: DictConfig) -> Path:
         raise InputError(root, "looks like an interrupted render (no refs/refs.yaml): delete the folder "
                                "and run again to render it afresh")
     if synthetic:
-        from .synth.render import Camera
-        from .synth.replica import extract_references, write_sequence
-        from .synth.scene import build_scene
+        from .synth.replica import render_scene
 
         log.info("%s is missing: rendering the synthetic scene '%s' there (%d frames, scale %s)",
                  root, cfg.scene_id, int(gen.get("frames", 400)), gen.get("scale", 0.5))
-        import shutil
-        import tempfile
-
-        root.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", dir=root.parent))  # rendered aside, then renamed
-        scene = build_scene(str(cfg.scene_id), seed=int(gen.get("seed", 0)))
-        write_sequence(scene, tmp, int(gen.get("frames", 400)), Camera().scaled(float(gen.get("scale", 0.5))),
-                       progress=bool(cfg.get("progress", True)))
-        extract_references(scene, tmp / "refs", list(gen.get("refs", ["chair", "table", "sofa"])),
-                           seed=int(gen.get("seed", 0)))
-        try:
-            tmp.rename(root)
-        except OSError:                      # another run finished first: keep its copy
-            shutil.rmtree(tmp, ignore_errors=True)
-        return root
+        return render_scene(str(cfg.scene_id), root, int(gen.get("frames", 400)), float(gen.get("scale", 0.5)),
+                            seed=int(gen.get("seed", 0)), refs=list(gen.get("refs", ["chair", "table", "sofa"])),
+                            progress=bool(cfg.get("progress", True)))
     raise InputError(root, "no sequence here (expected traj.txt + results/ in Replica layout, or trajectory.log); "
                            f"set dataset_root= and scene_id=, or scene_id= one of {list(SYNTHETIC_SCENES)} "
                            "to render the embedded scene")

@@ -115,6 +115,7 @@ class RefineStage:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = int(workers)
         self._outcomes: dict = {}
+        self._extents: dict[str, float] = {}   # largest extent per reference (points digest)
         self.embedder = embedder
         self.matcher = matcher
         self.registrars = list(registrars)
@@ -200,11 +201,10 @@ class RefineStage:
     def _extent(self, ref: Reference) -> float:
         from .geometry import pca_extents, points_digest
 
-        cache = self.__dict__.setdefault("_extents", {})
         key = points_digest(ref.points)
-        if key not in cache:
-            cache[key] = float(pca_extents(ref.points)[0])
-        return cache[key]
+        if key not in self._extents:
+            self._extents[key] = float(pca_extents(ref.points)[0])
+        return self._extents[key]
 
     # ------------------------------------------------------------------------------
     @staticmethod

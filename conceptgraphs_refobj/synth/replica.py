@@ -80,6 +80,29 @@ def extract_references(scene: Scene, out: Path, classes=(), seed: int = 0, ids=(
     return truth
 
 
+def render_scene(name: str, out: Path, frames: int, scale: float, seed: int = 0,
+                 refs=("chair", "table", "sofa"), progress: bool = True) -> Path:
+    """Render a synthetic scene and its references into `out`, atomically: written into a
+    temporary folder beside it, then renamed (a parallel run that finished first keeps its copy)."""
+    import shutil
+    import tempfile
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        scene = build_scene(name, seed=int(seed))
+        write_sequence(scene, tmp, int(frames), Camera().scaled(float(scale)), progress=progress)
+        extract_references(scene, tmp / "refs", list(refs), seed=int(seed))
+        tmp.rename(out)
+    except OSError:
+        if not (out / "refs" / "refs.yaml").exists():
+            raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
 def _rigid_from_points(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """The rigid transform taking points A onto B (Kabsch)."""
     ca, cb = A.mean(0), B.mean(0)
