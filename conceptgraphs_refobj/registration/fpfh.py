@@ -1,4 +1,5 @@
-"""FPFH features + RANSAC global registration + coarse-to-fine ICP (Open3D).
+"""FPFH features (Open3D) + RANSAC global registration (`ransac.py`: Open3D's recipe, but
+deterministic for a seed) + coarse-to-fine ICP (Open3D).
 
 Internally the *observed* cloud is aligned onto the *reference*: every observed
 point has a true counterpart on a complete model, while most of the model has
@@ -16,6 +17,8 @@ import open3d as o3d
 from ..geometry import points_digest
 from .base import RegistrationResult
 from .icp import refine_icp
+from .ransac import Target
+from .ransac import ransac as run_ransac
 
 reg = o3d.pipelines.registration
 
@@ -33,7 +36,7 @@ class FPFHRegistrar:
     def __init__(self, voxel_size: float = 0.02, normal_radius_factor: float = 2.0,
                  feature_radius_factor: float = 5.0, max_nn_normal: int = 30,
                  max_nn_feature: int = 100, ransac_distance_factor: float = 1.5,
-                 ransac_max_iteration: int = 100000, ransac_confidence: float = 0.999,
+                 ransac_max_iteration: int = 30000, ransac_confidence: float = 0.999,
                  edge_length_threshold: float = 0.9, mutual_filter: bool = False,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30,
                  min_points: int = 20, cache: bool = True, cache_dir: str | None = None,
@@ -148,6 +151,14 @@ class FPFHRegistrar:
             self._observed[key] = self._features(points)
         return self._observed[key]
 
+    @staticmethod
+    def _ransac_target(entry: dict, fkey, ref_pcd, ref_fpfh, dist: float) -> Target:
+        """The reference's RANSAC side (KD-trees, distance field), built once per voxel."""
+        key = ("ransac", fkey, round(dist, 9))
+        if key not in entry:
+            entry[key] = Target(np.asarray(ref_pcd.points), dist, np.asarray(ref_fpfh.data).T)
+        return entry[key]
+
     # -- registration ---------------------------------------------------------------
     def register(self, source: np.ndarray, target: np.ndarray, *, init: np.ndarray | None = None,
                  seed: int = 0) -> RegistrationResult:
@@ -161,18 +172,12 @@ class FPFHRegistrar:
             if len(obs_pcd.points) < self.min_points or len(ref_pcd.points) < self.min_points:
                 return RegistrationResult(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0,
                                           self.name, v, {"reason": f"fewer than {self.min_points} points at voxel {v:g} m"})
-            o3d.utility.random.seed(int(seed) % (2**31 - 1))
             dist = self.ransac_distance_factor * v
-            ransac = reg.registration_ransac_based_on_feature_matching(
-                source=obs_pcd, target=ref_pcd, source_feature=obs_fpfh, target_feature=ref_fpfh,
-                mutual_filter=self.mutual_filter, max_correspondence_distance=dist,
-                estimation_method=reg.TransformationEstimationPointToPoint(with_scaling=False),
-                ransac_n=3,
-                checkers=[reg.CorrespondenceCheckerBasedOnEdgeLength(similarity_threshold=self.edge_length_threshold),
-                          reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=dist)],
-                criteria=reg.RANSACConvergenceCriteria(max_iteration=self.ransac_max_iteration,
-                                                       confidence=self.ransac_confidence),
-            )
+            prepared = self._ransac_target(entry, fkey, ref_pcd, ref_fpfh, dist)
+            corr = prepared.correspondences(np.asarray(obs_fpfh.data).T, mutual=self.mutual_filter)
+            ransac = run_ransac(np.asarray(obs_pcd.points), prepared, corr, dist, seed,
+                                max_iteration=self.ransac_max_iteration, confidence=self.ransac_confidence,
+                                edge_similarity=self.edge_length_threshold)
             T_ref_obs = np.asarray(ransac.transformation)
             ransac_fitness = float(ransac.fitness)
         else:

@@ -6,7 +6,7 @@ feature_radius_factor: 5.0
 max_nn_normal: 30
 max_nn_feature: 100
 ransac_distance_factor: 1.5
-ransac_max_iteration: 100000
+ransac_max_iteration: 30000 
 ransac_confidence: 0.999      # < 1: RANSAC stops early once this confident
 edge_length_threshold: 0.9
 mutual_filter: false          # mutual NN filtering lost correct matches on thin-walled meshes

@@ -15,14 +15,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 from ...geometry import points_digest
 from ..base import RegistrationResult
 from ..icp import refine_icp
+from ..ransac import ransac as run_ransac
 from .neighbors import cloud_pyramid, grid_subsample, stack_pyramids
-
-reg = o3d.pipelines.registration
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small_refobj.pt"
 
@@ -193,19 +191,9 @@ class PredatorRegistrar:
             # a few mutual matches have few distinct triplets: drawing each ~5 times is enough
             n = len(corr)
             iterations = int(min(self.ransac_max_iteration, max(1000, 5 * n * (n - 1) * (n - 2) // 6)))
-            obs_pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(obs["metric"]))
-            ref_pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(ref["metric"]))
-            o3d.utility.random.seed(int(seed) % (2**31 - 1))
             dist = self.ransac_distance_factor * v
-            ransac = reg.registration_ransac_based_on_correspondence(
-                source=obs_pcd, target=ref_pcd, corres=o3d.utility.Vector2iVector(corr.astype(np.int32)),
-                max_correspondence_distance=dist,
-                estimation_method=reg.TransformationEstimationPointToPoint(with_scaling=False),
-                ransac_n=3,
-                checkers=[reg.CorrespondenceCheckerBasedOnEdgeLength(similarity_threshold=self.edge_length_threshold),
-                          reg.CorrespondenceCheckerBasedOnDistance(distance_threshold=dist)],
-                criteria=reg.RANSACConvergenceCriteria(max_iteration=iterations, confidence=self.ransac_confidence),
-            )
+            ransac = run_ransac(obs["metric"], ref["metric"], corr, dist, seed, max_iteration=iterations,
+                                confidence=self.ransac_confidence, edge_similarity=self.edge_length_threshold)
             T_ref_obs = np.asarray(ransac.transformation)
             info = {"ransac_fitness": float(ransac.fitness), "correspondences": int(len(corr))}
         else:
