@@ -95,6 +95,19 @@ def build_scorer(node: DictConfig):
     return Scorer(**kw)
 
 
+def build_verifier(node: DictConfig, strategy):
+    """The acceptance rules: `verify` node, plus the strategy's acceptance mode and paper bar."""
+    from .verify import Verifier
+
+    kw = OmegaConf.to_container(node.get("verify", {}) or {}, resolve=True)
+    clash = {"mode", "fitness_threshold", "min_coverage"} & set(kw)
+    if clash:
+        raise ConfigError(f"verify.{sorted(clash)[0]} is set in the strategy node (strategy.acceptance, "
+                          "strategy.fitness_threshold, strategy.min_coverage)")
+    return Verifier(mode=strategy.acceptance, fitness_threshold=strategy.fitness_threshold,
+                    min_coverage=strategy.min_coverage, **kw)
+
+
 def build_stage(node: DictConfig, embedder=None):
     """The whole RefineStage; `embedder` lets a host hand over its already-loaded CLIP."""
     from hydra.errors import InstantiationException
@@ -102,14 +115,15 @@ def build_stage(node: DictConfig, embedder=None):
     from .stage import RefineStage
 
     try:
+        strategy = build_strategy(node)
         return RefineStage(
             embedder=embedder if embedder is not None else build_embedder(node),
             matcher=build_matcher(node),
             registrars=build_registrars(node),
-            strategy=build_strategy(node),
+            strategy=strategy,
             scorer=build_scorer(node),
+            verifier=build_verifier(node, strategy),
             seed=int(node.get("seed", 0)),
-            collision_max=float(node.get("collision_max", 0.2)),
             duplicate_max=float(node.get("duplicate_max", 0.5)),
             output_voxel_size=node.get("output_voxel_size"),
             progress=bool(node.get("progress", True)),

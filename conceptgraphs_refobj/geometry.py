@@ -17,11 +17,41 @@ def as_points(array, name: str = "points") -> np.ndarray:
     return pts
 
 
+_MEMO: dict[int, tuple] | None = None
+
+
 def points_digest(points: np.ndarray) -> str:
-    """A short content hash of an array (cache key for per-cloud preprocessing)."""
+    """A short content hash of an array (cache key for per-cloud preprocessing).
+
+    Inside `digest_memo()` (a stage run, which never mutates its inputs) the digest of an
+    array object is remembered: the stage asks for the same 50k-point models thousands of times."""
     import hashlib
 
-    return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=12).hexdigest()
+    arr = np.asarray(points)
+    if _MEMO is not None:
+        hit = _MEMO.get(id(arr))
+        if hit is not None and hit[0] is arr:
+            return hit[1]
+    digest = hashlib.blake2b(np.ascontiguousarray(arr).tobytes(), digest_size=12).hexdigest()
+    if _MEMO is not None:
+        _MEMO[id(arr)] = (arr, digest)
+    return digest
+
+
+class digest_memo:
+    """Context manager: remember `points_digest` per array object until exit."""
+
+    def __enter__(self):
+        global _MEMO
+        self._outer = _MEMO
+        if _MEMO is None:
+            _MEMO = {}
+        return self
+
+    def __exit__(self, *exc):
+        global _MEMO
+        _MEMO = self._outer
+        return False
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:

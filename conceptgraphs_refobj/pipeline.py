@@ -143,7 +143,13 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
             "SentenceEmbedder") else None                     # one text model in memory, not two
         stage = build_stage(node, embedder=shared)
         library = load_stage_library(node, _refs_dir(node, root))
-        report = stage.run(mapfile.scene_objects(), library, map_voxel=float(cfg.downsample_voxel_size))
+        views = None
+        if stage.verifier.mode == "adaptive":     # the frames just mapped tell which space is empty
+            from .context import Views
+
+            views = Views.from_sequence(seq)
+        report = stage.run(mapfile.scene_objects(), library, map_voxel=float(cfg.downsample_voxel_size),
+                           views=views)
         before = mapfile
         mapfile = apply_report(mapfile, report)
         run.report, run.library = report, library

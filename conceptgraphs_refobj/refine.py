@@ -53,7 +53,14 @@ def run(cfg: DictConfig) -> dict:
         return {}
     stage = build_stage(cfg)
     voxel = mapfile.voxel_size(float(cfg.get("fallback_voxel_size", 0.01)))
-    report = stage.run(mapfile.scene_objects(), library, map_voxel=voxel)
+    views = None
+    if cfg.get("dataset"):
+        from .context import Views
+        from .io.sequence import load_sequence
+
+        views = Views.from_sequence(load_sequence(_path(cfg, "dataset")))
+        log.info("free-space check against %d frames of %s", len(views), cfg.dataset)
+    report = stage.run(mapfile.scene_objects(), library, map_voxel=voxel, views=views)
     refined = apply_report(mapfile, report)
     save_map(refined, out_path)
     print_summary(report, library)

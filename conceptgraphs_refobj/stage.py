@@ -1,12 +1,17 @@
 """RefineStage: the in-memory orchestrator that the CLI driver and the host pipeline both call.
 
-match (semantic + size) -> registration attempts (strategy) -> verification
-(fitness, coverage, collisions with other objects, duplicates) -> placements.
+    match (semantic ranking + size gate)
+      -> a first look at every candidate pair (one registration)
+      -> the full attempt schedule on every pair the first look did not rule out
+      -> per pair: the best plausible hypothesis, and whether a different pose rivals it
+      -> per reference: how well it explains its best match (exact or approximate model)
+      -> one global assignment: the best explanations first; an object holds one reference,
+         a reference may sit on several objects (copies); duplicates of a placement lose.
 
 The stage never mutates its inputs: it returns a `RefineReport` holding every
 accepted placement (with the resampled, placed reference cloud) and every
 rejection with its reason. Applying the report to a map is the caller's job
-(`io.mapfile.apply_report` for saved maps).
+(`io.mapfile.apply_report` for saved maps). `verify.py` states the rules.
 """
 
 from __future__ import annotations
@@ -18,12 +23,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import transform_points, voxel_downsample
+from .context import SceneContext
+from .geometry import digest_memo, rotation_angle_deg, transform_points, voxel_downsample
 from .io.mapfile import SceneObject
 from .io.references import Reference, ReferenceLibrary
 from .match import Matcher, MatchResult
 from .registration.base import Scorer
 from .strategy import Outcome, Strategy
+from .verify import Verifier
 
 log = logging.getLogger(__name__)
 
@@ -42,10 +49,13 @@ class Decision:
     fitness: float | None = None
     inlier_rmse: float | None = None
     coverage: float | None = None
+    quality: float | None = None
+    evidence: dict | None = None
     registrar: str | None = None
     voxel_size: float | None = None
     attempts: int = 0
     runtime_s: float = 0.0
+    copy: bool = False                 # a second object of a reference already placed (copies)
     points: np.ndarray | None = None   # placed reference, resampled at the map's voxel
     colors: np.ndarray | None = None
     _tree: cKDTree | None = field(default=None, repr=False, compare=False)
@@ -68,6 +78,8 @@ class Decision:
             "voxel_size": None if self.voxel_size is None else float(self.voxel_size),
             "attempts": int(self.attempts),
             "coverage": None if self.coverage is None else float(self.coverage),
+            "quality": None if self.quality is None else float(self.quality),
+            "evidence": self.evidence,
             "similarity": float(self.similarity),
             "description": self.ref.description,
             "affordances": list(self.ref.affordances),
@@ -85,6 +97,7 @@ class RefineReport:
     match: MatchResult | None = None
     runtime_s: float = 0.0
     skipped_objects: list[tuple[int, str]] = field(default_factory=list)
+    full_pairs: int = 0        # pairs that got the full attempt schedule (the rest: the first look only)
 
     @property
     def placements(self) -> list[Decision]:
@@ -106,7 +119,7 @@ class RefineReport:
 
 class RefineStage:
     def __init__(self, embedder, matcher: Matcher, registrars: list, strategy: Strategy,
-                 scorer: Scorer, seed: int = 0, collision_max: float = 0.2,
+                 scorer: Scorer, verifier: Verifier | None = None, seed: int = 0,
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
                  progress: bool = True, workers: int = 1):
         if not registrars:
@@ -114,163 +127,243 @@ class RefineStage:
         if int(workers) < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = int(workers)
-        self._outcomes: dict = {}
-        self._extents: dict[str, float] = {}   # largest extent per reference (points digest)
         self.embedder = embedder
         self.matcher = matcher
         self.registrars = list(registrars)
         self.strategy = strategy
         self.scorer = scorer
+        self.verifier = verifier or Verifier(mode=strategy.acceptance, fitness_threshold=strategy.fitness_threshold,
+                                             min_coverage=strategy.min_coverage)
         self.seed = int(seed)
-        self.collision_max = float(collision_max)
         self.duplicate_max = float(duplicate_max)
         self.output_voxel_size = output_voxel_size
         self.progress = progress
 
     # ------------------------------------------------------------------------------
     def run(self, objects: list[SceneObject], library: ReferenceLibrary | list[Reference],
-            map_voxel: float = 0.01) -> RefineReport:
+            map_voxel: float = 0.01, views=None) -> RefineReport:
+        """`views`: optional `context.Views` (depth + poses) for the free-space check."""
+        with digest_memo():
+            return self._run(objects, library, map_voxel, views)
+
+    def _run(self, objects, library, map_voxel, views) -> RefineReport:
         t0 = time.perf_counter()
         refs = list(library)
         voxel = float(self.output_voxel_size or map_voxel)
         match = self.matcher.match(objects, refs, self.embedder)
         report = RefineReport(rule=match.rule, match=match,
                               skipped_objects=[(o.index, o.skip_reason) for o in objects if not o.usable])
+        context = SceneContext(objects, voxel, views) if self.verifier.mode == "adaptive" else \
+            SceneContext(objects, voxel)
         labels = [r.label.strip().lower() for r in refs]
-        same_label_objects: dict[str, set[int]] = {}
+        same_label: dict[str, set[int]] = {}
         for c in match.candidates:
-            same_label_objects.setdefault(labels[c.ref_index], set()).add(c.object_index)
-        owners, tree = self._scene_index(objects)
-        pairs = sorted(match.candidates, key=lambda c: (-c.similarity, c.ref_index, c.object_index))
-        placed_by_object: dict[int, Decision] = {}
-        # registration outcomes are pure functions of (pair, seed): with workers they are all
-        # computed up front in parallel, then every decision is taken in the same order as
-        # with one worker, so the map does not depend on the worker count
-        self._outcomes = self._parallel_outcomes(pairs, refs, objects) if self.workers > 1 and len(pairs) > 1 else {}
-        iterator = pairs
-        if self.progress and pairs:
-            from tqdm import tqdm
-
-            iterator = tqdm(pairs, desc="registering", unit="pair", leave=False)
-        for cand in iterator:
-            ref, obj = refs[cand.ref_index], objects[cand.object_index]
-            if cand.object_index in placed_by_object:
-                holder = placed_by_object[cand.object_index].ref.id
-                report.decisions.append(Decision(obj.index, obj.object_id, ref, cand.similarity, False,
-                                                 reason=f"object already holds reference '{holder}'"))
-                continue
-            decision = self._register_pair(cand, ref, obj, voxel, owners, tree,
-                                           same_label_objects.get(labels[cand.ref_index], set()),
-                                           report.placements)
-            report.decisions.append(decision)
-            if decision.accepted:
-                placed_by_object[cand.object_index] = decision
+            same_label.setdefault(labels[c.ref_index], set()).add(c.object_index)
+        pairs = sorted(match.candidates, key=lambda c: (c.ref_index, c.object_index))
+        jobs = {(c.ref_index, c.object_index): (refs[c.ref_index], objects[c.object_index],
+                                                same_label.get(labels[c.ref_index], set())) for c in pairs}
+        payload = {"strategy": self.strategy, "registrars": self.registrars, "scorer": self.scorer,
+                   "verifier": self.verifier, "context": context, "seed": self.seed}
+        keys = list(jobs)
+        if self.strategy.screen and self.strategy.mode == "best_of" and self.verifier.mode == "adaptive":
+            first = self._compute(payload, jobs, keys, budget=1, desc="first look")
+            full_keys = self._promising(first, jobs)
+            log.info("first look at %d pair(s); the full schedule for %d", len(keys), len(full_keys))
+        else:
+            first, full_keys = {}, keys
+        outcomes = dict(first)
+        outcomes.update(self._compute(payload, jobs, full_keys, budget=None, desc="registering", resume=first))
+        sims = {(c.ref_index, c.object_index): c.similarity for c in match.candidates}
+        report.full_pairs = len(full_keys)
+        report.decisions = self._decide(outcomes, jobs, sims, context, voxel, set(full_keys))
         matched = {c.ref_index for c in match.candidates}
         report.unmatched_refs = [r for i, r in enumerate(refs) if i not in matched]
         report.runtime_s = time.perf_counter() - t0
         return report
 
-    def _parallel_outcomes(self, pairs, refs, objects) -> dict:
-        """Outcome per (ref_index, object_index), from `workers` processes (spawned: Open3D
-        holds the GIL, so threads would not run in parallel, and fork is unsafe with OpenMP)."""
+    # -- computing outcomes -------------------------------------------------------------
+    def _compute(self, payload: dict, jobs: dict, keys: list, budget, desc: str, resume=None) -> dict:
+        """Outcome per (ref_index, object_index). Outcomes are pure functions of (pair, seed),
+        so `workers` processes compute them in any order and the map does not change."""
+        if not keys:
+            return {}
+        resume = resume or {}
+        if self.workers > 1 and len(keys) > 1:
+            return self._parallel(payload, jobs, keys, budget, resume)
+        iterator = keys
+        if self.progress and len(keys) > 1:
+            from tqdm import tqdm
+
+            iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
+        return {k: _pair_outcome(payload, k, *jobs[k], budget, resume.get(k)) for k in iterator}
+
+    def _parallel(self, payload: dict, jobs: dict, keys: list, budget, resume: dict) -> dict:
+        """Worker processes (spawned: Open3D holds the GIL, so threads would not run in
+        parallel, and fork is unsafe with OpenMP)."""
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
-
-        ref_ids = sorted({c.ref_index for c in pairs})
-        obj_ids = sorted({c.object_index for c in pairs})
-        payload = {"registrars": self.registrars, "strategy": self.strategy, "scorer": self.scorer,
-                   "seed": self.seed, "refs": {i: refs[i].points for i in ref_ids},
-                   "objects": {j: objects[j].points for j in obj_ids},
-                   "extents": {i: self._extent(refs[i]) for i in ref_ids}}
-        # biggest observations first, so the pool does not end on one long pair
-        order = sorted(pairs, key=lambda c: -len(objects[c.object_index].points))
-        keys = [(c.ref_index, c.object_index) for c in order]
         from concurrent.futures.process import BrokenProcessPool
 
+        data = {**payload, "jobs": {k: jobs[k] for k in keys}, "resume": {k: resume[k] for k in keys if k in resume}}
+        # biggest observations first, so the pool does not end on one long pair
+        order = sorted(keys, key=lambda k: -len(jobs[k][1].points))
         try:
-            with ProcessPoolExecutor(max_workers=min(self.workers, len(keys)), mp_context=mp.get_context("spawn"),
-                                     initializer=_worker_init, initargs=(payload,)) as pool:
-                results = list(pool.map(_worker_pair, keys, chunksize=1))
+            with ProcessPoolExecutor(max_workers=min(self.workers, len(order)), mp_context=mp.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(data,)) as pool:
+                results = list(pool.map(_worker_pair, order, [budget] * len(order), chunksize=1))
         except BrokenProcessPool as exc:
             raise RuntimeError(
                 f"a registration worker process died ({exc}); with workers > 1 a script that runs the stage "
                 "must guard its entry point with `if __name__ == \"__main__\":` (Python's spawn start method "
                 "imports the main module in every worker), or use workers=1") from exc
-        return dict(zip(keys, results))
+        return dict(zip(order, results))
 
-    def _extent(self, ref: Reference) -> float:
-        from .geometry import pca_extents, points_digest
+    def _promising(self, first: dict, jobs: dict) -> list:
+        """Pairs worth the full schedule after the first look: all but those that failed for a
+        reason no other pose changes (the observation is far too small a part of the model:
+        coverage under half the minimum). One RANSAC draw proves nothing about the pose itself,
+        so a poor first pose never prunes a pair."""
+        keep = []
+        for (ri, oi), out in first.items():
+            c = out.chosen
+            if c is None or c.score.threshold == 0:
+                keep.append((ri, oi))       # no registration possible at the first voxel: try the others
+                continue
+            if c.score.coverage < self.verifier.min_coverage * 0.5:
+                continue
+            keep.append((ri, oi))
+        return sorted(keep)
 
-        key = points_digest(ref.points)
-        if key not in self._extents:
-            self._extents[key] = float(pca_extents(ref.points)[0])
-        return self._extents[key]
+    # -- deciding -----------------------------------------------------------------------
+    def _decide(self, outcomes: dict, jobs: dict, sims: dict, context, voxel: float, full: set) -> list[Decision]:
+        v = self.verifier
+        decisions: dict[tuple, Decision] = {}
+        plausible: list[tuple] = []
+        for key in sorted(outcomes):
+            ref, obj, _ = jobs[key]
+            out = outcomes[key]
+            d = Decision(obj.index, obj.object_id, ref, sims[key], False, attempts=len(out.attempts),
+                         runtime_s=sum(a.result.runtime_s for a in out.attempts))
+            decisions[key] = d
+            best = out.chosen
+            if best is None:
+                d.reason = "no registration attempt was made"
+                continue
+            d.T_map_ref = best.result.transformation
+            d.fitness, d.inlier_rmse, d.coverage = best.score.fitness, best.score.inlier_rmse, best.score.coverage
+            d.quality = best.score.quality
+            d.evidence = best.evidence.record() if best.evidence is not None else None
+            d.registrar, d.voxel_size = best.registrar, best.voxel_size
+            if not out.accepted:
+                d.reason = f"no plausible pose: best {best.reason}"
+                if key not in full:
+                    d.reason += " (first look only: no pose changes that)"
+                continue
 
-    # ------------------------------------------------------------------------------
-    @staticmethod
-    def _scene_index(objects):
-        """KD-tree over the points of every solid object; background (floor, walls) is exempt:
-        a model standing on the floor touches it without colliding."""
-        solid = [o for o in objects if o.usable and len(o.points) and not o.is_background]
-        if not solid:
-            return np.zeros(0, int), None
-        pts = [o.points for o in solid]
-        owners = np.concatenate([np.full(len(o.points), o.index) for o in solid])
-        return owners, cKDTree(np.concatenate(pts))
+            if v.mode == "adaptive" and v.ambiguous(best.evidence, out.rival.evidence if out.rival else None):
+                rv = out.rival
+                turn = rotation_angle_deg(best.result.transformation[:3, :3], rv.result.transformation[:3, :3])
+                d.reason = (f"ambiguous pose: a different pose (turned {turn:.0f} deg) explains it about as well "
+                            f"(quality {rv.score.quality:.2f} vs {best.score.quality:.2f})")
+                top = max(out.attempts, key=lambda a: a.score.quality)
+                if not top.passed and top.score.quality > best.score.quality:
+                    d.reason += f"; the best-fitting pose (quality {top.score.quality:.2f}) was refused: {top.reason}"
+                continue
+            plausible.append(key)
+        # rule 8: an exact reference does not also sit on look-alikes
+        best_q: dict[int, tuple[float, int]] = {}
+        for key, out in outcomes.items():
+            if out.accepted:
+                q = out.chosen.score.quality
+                if q > best_q.get(key[0], (-1.0, -1))[0]:
+                    best_q[key[0]] = (q, key[1])
+        ranked = []
+        for key in plausible:
+            q = outcomes[key].chosen.score.quality
+            bq, bo = best_q[key[0]]
+            if v.mode == "adaptive" and v.beyond_best(q, bq):
+                decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
+                                         f"reference explains object {bo} up to {1 - bq:.0%}")
+                continue
+            ranked.append(key)
+        accepted = self._assign(ranked, outcomes, jobs, decisions, context, voxel)
+        order = sorted(decisions, key=lambda k: (-decisions[k].similarity, k))
+        return [decisions[k] for k in order]
 
-    def _register_pair(self, cand, ref: Reference, obj: SceneObject, voxel, owners, tree,
-                       same_label: set[int], accepted: list[Decision]) -> Decision:
-        t0 = time.perf_counter()
-        thr = self.scorer.threshold(obj.points, ref.points)
-        outcome = self._outcomes.get((cand.ref_index, cand.object_index))
-        if outcome is None:
-            outcome = self.strategy.run(self.registrars, ref.points, obj.points, self.scorer,
-                                        self.seed, (cand.ref_index, cand.object_index), threshold=thr,
-                                        extent=self._extent(ref))
-        best = outcome.chosen
-        d = Decision(obj.index, obj.object_id, ref, cand.similarity, False, attempts=len(outcome.attempts))
-        if best is None:
-            d.reason = "no registration attempt was made"
-            d.runtime_s = time.perf_counter() - t0
-            return d
-        d.T_map_ref = best.result.transformation
-        d.fitness, d.inlier_rmse, d.coverage = best.score.fitness, best.score.inlier_rmse, best.score.coverage
-        d.registrar, d.voxel_size = best.registrar, best.voxel_size
-        if not outcome.accepted:
-            d.reason = f"no attempt passed: best {best.reason}"
-            d.runtime_s = time.perf_counter() - t0
-            return d
-        placed_full = transform_points(d.T_map_ref, ref.points)
-        points, colors = voxel_downsample(placed_full, voxel, ref.colors)
-        why = self._verify(points, obj, owners, tree, same_label, accepted, thr[0])
-        if why:
-            d.reason = why
-        else:
-            d.accepted = True
-            d.points = points
+    def _assign(self, ranked: list, outcomes: dict, jobs: dict, decisions: dict, context, voxel) -> list[Decision]:
+        """One global assignment of the plausible, unambiguous pairs `ranked`.
+
+        1. one-to-one first (each reference is one physical object unless the map shows
+           copies): the matching of references to objects that explains the most observed
+           points (Hungarian, weight = quality x observed points);
+        2. then copies: an object left over takes the reference that explains it best, if that
+           reference is already placed elsewhere (it passed rule 8 there: as good as its best);
+        3. in both rounds the best explanations are placed first, and a placement that
+           duplicates an earlier one (the same physical object: a fragment) is refused."""
+        from scipy.optimize import linear_sum_assignment
+
+        weight = {k: outcomes[k].chosen.score.quality * len(jobs[k][1].points) for k in ranked}
+        refs_ix = sorted({k[0] for k in ranked})
+        objs_ix = sorted({k[1] for k in ranked})
+        first: list = []
+        if ranked:
+            W = np.zeros((len(refs_ix), len(objs_ix)))
+            for (ri, oi) in ranked:
+                W[refs_ix.index(ri), objs_ix.index(oi)] = weight[(ri, oi)]
+            rows, cols = linear_sum_assignment(-W)
+            first = [(refs_ix[r], objs_ix[c]) for r, c in zip(rows, cols) if W[r, c] > 0]
+        holder: dict[int, Decision] = {}
+        accepted: list[Decision] = []
+
+        def place(key, copy: bool) -> None:
+            d = decisions[key]
+            ref, obj, _ = jobs[key]
+            points, colors = voxel_downsample(transform_points(d.T_map_ref, ref.points), voxel, ref.colors)
+            why = self._duplicate(points, accepted, self.scorer.model_extent(ref.points), voxel)
+            if why:
+                d.reason = why
+                return
+            d.accepted, d.points = True, points
             d.colors = colors if colors is not None else self._transfer_colors(points, obj)
-        d.runtime_s = time.perf_counter() - t0
-        return d
+            d.copy = copy
+            holder[obj.index] = d
+            accepted.append(d)
 
-    def _verify(self, placed, obj, owners, tree, same_label, accepted, thr) -> str:
-        if tree is not None and len(placed):
-            k = min(8, len(owners))
-            dist, idx = tree.query(placed, k=k, distance_upper_bound=thr)
-            dist, idx = dist.reshape(len(placed), k), idx.reshape(len(placed), k)
-            valid = np.isfinite(dist)
-            own = owners[np.where(valid, idx, 0)]
-            exclude = np.array(sorted(set(same_label) | {obj.index}))
-            foreign = valid & ~np.isin(own, exclude)
-            frac = float(foreign.any(axis=1).mean())
-            if frac > self.collision_max:
-                return (f"placed model collides with other map objects ({frac:.0%} of its points, "
-                        f"> {self.collision_max:.0%})")
+        for key in sorted(first, key=lambda k: (-weight[k], k)):
+            place(key, copy=False)
+        placed_refs = {d_key[0] for d_key in first if decisions[d_key].accepted}
+        rest = [k for k in ranked if k[1] not in holder and not decisions[k].accepted]
+        best_for: dict[int, tuple] = {}
+        for k in sorted(rest, key=lambda k: (-outcomes[k].chosen.score.quality, k)):
+            best_for.setdefault(k[1], k)
+        for key in sorted(best_for.values(), key=lambda k: (-weight[k], k)):
+            if key[0] in placed_refs and not decisions[key].reason:
+                place(key, copy=True)
+        for key in ranked:
+            d = decisions[key]
+            if d.accepted or d.reason:
+                continue
+            h = holder.get(key[1])
+            if h is not None:
+                d.reason = (f"object holds reference '{h.ref.id}', the better explanation in the assignment "
+                            f"(quality {h.quality:.2f} vs {d.quality:.2f})")
+            elif key[0] in placed_refs:
+                d.reason = "the reference explains another object better and this one not as a copy"
+            else:
+                d.reason = "the assignment placed this reference elsewhere or not at all"
+        return accepted
+
+    def _duplicate(self, placed: np.ndarray, accepted: list[Decision], extent: float, voxel: float) -> str:
+        """The same physical object as an accepted placement: more than `duplicate_max` of this
+        placement lies within a tenth of the model's size of it (so that two look-alike models
+        at one place count as one object, and two chairs side by side do not)."""
+        thr = max(0.1 * extent, 2.0 * voxel)
         for other in accepted:
             d, _ = other.tree().query(placed, k=1, distance_upper_bound=thr)
             frac = float(np.isfinite(d).mean())
             if frac > self.duplicate_max:
                 return (f"duplicates the placement of '{other.ref.id}' on object {other.object_index} "
-                        f"({frac:.0%} overlap)")
+                        f"({frac:.0%} overlap): the same physical object, explained better there")
         return ""
 
     @staticmethod
@@ -279,6 +372,15 @@ class RefineStage:
             return np.full((len(points), 3), 0.5)
         _, idx = cKDTree(obj.points).query(points, k=1)
         return obj.colors[idx]
+
+
+def _pair_outcome(w: dict, key: tuple[int, int], ref: Reference, obj: SceneObject, same: set[int],
+                  budget, resume: Outcome | None = None) -> Outcome:
+    with digest_memo():
+        judge = w["verifier"].judge(w["scorer"], ref.points, obj.points, w["context"], obj.index,
+                                    exempt=same, supported=ref.supported, up=ref.up)
+        return w["strategy"].run(w["registrars"], ref.points, obj.points, judge, w["seed"], key, budget=budget,
+                                 resume=resume)
 
 
 # -- worker processes ------------------------------------------------------------------------
@@ -293,9 +395,5 @@ def _worker_init(payload: dict) -> None:
     _WORKER.update(payload)
 
 
-def _worker_pair(key: tuple[int, int]) -> Outcome:
-    w = _WORKER
-    ref, obs = w["refs"][key[0]], w["objects"][key[1]]
-    thr = w["scorer"].threshold(obs, ref)
-    return w["strategy"].run(w["registrars"], ref, obs, w["scorer"], w["seed"], key, threshold=thr,
-                             extent=w["extents"][key[0]])
+def _worker_pair(key: tuple[int, int], budget) -> Outcome:
+    return _pair_outcome(_WORKER, key, *_WORKER["jobs"][key], budget, _WORKER["resume"].get(key))

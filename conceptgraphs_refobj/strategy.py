@@ -1,16 +1,21 @@
 """The attempt schedule (registrar x voxel size x retry) and when to stop.
 
 `first_accept` is the paper's procedure: try each configuration in turn, up to
-`retries` times, and keep the first result whose fitness passes the threshold.
-`best_of` tries the whole schedule and keeps the highest fitness, stopping early
-once a result reaches `stop_fitness` (a placement that good is not improved on).
+`retries` times, and keep the first result that passes (with `verify.mode: threshold`:
+fitness >= `fitness_threshold`).
+`best_of` tries the whole schedule and keeps the best plausible hypothesis (`verify.py`:
+highest quality among those that pass), stopping early once a plausible result reaches
+`stop_quality` or two plausible attempts agree (consensus); then, when the map knows which
+way is up, the best hypothesis turned by 90, 180 and 270 degrees about the vertical is
+refined too (`alternates`), so that the rival a look-alike confuses most (front and back) is
+always measured: the stage accepts a pose only when it clearly beats every *different* one.
 
 Voxel sizes: `voxel_mode: fixed` uses the registrars' (or `voxel_sizes`) values in metres;
 `voxel_mode: relative` reads them as fractions of the reference's largest extent
 (0.04 -> 4 cm for a 1 m chair, 8 cm for a 2 m bed), clipped to [min_voxel, max_voxel], so
 every object is registered at about the same number of points: small objects keep their
 detail, large ones stop costing RANSAC seconds.
-Fitness is always the shared `Scorer`'s: observed -> placed reference, higher is better.
+Every hypothesis is judged by the pair's `verify.PairJudge` (the shared `Scorer`'s scale).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .registration.base import RegistrationResult, Score
+from .verify import Evidence, Verdict
 
 MODES = ("first_accept", "best_of")
 VOXEL_MODES = ("fixed", "relative")
@@ -29,28 +35,36 @@ VOXEL_MODES = ("fixed", "relative")
 class Attempt:
     registrar: str
     voxel_size: float
-    retry: int
+    retry: int                 # -1: an alternate (a turned copy of the best hypothesis, refined)
     seed: int
     result: RegistrationResult
     score: Score
     passed: bool
     reason: str = ""
+    evidence: Evidence | None = None
+
+
+def _rank_quality(a: Attempt):
+    return (a.passed, a.score.quality, a.score.fitness)
+
+
+def _rank_fitness(a: Attempt):
+    return (a.passed, a.score.fitness, -a.score.inlier_rmse)
 
 
 @dataclass
 class Outcome:
     attempts: list[Attempt] = field(default_factory=list)
     chosen: Attempt | None = None
-    stopped: str = ""          # why the schedule ended early ("stop_fitness", "first_accept", "consensus")
+    rival: Attempt | None = None   # the best plausible attempt whose placed shape differs from `chosen`
+    alternates_of: tuple | None = None   # (seed, T) of the attempt the alternates were turned from
 
     @property
     def accepted(self) -> bool:
         return self.chosen is not None and self.chosen.passed
 
-    def best(self) -> Attempt | None:
-        if not self.attempts:
-            return None
-        return max(self.attempts, key=lambda a: (a.passed, a.score.fitness, -a.score.inlier_rmse))
+    def best(self, key=_rank_quality) -> Attempt | None:
+        return max(self.attempts, key=key) if self.attempts else None
 
 
 def _settings(registrar) -> str:
@@ -65,12 +79,19 @@ def attempt_seed(base_seed: int, *keys: int) -> int:
     return int(np.random.SeedSequence([int(base_seed) & 0xFFFFFFFF, *[int(k) for k in keys]]).generate_state(1)[0] % (2**31 - 1))
 
 
+ACCEPTANCE = ("adaptive", "threshold")
+
+
 class Strategy:
-    def __init__(self, mode: str = "best_of", retries: int = 3, fitness_threshold: float = 0.9,
-                 stop_fitness: float | None = 0.95, voxel_sizes: list[float] | None = None,
+    """`acceptance`: `adaptive` (verify.py's rules, the default) or `threshold` (the paper's:
+    fitness >= `fitness_threshold`); `min_coverage` applies to both."""
+
+    def __init__(self, mode: str = "best_of", retries: int = 3, acceptance: str = "adaptive",
+                 fitness_threshold: float = 0.7,
+                 stop_quality: float | None = 0.95, voxel_sizes: list[float] | None = None,
                  min_coverage: float = 0.15, voxel_mode: str = "fixed", min_voxel: float = 0.015,
-                 max_voxel: float = 0.12, consensus_stop: bool = False, consensus_rotation_deg: float = 2.0,
-                 consensus_translation: float = 0.02):
+                 max_voxel: float = 0.12, consensus_stop: bool = True, alternates: bool = True,
+                 screen: bool = True):
         if mode not in MODES:
             raise ValueError(f"strategy.mode must be one of {MODES}, got '{mode}'")
         if voxel_mode not in VOXEL_MODES:
@@ -79,20 +100,25 @@ class Strategy:
             raise ValueError("strategy needs 0 < min_voxel <= max_voxel")
         if retries < 1:
             raise ValueError("strategy.retries must be >= 1")
+        if acceptance not in ACCEPTANCE:
+            raise ValueError(f"strategy.acceptance must be one of {ACCEPTANCE}, got '{acceptance}'")
+        if not 0 <= min_coverage <= 1:
+            raise ValueError("strategy.min_coverage must be in [0, 1]")
         if not 0 < fitness_threshold <= 1:
             raise ValueError("strategy.fitness_threshold must be in (0, 1]")
         self.mode = mode
+        self.acceptance = acceptance
         self.retries = int(retries)
         self.fitness_threshold = float(fitness_threshold)
-        self.stop_fitness = None if stop_fitness is None else float(stop_fitness)
+        self.stop_quality = None if stop_quality is None else float(stop_quality)
         self.voxel_sizes = None if voxel_sizes is None else [float(v) for v in voxel_sizes]
         self.min_coverage = float(min_coverage)
         self.voxel_mode = voxel_mode
         self.min_voxel = float(min_voxel)
         self.max_voxel = float(max_voxel)
         self.consensus_stop = bool(consensus_stop)
-        self.consensus_rotation_deg = float(consensus_rotation_deg)
-        self.consensus_translation = float(consensus_translation)
+        self.alternates = bool(alternates)
+        self.screen = bool(screen)
 
     def schedule(self, registrars: list, extent: float | None = None) -> list:
         """The registrar instances in the order they are tried (one per voxel size).
@@ -116,56 +142,88 @@ class Strategy:
             out.append(r if v == r.voxel_size else r.with_voxel_size(v))
         return out
 
-    def _same_pose(self, a: Attempt, b: Attempt, reference: np.ndarray) -> bool:
-        Ta, Tb = a.result.transformation, b.result.transformation
-        R = Ta[:3, :3].T @ Tb[:3, :3]
-        angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-        c = reference.mean(axis=0)
-        shift = np.linalg.norm((Ta[:3, :3] @ c + Ta[:3, 3]) - (Tb[:3, :3] @ c + Tb[:3, 3]))
-        return angle <= self.consensus_rotation_deg and shift <= self.consensus_translation
+    @staticmethod
+    def _attempt(reg, retry, seed, res, judge) -> tuple[Attempt, bool]:
+        impossible = not res.converged and bool(res.info.get("reason"))
+        if impossible:
+            verdict = Verdict(Evidence(Score(0.0, float("inf"), 0.0, 0.0)), False, res.info["reason"])
+        else:
+            verdict = judge(res.transformation)
+        return Attempt(reg.name, reg.voxel_size, retry, seed, res, verdict.evidence.score, verdict.passed,
+                       verdict.reason, verdict.evidence), impossible
 
-    def judge(self, score: Score) -> tuple[bool, str]:
-        if score.fitness < self.fitness_threshold:
-            return False, f"fitness {score.fitness:.3f} < {self.fitness_threshold:.2f}"
-        if score.coverage < self.min_coverage:
-            return False, f"model coverage {score.coverage:.3f} < {self.min_coverage:.2f} (observation too small a part)"
-        return True, ""
+    def run(self, registrars: list, reference: np.ndarray, observed: np.ndarray, judge,
+            base_seed: int, pair_key: tuple[int, int], extent: float | None = None,
+            budget: int | None = None, resume: Outcome | None = None) -> Outcome:
+        """Try the schedule on one pair; `judge` is its `verify.PairJudge`.
 
-    def run(self, registrars: list, reference: np.ndarray, observed: np.ndarray, scorer,
-            base_seed: int, pair_key: tuple[int, int], threshold=None, extent: float | None = None) -> Outcome:
-        """Try the schedule on one pair; `threshold` is the scorer's (fitness, coverage) distances."""
+        `budget`: at most this many registrations from the schedule, and no alternates (the
+        stage's first look at every pair uses 1). `resume`: an earlier (budgeted) outcome of the same pair, whose
+        attempts are kept rather than recomputed (they are the same: seeds derive from the
+        attempt's place in the schedule)."""
         out = Outcome()
+        rank = _rank_fitness if judge.v.mode == "threshold" else _rank_quality
         if extent is None and self.voxel_mode == "relative":
-            from .geometry import pca_extents
-
-            extent = float(pca_extents(reference)[0])
-        for k, reg in enumerate(self.schedule(registrars, extent)):
+            extent = float(judge.extent)
+        schedule = self.schedule(registrars, extent)
+        previous = {} if resume is None else {(a.registrar, a.voxel_size, a.retry): a
+                                              for a in resume.attempts if a.retry >= 0}
+        alternates = [] if resume is None else [a for a in resume.attempts if a.retry < 0]
+        done, steps = False, 0
+        for k, reg in enumerate(schedule):
             for retry in range(self.retries):
+                if budget is not None and steps >= budget:
+                    done = True
+                    break
+                steps += 1
                 seed = attempt_seed(base_seed, *pair_key, k, retry)
-                res = reg.register(reference, observed, seed=seed)
-                impossible = not res.converged and bool(res.info.get("reason"))
-                if impossible:
-                    score = Score(0.0, float("inf"), 0.0, 0.0)
-                    passed, why = False, res.info["reason"]
+                att = previous.get((reg.name, reg.voxel_size, retry))
+                if att is None:
+                    att, impossible = self._attempt(reg, retry, seed, reg.register(reference, observed, seed=seed),
+                                                    judge)
                 else:
-                    score = scorer.score(observed, reference, res.transformation, threshold=threshold)
-                    passed, why = self.judge(score)
-                att = Attempt(reg.name, reg.voxel_size, retry, seed, res, score, passed, why)
+                    impossible = not att.result.converged and bool(att.result.info.get("reason"))
                 out.attempts.append(att)
                 if impossible:
                     break  # retrying an impossible voxel size is pointless
-                if self.mode == "first_accept" and passed:
+                if not att.passed:
+                    continue
+                if self.mode == "first_accept":
                     out.chosen = att
                     return out
-                if self.mode == "best_of" and passed and self.stop_fitness is not None \
-                        and score.fitness >= self.stop_fitness:
-                    out.chosen = att
-                    return out
-                if self.mode == "best_of" and passed and self.consensus_stop:
-                    agree = [a for a in out.attempts[:-1] if a.passed and self._same_pose(a, att, reference)]
-                    if agree:  # two independent attempts found this placement: more tries repeat it
-                        out.chosen = out.best()
-                        out.stopped = "consensus"
-                        return out
-        out.chosen = out.best()
+                if self.stop_quality is not None and att.score.quality >= self.stop_quality:
+                    done = True
+                    break
+                if self.consensus_stop and any(a.passed and judge.same(a.result.transformation, att.result.transformation)
+                                               for a in out.attempts[:-1]):
+                    done = True   # two independent attempts found this placement: more tries repeat it
+                    break
+            if done:
+                break
+        if self.mode == "best_of" and self.alternates and judge.v.mode != "threshold" and budget is None:
+            out.attempts.extend(alternates)          # the first look's turned copies stay hypotheses
+            out.alternates_of = None if resume is None else resume.alternates_of
+            base = out.best(rank)
+            seen = out.alternates_of is not None and base is not None and base.seed == out.alternates_of[0] \
+                and np.array_equal(base.result.transformation, out.alternates_of[1])
+            if base is not None and base.score.quality >= judge.v.min_quality and base.retry >= 0 and not seen:
+                self._add_alternates(out, base, schedule, reference, observed, judge)
+        out.chosen = out.best(rank)
+        if out.chosen is not None and out.chosen.passed and self.mode == "best_of":
+            T = out.chosen.result.transformation
+            rivals = [a for a in out.attempts if a.passed and a is not out.chosen
+                      and judge.differs(T, a.result.transformation)]
+            out.rival = max(rivals, key=rank) if rivals else None
         return out
+
+    def _add_alternates(self, out: Outcome, best: Attempt | None, schedule, reference, observed, judge) -> None:
+        if best is None or best.evidence is None or best.score.threshold == 0.0:
+            return
+        reg = next((r for r in schedule if r.name == best.registrar and r.voxel_size == best.voxel_size), None)
+        if reg is None:
+            return
+        for T_alt in judge.alternates(best.result.transformation):
+            res = reg.register(reference, observed, init=judge.recentre(T_alt), seed=best.seed)
+            att, _ = self._attempt(reg, -1, best.seed, res, judge)
+            out.attempts.append(att)
+        out.alternates_of = (best.seed, best.result.transformation)

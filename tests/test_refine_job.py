@@ -49,7 +49,7 @@ def test_places_the_references_where_they_belong(example_copy):
         rot, trans = pose_error(T, np.asarray(truth[idx]["T_map_ref"]), ref_pts)
         assert rot < 2.0 and trans < 0.02, (idx, rot, trans)
     rejected = {r["object_index"]: r for r in record["rejected"]}
-    assert 2 in rejected and "fitness" in rejected[2]["reason"], "the distractor chair must be rejected"
+    assert 2 in rejected and "a different object" in rejected[2]["reason"], "the distractor chair must be rejected"
     assert RECORD_FIELDS | {"reason"} <= set(rejected[2])
 
 
@@ -171,12 +171,29 @@ def test_cli_multirun_sweep(example_copy, tmp_path):
     assert voxels == {0.03, 0.05}
 
 
-def test_truth_report_of_the_demo(example_copy):
-    from conceptgraphs_refobj.synth.truth import compare
+def test_truth_report_of_the_example(example_copy):
+    """Every placement on the example is checked against its true pose: all right, none wrong,
+    and the wrong-placement check itself fails on a turned pose."""
+    from conceptgraphs_refobj.eval.placements import check
+    from conceptgraphs_refobj.io.references import load_library
 
-    _, out = job(example_copy)
-    rows = compare(out, example_copy / "truth.yaml")
-    assert rows and all(r["placed"] and r["right_reference"] and r["rot_deg"] < 2 and r["trans_cm"] < 2 for r in rows)
+    record, _ = job(example_copy)
+    truth = yaml.safe_load((example_copy / "truth.yaml").read_text())["placements"]
+    refs = {r.id: r.points for r in load_library(example_copy / "refs", seed=0)}
+    rows = check(record, truth, refs)
+    assert len(rows) == 4 and not any(r["wrong"] for r in rows)
+    assert all(r["rot_deg"] < 2 and r["trans_m"] < 0.02 for r in rows)
+    turned = {"placements": [dict(record["placements"][0])]}
+    T = np.asarray(turned["placements"][0]["T_map_ref"])
+    Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])               # 90 deg about the map's z
+    c = T[:3, 3].copy()
+    T[:3, :3], T[:3, 3] = Rz @ T[:3, :3], Rz @ (T[:3, 3] - c) + c
+    turned["placements"][0]["T_map_ref"] = T.tolist()
+    [row] = check(turned, truth, refs)
+    assert row["wrong"] and row["rot_deg"] > 80
+    other = {"placements": [dict(record["placements"][0], object_index=5)]}   # the cabinet: no instance of it
+    [row] = check(other, truth, refs)
+    assert row["wrong"] and "no instance" in row["note"]
 
 
 def test_obj_json_carries_reference_metadata(example_copy):

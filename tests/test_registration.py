@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from conceptgraphs_refobj.config import build_registrars, build_scorer, build_strategy
+from conceptgraphs_refobj.config import build_registrars, build_scorer, build_stage, build_strategy, build_verifier
 from conceptgraphs_refobj.geometry import random_rotation, rigid, transform_points
 from conceptgraphs_refobj.synth.partial import observe_partial, sample_mesh
-from conceptgraphs_refobj.synth.trials import ASYMMETRIC, make_trial, pose_error, surface_error
+from conceptgraphs_refobj.synth.trials import ASYMMETRIC, distractor_scene, make_trial, pose_error, surface_error
 from test_config import compose_app
 
 SEEDS = range(8)
@@ -25,13 +25,23 @@ SEEDS = range(8)
 @pytest.fixture(scope="module")
 def default_parts():
     cfg = compose_app()
-    return build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
+    strat = build_strategy(cfg)
+    return build_registrars(cfg), strat, build_scorer(cfg), build_verifier(cfg, strat)
+
+
+def _pair(parts, reference, observed, seed, key):
+    regs, strat, scorer, verifier = parts
+    return strat.run(regs, reference, observed, verifier.judge(scorer, reference, observed), seed, key)
 
 
 def _run(parts, trial, seed=0):
-    regs, strat, scorer = parts
-    thr = scorer.threshold(trial.observed, trial.reference)
-    return strat.run(regs, trial.reference, trial.observed, scorer, seed, (0, trial.seed), threshold=thr)
+    return _pair(parts, trial.reference, trial.observed, seed, (0, trial.seed))
+
+
+def _placed(parts, out) -> bool:
+    """Would the stage place this pair's pose (plausible, and no rival pose as good)?"""
+    verifier = parts[3]
+    return out.accepted and not verifier.ambiguous(out.chosen.evidence, out.rival.evidence if out.rival else None)
 
 
 def test_partial_noisy_objects_register_within_2deg_2cm(default_parts):
@@ -41,14 +51,15 @@ def test_partial_noisy_objects_register_within_2deg_2cm(default_parts):
             trial = make_trial(kind, s)
             out = _run(default_parts, trial)
             rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
-            results.append((kind, s, rot, trans, out.accepted))
+            results.append((kind, s, rot, trans, _placed(default_parts, out)))
     good = [r for r in results if r[2] < 2.0 and r[3] < 0.02]
     rate = len(good) / len(results)
     bad = [f"{k} seed {s}: {rot:.1f} deg, {t * 100:.1f} cm" for k, s, rot, t, _ in results if (k, s, rot, t, _) not in good]
     assert len({r[0] for r in results}) >= 5
     assert rate >= 0.95, f"only {rate:.0%} within 2 deg / 2 cm; failures: {bad}"
-    # every correct placement passes the acceptance rule
+    # every correct placement passes the acceptance rules, and no wrong pose is placed
     assert all(r[4] for r in good)
+    assert not [r for r in results if r[4] and r not in good], "a wrong pose would be placed"
 
 
 def test_symmetric_shapes_land_on_the_true_surface(default_parts):
@@ -72,20 +83,27 @@ def test_same_seed_same_transform_and_seed_matters(default_parts):
 
 
 def test_too_coarse_voxel_is_reported_not_crashed(default_parts):
-    regs, strat, scorer = default_parts
+    regs = default_parts[0]
     trial = make_trial("chair", 0)
     coarse = regs[0].with_voxel_size(0.5)
     res = coarse.register(trial.reference, trial.observed, seed=0)
     assert not res.converged and "fewer than" in res.info["reason"]
 
 
-def test_distractor_of_the_same_class_is_rejected(default_parts):
-    """A different chair (armrests, low back, higher and wider seat) is not the reference chair."""
-    other = dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5)
+def test_distractor_of_the_same_class_is_rejected(embedder):
+    """A different chair (armrests, low back, higher and wider seat) is not the reference chair
+    when the reference is exact: it explains its own instance at noise level, not the look-alike."""
+    stage = build_stage(compose_app(["progress=false", "matcher.feature=none"]), embedder=embedder)
+    own_placed = 0
     for s in range(4):
-        trial = make_trial("chair", s, observed_variant=other)
-        out = _run(default_parts, trial)
-        assert not out.accepted, f"seed {s}: distractor accepted with fitness {out.chosen.score.fitness:.2f}"
+        objs, ref, lookalike = distractor_scene("chair", s, dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5))
+        report = stage.run(objs, [ref], map_voxel=0.01)
+        placed = {d.object_index for d in report.placements}
+        assert lookalike not in placed, f"seed {s}: the look-alike was given the reference"
+        [rej] = [d for d in report.rejected if d.object_index == lookalike]
+        assert "a different object" in rej.reason or "ambiguous pose" in rej.reason, rej.reason
+        own_placed += 0 in placed
+    assert own_placed >= 3
 
 
 def test_real_modelnet_mesh(default_parts):
@@ -96,7 +114,6 @@ def test_real_modelnet_mesh(default_parts):
     mesh = trimesh.load(path, process=False)
     mesh.apply_scale(1.6 / mesh.extents.max())  # a 1.6 m bathtub
     ref, _ = sample_mesh(mesh, 20000, seed=1, with_color=False)
-    regs, strat, scorer = default_parts
     errs = []
     for s in range(3):
         rng = np.random.default_rng(s)
@@ -107,9 +124,8 @@ def test_real_modelnet_mesh(default_parts):
         az, el = rng.uniform(0, 2 * np.pi), np.radians(35)  # seen from above, as a camera would
         view = R @ np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
         obs, _ = observe_partial(world, None, rng, keep_fraction=0.6, noise=0.005, voxel=0.01, direction=view)
-        thr = scorer.threshold(obs, ref)
-        out = strat.run(regs, ref, obs, scorer, 0, (0, s), threshold=thr)
-        assert out.accepted
+        out = _pair(default_parts, ref, obs, 0, (0, s))
+        assert _placed(default_parts, out)
         from scipy.spatial import cKDTree
 
         d, _ = cKDTree(world).query(transform_points(out.chosen.result.transformation, ref))

@@ -67,7 +67,7 @@ def test_each_object_receives_at_most_one_reference(stage):
     refs = [Reference("a", "chair", None, trial.reference), Reference("b", "chair", None, trial.reference.copy())]
     report = stage.run([_obj(0, "chair", seen)], refs, map_voxel=0.01)
     assert [d.ref.id for d in report.placements] == ["a"]
-    assert "already holds reference 'a'" in report.rejected[0].reason
+    assert "holds reference 'a'" in report.rejected[0].reason
 
 
 def test_stage_does_not_mutate_its_inputs(stage):
@@ -79,3 +79,42 @@ def test_stage_does_not_mutate_its_inputs(stage):
     assert np.array_equal(seen, before) and np.array_equal(trial.reference, ref_before)
     placed = report.placements[0]
     assert np.allclose(placed.points.mean(0), transform_points(trial.T_map_ref, trial.reference).mean(0), atol=0.02)
+
+
+LOOKALIKE = dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5)
+
+
+def _apart(*clouds, step=2.5):
+    """The clouds side by side along x, `step` metres apart (no two touch)."""
+    return [c - c.mean(axis=0) + np.array([k * step, 0.0, 0.0]) for k, c in enumerate(clouds)]
+
+
+def test_global_assignment_copies_and_a_lookalike(stage):
+    """One exact reference, two identical chairs and a look-alike: the reference sits on both
+    copies (an object holds one reference, a reference may sit on several copies of it) and
+    not on the look-alike."""
+    a1, a2 = make_trial("chair", 1), make_trial("chair", 11)
+    b = make_trial("chair", 1, observed_variant=LOOKALIKE)
+    objs = [_obj(i, "chair", p) for i, p in enumerate(_apart(a1.observed, a2.observed, b.observed))]
+    ref = Reference("a", "chair", None, a1.reference)
+    report = stage.run(objs, [ref], map_voxel=0.01)
+    placed = sorted(d.object_index for d in report.placements)
+    assert placed == [0, 1], [(d.object_index, d.accepted, d.reason) for d in report.decisions]
+    assert sorted(d.copy for d in report.placements) == [False, True]     # the second is a copy
+    [rej] = report.rejected
+    assert rej.object_index == 2 and ("a different object" in rej.reason or "ambiguous" in rej.reason)
+
+
+def test_global_assignment_gives_each_object_the_reference_that_explains_it(stage):
+    """Two references (a chair and its look-alike), both chairs seen: each gets its own, whatever
+    order the candidates come in."""
+    a, b = make_trial("chair", 2), make_trial("chair", 2, observed_variant=LOOKALIKE)
+    from conceptgraphs_refobj.synth import shapes
+    from conceptgraphs_refobj.synth.partial import sample_mesh
+
+    ref_b, _ = sample_mesh(shapes.build("chair", **LOOKALIKE), 20000, seed=7, with_color=False)
+    objs = [_obj(i, "chair", p) for i, p in enumerate(_apart(b.observed, a.observed))]
+    refs = [Reference("a", "chair", None, a.reference), Reference("b", "chair", None, ref_b)]
+    report = stage.run(objs, refs, map_voxel=0.01)
+    got = {d.object_index: d.ref.id for d in report.placements}
+    assert got == {0: "b", 1: "a"}, [(d.ref.id, d.object_index, d.accepted, d.reason) for d in report.decisions]

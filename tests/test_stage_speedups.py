@@ -87,8 +87,8 @@ def test_relative_voxels_follow_the_reference_extent():
 
 
 def test_consensus_stop_ends_the_schedule_early_and_keeps_the_pose(example_dir, embedder):
-    full = run(example_dir, ["strategy.consensus_stop=false", "strategy.stop_fitness=null"], embedder)
-    quick = run(example_dir, ["strategy.consensus_stop=true", "strategy.stop_fitness=null"], embedder)
+    full = run(example_dir, ["strategy.consensus_stop=false", "strategy.stop_quality=null"], embedder)
+    quick = run(example_dir, ["strategy.consensus_stop=true", "strategy.stop_quality=null"], embedder)
     assert quick.n_attempts < full.n_attempts
     by_pair = {(d.ref.id, d.object_index): d for d in full.placements}
     assert len(quick.placements) == len(full.placements) == 4

@@ -8,7 +8,11 @@ references:
     description: grey swivel chair with armrests   # optional
     affordances: [sit, roll]                        # optional
     scale: 1.0                                      # optional, model units -> metres
+    supported: true     # optional: false for objects that hang or are wall-mounted (no support check)
+    up: z               # optional: the model's up axis (x, y, z, -x, ... or [x, y, z]); it stands upright
 ```
+A `.glb` / `.gltf` model is +Y up (the glTF convention) unless `up` says otherwise; other
+formats have no convention, so without `up` the stage does not know which way the model stands.
 Meshes are sampled to points (seeded, area-uniform); point clouds are used as they are.
 """
 
@@ -28,7 +32,26 @@ log = logging.getLogger(__name__)
 
 MANIFEST = "refs.yaml"
 SUPPORTED = (".ply", ".pcd", ".obj", ".stl", ".off", ".glb")
-_KNOWN_KEYS = {"id", "label", "file", "description", "affordances", "scale"}
+_KNOWN_KEYS = {"id", "label", "file", "description", "affordances", "scale", "supported", "up"}
+_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1)}
+
+
+def parse_up(value) -> np.ndarray:
+    """'y', '-z', '+x' or [x, y, z] -> a unit vector; ValueError otherwise."""
+    if isinstance(value, str):
+        v = value.strip().lower()
+        sign = -1.0 if v.startswith("-") else 1.0
+        v = v.lstrip("+-")
+        if v not in _AXES:
+            raise ValueError(f"'up' must be x, y, z (optionally signed) or [x, y, z], got {value!r}")
+        return sign * np.asarray(_AXES[v], dtype=np.float64)
+    if isinstance(value, (list, tuple)) and len(value) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value):
+        vec = np.asarray(value, dtype=np.float64)
+        n = float(np.linalg.norm(vec))
+        if not np.isfinite(n) or n < 1e-9:
+            raise ValueError(f"'up' must be a non-zero vector, got {value!r}")
+        return vec / n
+    raise ValueError(f"'up' must be x, y, z (optionally signed) or [x, y, z], got {value!r}")
 
 
 @dataclass
@@ -42,6 +65,8 @@ class Reference:
     colors: np.ndarray | None = None
     description: str = ""
     affordances: list[str] = field(default_factory=list)
+    supported: bool = True      # stands on something (checked against the map's support surfaces)
+    up: np.ndarray | None = None   # the model's up axis in its own frame (None: unknown)
     extra: dict = field(default_factory=dict)
     content_hash: str = ""
 
@@ -187,6 +212,17 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
         scale = entry.get("scale", 1.0)
         if not isinstance(scale, (int, float)) or scale <= 0:
             raise InputError(manifest, f"{where}: 'scale' must be a positive number")
+        supported = entry.get("supported", True)
+        if not isinstance(supported, bool):
+            raise InputError(manifest, f"{where}: 'supported' must be true or false, got {supported!r}")
+        up = None
+        if entry.get("up") is not None:
+            try:
+                up = parse_up(entry["up"])
+            except ValueError as exc:
+                raise InputError(manifest, f"{where}: {exc}") from None
+        elif file.suffix.lower() in (".glb", ".gltf"):
+            up = np.array([0.0, 1.0, 0.0])
         pts, cols = _read_geometry(file, sampling, seed)
         if not np.isfinite(pts).all():
             raise InputError(file, "model holds NaN/inf coordinates")
@@ -195,7 +231,7 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
         pts = pts * float(scale)
         refs.append(Reference(
             id=rid, label=str(entry["label"]), file=file, points=pts, colors=cols,
-            description=str(entry.get("description") or ""), affordances=list(aff),
+            description=str(entry.get("description") or ""), affordances=list(aff), supported=supported, up=up,
             extra={k2: v for k2, v in entry.items() if k2 not in _KNOWN_KEYS},
             content_hash=hashlib.sha256(file.read_bytes()).hexdigest()[:16],
         ))

@@ -8,7 +8,7 @@ returns ``T_target_source`` (= ``T_map_ref``): ``p_map = T[:3,:3] @ p_ref + T[:3
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -49,22 +49,35 @@ class Registrar(Protocol):
     def with_voxel_size(self, voxel_size: float) -> "Registrar": ...
 
 
+class Tolerances(NamedTuple):
+    """The distances (m) one pair is scored at."""
+
+    fit: float        # an observed point within this of the model surface is an inlier (fitness)
+    coverage: float   # a model point within this of an observed point is covered (coverage)
+    loose: float      # quality kernel width: how far an approximate model may sit from the real surface
+
+
 @dataclass(frozen=True)
 class Score:
-    """Shared-scale quality of a placement.
+    """Shared-scale quality of a placement (every field: higher is better, except the distances).
 
-    fitness: fraction of *observed* points that lie within `threshold` of the
-        placed reference, in [0, 1], higher is better ("the observed part is
-        explained by the model").
-    coverage: fraction of the placed reference lying within `threshold` of an
+    fitness: fraction of *observed* points within `Tolerances.fit` of the placed
+        reference's surface, in [0, 1] ("the observed part is explained by the model").
+    coverage: fraction of the placed reference within `Tolerances.coverage` of an
         observed point (how much of the model the observation supports).
     inlier_rmse: RMS distance of the observed inliers, metres.
+    quality: mean over observed points of max(0, 1 - (e / loose)^2), e the distance to the
+        model surface, in [0, 1]: graded, so a catalogue look-alike a few cm off the real
+        surface still scores well while a wrong pose, which leaves parts unexplained, does not.
+    median: median distance of the observed points to the model surface, metres.
     """
 
     fitness: float
     inlier_rmse: float
     coverage: float
     threshold: float
+    quality: float = 0.0
+    median: float = float("inf")
 
 
 def estimate_normals(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -96,12 +109,19 @@ class Scorer:
     """
 
     def __init__(self, distance_factor: float = 2.0, min_distance: float = 0.015,
-                 max_distance: float = 0.1, coverage_points: int = 8000, cache_dir: str | None = None):
+                 max_distance: float = 0.1, coverage_points: int = 8000, cache_dir: str | None = None,
+                 loose_fraction: float = 0.05, loose_max: float = 0.15):
+        if not 0 < min_distance <= max_distance:
+            raise ValueError("scorer needs 0 < min_distance <= max_distance")
+        if loose_fraction < 0 or loose_max <= 0:
+            raise ValueError("scorer needs loose_fraction >= 0 and loose_max > 0")
         self.cache_dir = cache_dir
         self.distance_factor = float(distance_factor)
         self.min_distance = float(min_distance)
         self.max_distance = float(max_distance)
         self.coverage_points = int(coverage_points)
+        self.loose_fraction = float(loose_fraction)
+        self.loose_max = float(loose_max)
         self._model_cache: dict[str, _Model] = {}
 
     def __getstate__(self):
@@ -128,26 +148,46 @@ class Scorer:
             rng = np.random.default_rng(0)
             sub = reference if len(reference) <= self.coverage_points else \
                 reference[np.sort(rng.choice(len(reference), self.coverage_points, replace=False))]
-            self._model_cache[key] = _Model(spacing, normals, cKDTree(reference), sub)
+            from ..geometry import pca_extents
+
+            self._model_cache[key] = _Model(spacing, normals, cKDTree(reference), sub,
+                                            float(pca_extents(reference)[0]))
         return self._model_cache[key]
 
-    def threshold(self, observed: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
-        """(fitness distance, coverage distance) in metres for this pair."""
-        s_obs, s_ref = point_spacing(observed), self._model(reference).spacing
-        return (self._clip(self.distance_factor * 0.5 * s_obs),
-                self._clip(self.distance_factor * max(s_ref, s_obs)))
+    def model_sample(self, reference: np.ndarray) -> np.ndarray:
+        """The fixed subset of at most `coverage_points` model points (coverage, context checks)."""
+        return self._model(reference).coverage_sample
+
+    def model_tree(self, reference: np.ndarray) -> cKDTree:
+        """A KD-tree over all the reference's points (built once per reference)."""
+        return self._model(reference).tree
+
+    def model_extent(self, reference: np.ndarray) -> float:
+        """The reference's largest principal extent, metres."""
+        return self._model(reference).extent
+
+    def threshold(self, observed: np.ndarray, reference: np.ndarray) -> Tolerances:
+        """The distances this pair is scored at: fitness and coverage from the point spacings,
+        the loose tolerance from the reference's size (`loose_fraction` of its largest extent,
+        between the fitness distance and `loose_max`)."""
+        model = self._model(reference)
+        s_obs, s_ref = point_spacing(observed), model.spacing
+        fit = self._clip(self.distance_factor * 0.5 * s_obs)
+        loose = float(np.clip(self.loose_fraction * model.extent, fit, max(fit, self.loose_max)))
+        return Tolerances(fit, self._clip(self.distance_factor * max(s_ref, s_obs)), loose)
 
     def score(self, observed: np.ndarray, reference: np.ndarray, T_map_ref: np.ndarray,
-              threshold: tuple[float, float] | None = None) -> Score:
+              threshold: Tolerances | None = None) -> Score:
         """Computed in the reference's frame (the observation is moved, not the model), so the
         model's KD-tree and normals are built once per reference. Coverage is estimated on a
         fixed random subset of `coverage_points` model points."""
-        d_fit, d_cov = self.threshold(observed, reference) if threshold is None else threshold
+        tol = self.threshold(observed, reference) if threshold is None else Tolerances(*threshold)
+        d_fit, d_cov, loose = tol
         model = self._model(reference)
         s_ref = model.spacing
         T = np.asarray(T_map_ref, dtype=np.float64)
         obs_ref = (observed - T[:3, 3]) @ T[:3, :3]          # R^T (p - t): observed in the model frame
-        reach = d_fit + 2.0 * s_ref
+        reach = max(d_fit, loose) + 2.0 * s_ref
         d_nn, idx = model.tree.query(obs_ref, k=1, distance_upper_bound=reach)
         near = np.isfinite(d_nn)
         dist = np.full(len(observed), np.inf)
@@ -160,12 +200,14 @@ class Scorer:
         inl = dist <= d_fit
         fitness = float(inl.mean()) if len(observed) else 0.0
         rmse = float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("inf")
+        quality = float(np.mean(np.maximum(0.0, 1.0 - (dist / loose) ** 2))) if len(observed) and loose > 0 else 0.0
+        median = float(np.median(dist)) if len(observed) else float("inf")
         if len(observed):
             d_ref, _ = cKDTree(obs_ref).query(model.coverage_sample, k=1, distance_upper_bound=d_cov)
             coverage = float(np.isfinite(d_ref).mean())
         else:
             coverage = 0.0
-        return Score(fitness, rmse, coverage, d_fit)
+        return Score(fitness, rmse, coverage, d_fit, quality, median)
 
 
 @dataclass(frozen=True)
@@ -174,3 +216,4 @@ class _Model:
     normals: np.ndarray
     tree: cKDTree
     coverage_sample: np.ndarray
+    extent: float

@@ -64,3 +64,19 @@ def surface_error(T_est: np.ndarray, trial: Trial) -> float:
     placed = transform_points(T_est, trial.reference)
     d, _ = cKDTree(trial.full_observed).query(placed, k=1)
     return float(d.mean())
+
+
+def distractor_scene(kind: str, seed: int, observed_variant: dict, offset=(2.5, 0.0, 0.0)):
+    """The reference's own instance and a look-alike (`observed_variant` of the same kind), both
+    seen partially, side by side in one map: (scene objects, the reference as a library entry,
+    index of the look-alike). The exact reference is given, so the look-alike must stay free."""
+    from ..io.mapfile import SceneObject
+    from ..io.references import Reference
+
+    own = make_trial(kind, seed)
+    other = make_trial(kind, seed, observed_variant=observed_variant)
+    shift = np.asarray(offset, float) + own.observed.mean(axis=0) - other.observed.mean(axis=0)
+    objs = [SceneObject(0, "own", "", [], own.observed, None, None),
+            SceneObject(1, "look-alike", "", [], other.observed + shift, None, None)]
+    ref = Reference(id=f"{kind}_ref", label=kind, file=None, points=own.reference)
+    return objs, ref, 1

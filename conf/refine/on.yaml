@@ -13,8 +13,8 @@ reference_max_points: 200000  # ... at most this many per model
 reference_points: null        # or a fixed count per model
 output_voxel_size: null       # null: the map's cfg.downsample_voxel_size ...
 fallback_voxel_size: 0.01     # ... or this when the map has none
-collision_max: 0.2            # reject if more of the placed model than this lies on other objects
-duplicate_max: 0.5            # reject if it overlaps an accepted placement this much
+duplicate_max: 0.5            # a placement overlapping a better one this much is the same object
+dataset: null                 # posed RGB-D frames of the map (Replica or Redwood layout): free-space check
 progress: true
 cache_dir: null               # folder for reference features on disk (keyed by content + parameters)
 workers: 1                    # processes registering candidate pairs in parallel (same map for any count)
@@ -26,8 +26,12 @@ rerun:                        # rerun-sdk logging (pip install 'conceptgraphs_re
   spawn: false                # also open a viewer
 
 matcher:
-  feature: auto               # auto | clip | text (auto: clip when the embedder shares the map's space)
-  min_similarity: 0.75        # text rule floor (cosine)
+  feature: auto               # auto | clip | text | none (auto: clip when the embedder shares the
+                              # map's space, else text, else geometry only when the map has no text)
+  window: 0.1                 # text: candidates within this of the reference's best match in the map
+  clip_window: 0.03           # clip: the same, on CLIP's compressed image-text scale
+  strong_similarity: 0.75     # text: at least this is a candidate whatever the window says
+  min_similarity: 0.35        # text rule floor (cosine): nothing unrelated
   clip_min_similarity: 0.2    # clip rule floor (cosine, image vs "an image of {label}")
   margin: 0.02                # must beat every other reference label by this much
   top_k: null                 # max candidates per reference (null: no limit)
@@ -40,5 +44,23 @@ matcher:
 
 scorer:
   distance_factor: 2.0        # inlier distance to the model surface = factor * observed spacing / 2
-  min_distance: 0.015        # allowance for sensor noise and map misalignment (m)
+  min_distance: 0.015         # allowance for sensor noise and map misalignment (m)
   max_distance: 0.1
+  loose_fraction: 0.05        # quality tolerance: 5 % of the reference's size (look-alike models) ...
+  loose_max: 0.15             # ... at most this (m), never below the inlier distance
+
+# Acceptance (verify.py; strategy.acceptance=adaptive). Every rule is relative to what the pair
+# measures; the values below were chosen on dense synthetic maps, a real ScanNet scan with
+# Scan2CAD look-alike models and exact references together (docs/ARCHITECTURE.md).
+verify:
+  min_quality: 0.5            # most of the observation explained at the loose tolerance
+  support: true               # a standing model must rest on a horizontal surface (maps with a floor)
+  min_support: 0.1            # ... with at least this share of its lowest band
+  max_below_floor: 0.05       # share of the model allowed under the floor plane
+  collision_max: 0.2          # share of the model allowed on other solid objects
+  free_space_max: 0.05        # share of the model allowed where cameras saw through (with `dataset`)
+  max_tilt: 15.0              # degrees off upright, for references that declare their `up` axis
+  ambiguity_ratio: 1.5        # a different pose must leave >= 1.5x the unexplained share ...
+  ambiguity_margin: 0.02      # ... plus this, or the pose is ambiguous and not placed
+  exact_ratio: 3.0            # unexplained share <= 3x the reference's best match ...
+  exact_floor: 0.1            # ... or this: exact references do not sit on look-alikes

@@ -1,14 +1,16 @@
-# Our default: best fitness over the schedule, early exit on a very good fit.
+# Our default: the best plausible hypothesis over the schedule (verify.py's adaptive rules),
+# a first look at every pair, early exit on consensus, turned alternates as rivals.
 _target_: conceptgraphs_refobj.strategy.Strategy
 mode: best_of
+acceptance: adaptive          # verify.py's rules (threshold: the paper's fitness bar)
 retries: 3
-fitness_threshold: 0.9
-stop_fitness: 0.95
+fitness_threshold: 0.7        # used by acceptance=threshold only
+stop_quality: null            # or: a plausible result this good is not improved on (faster, fewer rivals)
 voxel_sizes: null             # null: the registrar's voxel_size list
 voxel_mode: relative          # voxel sizes are for a 1 m reference, scaled by its largest extent
 min_voxel: 0.015              # ... and clipped to this range (m)
 max_voxel: 0.12
 min_coverage: 0.15
-consensus_stop: true          # stop once two accepted attempts agree on the pose (within 2 deg / 2 cm)
-consensus_rotation_deg: 2.0
-consensus_translation: 0.02
+consensus_stop: true          # stop once two plausible attempts place the same shape
+alternates: true              # also refine the best hypothesis turned 90/180/270 deg about the vertical
+screen: true                  # one registration per pair first; pairs it rules out (far too small a part) stop

@@ -2,9 +2,13 @@
 # first result with fitness >= 0.7 wins.
 _target_: conceptgraphs_refobj.strategy.Strategy
 mode: first_accept
+acceptance: threshold
 retries: 3
 fitness_threshold: 0.7
-stop_fitness: null
+stop_quality: null
 voxel_sizes: [0.02, 0.1]
 min_coverage: 0.0
 voxel_mode: fixed
+consensus_stop: false
+alternates: false
+screen: false

@@ -1,0 +1,320 @@
+"""Is a placement plausible, is it the only good one, and which of two is the better explanation?
+
+The measures (all on the shared `Scorer`'s scale, see `registration/base.py`):
+
+* **quality** Q in [0, 1]: the mean over *observed* points of ``max(0, 1 - (e / tau)^2)``,
+  e the distance to the placed model's surface, tau the *loose* tolerance
+  (`Tolerances.loose`, 5 % of the reference's size, never below the fitness distance).
+  An exact model scores near 1 at sensor noise; a catalogue look-alike 2-5 cm off the real
+  surface still scores 0.6-0.8; a wrong pose leaves whole parts of the observation
+  unexplained. Q ranks hypotheses, references and objects.
+* **fitness** (the inlier fraction at the tight distance) and **coverage** are reported as
+  before; coverage guards against a small fragment "explained" by a large model.
+
+Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible* when
+
+1. Q >= `min_quality` (most of the observation is explained at the loose tolerance),
+2. coverage >= `min_coverage`,
+3. it is **supported** (when the map has a floor and the reference is `supported`): the lowest
+   band of the model rests on a horizontal surface of another object: furniture turned on
+   its side or upside down floats above the floor or sinks into it,
+4. it sinks no more than `max_below_floor` of its points under the floor, and, when the
+   reference declares its `up` axis, it stands within `max_tilt` degrees of upright,
+5. it collides with other solid objects on no more than `collision_max` of its points,
+6. with camera views, no more than `free_space_max` of it lies where a camera saw through.
+
+It is *accepted* when, in addition (stage level, `RefineStage`):
+
+7. it is **unique**: every plausible hypothesis with a *different* placed shape (more than 15 %
+   of either placed model farther than tau from the other: a symmetric model turned onto
+   itself is the same shape) leaves clearly more unexplained:
+   ``1 - Q_rival >= ambiguity_ratio * (1 - Q) + ambiguity_margin``,
+8. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
+   where Q_best is the reference's best plausible quality in the map. An exact reference that
+   explains its own instance at noise level does not also sit on a look-alike that leaves a
+   structure unexplained; a catalogue model that is approximate everywhere is judged by
+   the other rules alone,
+9. it wins the assignment: no better explanation holds the object, and it does not
+   duplicate a better placement (a fragment of an object already completed).
+
+`mode: threshold` is the paper's rule: fitness >= `strategy.fitness_threshold` and coverage
+>= `strategy.min_coverage`, with the collision check; nothing else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .geometry import transform_points
+from .registration.base import Score, Tolerances
+
+MODES = ("adaptive", "threshold")
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """Everything measured about one hypothesis (None: not measurable here)."""
+
+    score: Score
+    support: float | None = None
+    below_floor: float | None = None
+    collision: float = 0.0
+    colliders: tuple[int, ...] = ()
+    free_space: float | None = None
+    tilt: float | None = None          # degrees between the model's declared up and the map's
+
+    def record(self) -> dict:
+        out = {"quality": round(self.score.quality, 4), "coverage": round(self.score.coverage, 4),
+               "median_residual": None if not np.isfinite(self.score.median) else round(self.score.median, 4),
+               "collision": round(self.collision, 4)}
+        for k in ("support", "below_floor", "free_space", "tilt"):
+            v = getattr(self, k)
+            out[k] = None if v is None else round(float(v), 4)
+        return out
+
+
+@dataclass(frozen=True)
+class Verdict:
+    evidence: Evidence
+    passed: bool
+    reason: str = ""
+
+
+class Verifier:
+    """The acceptance settings (config node `verify`); `judge()` binds them to one pair."""
+
+    def __init__(self, mode: str = "adaptive", min_quality: float = 0.5, min_coverage: float = 0.15,
+                 support: bool = True, min_support: float = 0.1, max_below_floor: float = 0.05,
+                 collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 15.0,
+                 ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
+                 exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7):
+        if mode not in MODES:
+            raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
+        for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
+                        ("max_below_floor", max_below_floor), ("collision_max", collision_max),
+                        ("free_space_max", free_space_max), ("exact_floor", exact_floor),
+                        ("fitness_threshold", fitness_threshold)):
+            if not 0.0 <= float(v) <= 1.0:
+                raise ValueError(f"verify.{name} must be in [0, 1], got {v}")
+        if ambiguity_margin < 0 or exact_ratio < 1 or ambiguity_ratio < 1:
+            raise ValueError("verify needs ambiguity_margin >= 0, ambiguity_ratio >= 1 and exact_ratio >= 1")
+        self.ambiguity_ratio = float(ambiguity_ratio)
+        if not 0 <= max_tilt <= 180:
+            raise ValueError(f"verify.max_tilt must be in [0, 180] degrees, got {max_tilt}")
+        self.max_tilt = float(max_tilt)
+        self.mode = mode
+        self.min_quality = float(min_quality)
+        self.min_coverage = float(min_coverage)
+        self.support = bool(support)
+        self.min_support = float(min_support)
+        self.max_below_floor = float(max_below_floor)
+        self.collision_max = float(collision_max)
+        self.free_space_max = float(free_space_max)
+        self.ambiguity_margin = float(ambiguity_margin)
+        self.exact_ratio = float(exact_ratio)
+        self.exact_floor = float(exact_floor)
+        self.fitness_threshold = float(fitness_threshold)
+
+    def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
+              exempt: set[int] | None = None, supported: bool = True, up=None) -> "PairJudge":
+        """`up`: the reference's declared up axis (model frame), or None."""
+        return PairJudge(self, scorer, reference, observed, context, own_index,
+                         set(exempt or ()) | {own_index}, supported, up)
+
+    # -- stage-level rules ----------------------------------------------------------------
+    def ambiguous(self, best: Evidence, rival: Evidence | None) -> bool:
+        """Rule 7: the rival leaves less than `ambiguity_ratio` times the best's unexplained
+        share (plus `ambiguity_margin`) unexplained. An exact model that explains 99 % of a view
+        is clearly better than a flip that explains 94 %; a look-alike at 70 % is not clearly
+        better than a flip at 66 %."""
+        if rival is None:
+            return False
+        u_best, u_rival = 1.0 - best.score.quality, 1.0 - rival.score.quality
+        return u_rival < self.ambiguity_ratio * u_best + self.ambiguity_margin
+
+    def beyond_best(self, quality: float, best_quality: float) -> bool:
+        """Rule 8: this pair leaves far more unexplained than the reference's best pair."""
+        return (1.0 - quality) > max(self.exact_ratio * (1.0 - best_quality), self.exact_floor)
+
+
+class PairJudge:
+    """Verdicts for hypotheses of one (reference, observed object) pair."""
+
+    def __init__(self, verifier: Verifier, scorer, reference, observed, context, own_index, exempt, supported,
+                 ref_up=None):
+        self.v = verifier
+        self.ref_up = None if ref_up is None else np.asarray(ref_up, dtype=np.float64) / np.linalg.norm(ref_up)
+        self.scorer = scorer
+        self.reference = reference
+        self.observed = observed
+        self.context = context
+        self.own_index = own_index
+        self.exempt = exempt
+        self.supported = supported
+        self.tol: Tolerances = scorer.threshold(observed, reference)
+        self.sample = scorer.model_sample(reference)        # <= coverage_points model points
+        self._sample_tree = None
+        self.extent = scorer.model_extent(reference)
+
+    @property
+    def up(self):
+        return None if self.context is None else self.context.up
+
+    def placed(self, T: np.ndarray) -> np.ndarray:
+        return transform_points(np.asarray(T, dtype=np.float64), self.sample)
+
+    def evidence(self, T: np.ndarray, score: Score | None = None) -> Evidence:
+        score = score or self.scorer.score(self.observed, self.reference, T, threshold=self.tol)
+        ctx = self.context
+        if ctx is None:
+            return Evidence(score)
+        placed = self.placed(T)
+        contact = max(self.tol.loose, 3.0 * ctx.voxel)
+        band = max(2.0 * ctx.voxel, 0.02)
+        support = ctx.support(placed, self.own_index, contact, band) if self.supported else None
+        below = ctx.below_floor(placed, self.tol.loose)
+        coll, who = ctx.collisions(placed, self.exempt, self.tol.fit)
+        tilt = None
+        if self.ref_up is not None and ctx.up is not None:
+            cos = float(np.clip((np.asarray(T)[:3, :3] @ self.ref_up) @ ctx.up, -1.0, 1.0))
+            tilt = float(np.degrees(np.arccos(cos)))
+        return Evidence(score, support, below, coll, tuple(who), None, tilt)
+
+    def with_free_space(self, T: np.ndarray, ev: Evidence) -> Evidence:
+        if self.context is None or self.context.views is None:
+            return ev
+        fs = self.context.free_space(self.placed(T), self.tol.loose)
+        return Evidence(ev.score, ev.support, ev.below_floor, ev.collision, ev.colliders, fs, ev.tilt)
+
+    def __call__(self, T: np.ndarray, score: Score | None = None) -> Verdict:
+        ev = self.evidence(T, score)
+        s = ev.score
+        v = self.v
+        if v.mode == "threshold":
+            if s.fitness < v.fitness_threshold:
+                return Verdict(ev, False, f"fitness {s.fitness:.3f} < {v.fitness_threshold:.2f}")
+            if s.coverage < v.min_coverage:
+                return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.min_coverage:.2f}")
+            if ev.collision > v.collision_max:
+                return Verdict(ev, False, self._collision_reason(ev))
+            return Verdict(ev, True)
+        if s.quality < v.min_quality:
+            return Verdict(ev, False, f"quality {s.quality:.3f} < {v.min_quality:.2f} (observation not explained)")
+        if s.coverage < v.min_coverage:
+            return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.min_coverage:.2f} "
+                                      "(observation too small a part)")
+        if v.support and ev.support is not None and ev.support < v.min_support:
+            return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "
+                                      f"(< {v.min_support:.0%}; turned over, or floating)")
+        if ev.tilt is not None and ev.tilt > v.max_tilt:
+            return Verdict(ev, False, f"not upright: its up axis is {ev.tilt:.0f} deg from the map's (> {v.max_tilt:g})")
+        if ev.below_floor is not None and ev.below_floor > v.max_below_floor:
+            return Verdict(ev, False, f"{ev.below_floor:.0%} of the model lies under the floor")
+        if ev.collision > v.collision_max:
+            return Verdict(ev, False, self._collision_reason(ev))
+        ev = self.with_free_space(T, ev)
+        if ev.free_space is not None and ev.free_space > v.free_space_max:
+            return Verdict(ev, False, f"{ev.free_space:.0%} of the model lies in space the cameras saw empty")
+        return Verdict(ev, True)
+
+    def _collision_reason(self, ev: Evidence) -> str:
+        who = ", ".join(str(i) for i in ev.colliders[:4])
+        return (f"placed model collides with other map objects ({ev.collision:.0%} of its points, "
+                f"> {self.v.collision_max:.0%}; objects {who})")
+
+    # -- comparing hypotheses -------------------------------------------------------------
+    def shape_distance(self, T_a: np.ndarray, T_b: np.ndarray) -> float:
+        """Mean distance from the model placed by T_a to the model placed by T_b (nearest
+        points: a symmetric model turned onto itself is at distance ~0)."""
+        return float(self._nearest(T_a, T_b).mean())
+
+    def _nearest(self, T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+        d, _ = cKDTree(self.placed(T_b)).query(self.placed(T_a), k=1)
+        return d
+
+    def differs(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+        """A different placed shape: more than 15 % of either placement lies farther than
+        the loose tolerance from the other (a symmetric model turned onto itself does not)."""
+        tau = self.tol.loose
+        return bool((self._nearest(T_a, T_b) > tau).mean() > 0.15 or (self._nearest(T_b, T_a) > tau).mean() > 0.15)
+
+    def same(self, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+        """Two hypotheses that place the model within half the loose tolerance (consensus)."""
+        return self.shape_distance(T_a, T_b) <= 0.5 * self.tol.loose
+
+    def alternates(self, T: np.ndarray, turns: int = 4) -> list[np.ndarray]:
+        """The poses a look-alike or a half view confuses most, as starting points for ICP.
+
+        Each turn is about an axis through the placed model's centre, and the turned pose is
+        `recentre`d before ICP refines it. With the map's up axis known: T turned about the up axis by k * 360/turns degrees; when the
+        reference also declares its up axis, T is first stood upright (the smallest rotation
+        taking its up onto the map's) and the upright pose is one of the alternates (k = 0).
+        Without an up axis: T turned by 180 degrees about each principal axis of the placed
+        model (front/back, left/right, upside down)."""
+        T = np.asarray(T, dtype=np.float64)
+        placed = self.placed(T)
+        centres = (placed.mean(axis=0),)
+        up = self.up
+        out = []
+        if up is None:
+            _, _, vt = np.linalg.svd(placed - centres[0], full_matrices=False)
+            for c in centres:
+                out += [_about(c, _axis_angle(axis, np.pi)) @ T for axis in vt]
+            return out
+        for c in centres:
+            start, ks = T, range(1, turns)
+            if self.ref_up is not None:
+                start, ks = _about(c, _align(T[:3, :3] @ self.ref_up, up)) @ T, range(turns)
+            out += [_about(c, _axis_angle(up, 2.0 * np.pi * k / turns)) @ start for k in ks]
+        return out
+
+
+    def recentre(self, T: np.ndarray, iterations: int = 6) -> np.ndarray:
+        """T moved (translation only) until the observation sits on the placed model: trimmed
+        nearest-point steps with no distance limit, so a turned alternate that starts a
+        model-size offset away is brought within ICP's reach."""
+        T = np.asarray(T, dtype=np.float64).copy()
+        if self._sample_tree is None:
+            self._sample_tree = cKDTree(self.sample)
+        tree, model = self._sample_tree, self.sample
+        R, t = T[:3, :3], T[:3, 3]
+        for _ in range(iterations):
+            obs_model = (self.observed - t) @ R            # observation in the model frame
+            d, idx = tree.query(obs_model, k=1)
+            keep = d <= np.quantile(d, 0.8)
+            shift = (obs_model[keep] - model[idx[keep]]).mean(axis=0)
+            t = t + R @ shift
+            if np.linalg.norm(shift) < 1e-4:
+                break
+        T[:3, 3] = t
+        return T
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a onto unit vector b."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        return _axis_angle(perp, np.pi)
+    return _axis_angle(v, float(np.arctan2(np.linalg.norm(v), c)))
+
+
+def _about(centre: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """4x4: rotate by R about `centre`."""
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, centre - R @ centre
+    return M
