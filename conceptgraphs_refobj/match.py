@@ -1,10 +1,16 @@
 """Candidate matching: which map objects may be which reference.
 
-Semantic rule (per reference r, object o, similarity s(r, o) = cosine):
-  1. s(r, o) >= min_similarity                         (absolute floor)
-  2. s(r, o) >= s(r', o) + margin for every reference r' with a *different*
+Semantic similarity ranks the candidates, geometry decides (per reference r, object o,
+similarity s(r, o) = cosine; background objects are never candidates):
+  1. s(r, o) >= top(r) - window, top(r) the best similarity of r over the map's objects
+     (the reference's own best match and everything about as close: "coffee table" finds
+     `table`, "bedside table" finds `nightstand` and also `table`; the size gate and the
+     registration tell them apart), or s(r, o) >= strong_similarity (clearly the same thing,
+     however close the best match is: a caption "a wooden chair" for "chair"),
+  2. s(r, o) >= min_similarity                         (a low absolute floor: nothing unrelated)
+  3. s(r, o) >= s(r', o) + margin for every reference r' with a *different*
      label                                            (o is most like r's label)
-  3. at most `top_k` candidates per reference, by similarity (None: no limit)
+  4. at most `top_k` candidates per reference, by similarity (None: no limit)
 
 Why not the paper's "2.7": a cosine lies in [-1, 1], so 2.7 is no cosine
 threshold (most likely a logit or a typo). Cosine levels also differ by space:
@@ -12,11 +18,18 @@ text-text MiniLM similarities of synonyms are ~0.85, CLIP image-text
 similarities of a correct label ~0.25-0.35. Rule 2 (argmax with a margin) is what
 transfers between spaces; rule 1 is a per-space floor set in the embedder config.
 
+Why a window and not a floor: how close a paraphrase scores depends on the words, not on
+whether it is right (MiniLM: "coffee table"-"table" 0.66, "office chair"-"desk" 0.69), so a
+fixed floor either misses paraphrases or admits neighbours; the rank within the map does not.
+
 Which features are compared ("rule used", logged and reported):
   * ``clip``: the map's `clip_ft` against the reference labels embedded by the
     same CLIP model (only when the embedder's space is the map's feature space);
   * ``text``: reference labels against each object's `class_name` and captions,
-    all embedded by the configured embedder (best text counts).
+    all embedded by the configured embedder (best text counts);
+  * ``none`` (geometry only): every reference against every object that passes the size
+    gate. `auto` falls back to it when the map has neither usable `clip_ft` nor class
+    names or captions (class-agnostic maps, e.g. the mapper's `DepthEdgeSegmenter`).
 
 Size gate: the candidate's principal extents (sorted) must fit inside the
 reference's within `size_tolerance` (relative) + `size_abs_tolerance` (m), and its
@@ -35,7 +48,7 @@ from .geometry import pca_extents
 
 log = logging.getLogger(__name__)
 
-FEATURE_MODES = ("auto", "clip", "text")
+FEATURE_MODES = ("auto", "clip", "text", "none")
 
 
 @dataclass
@@ -61,12 +74,10 @@ class MatchResult:
     rejected: list[Rejection] = field(default_factory=list)
     similarity: np.ndarray | None = None  # (n_refs, n_objects)
 
-    def for_reference(self, ref_index: int) -> list[Candidate]:
-        return [c for c in self.candidates if c.ref_index == ref_index]
-
 
 class Matcher:
-    def __init__(self, feature: str = "auto", min_similarity: float = 0.75, clip_min_similarity: float = 0.2,
+    def __init__(self, feature: str = "auto", min_similarity: float = 0.35, clip_min_similarity: float = 0.2,
+                 window: float = 0.1, clip_window: float = 0.03, strong_similarity: float = 0.75,
                  margin: float = 0.02, top_k: int | None = None, use_captions: bool = True,
                  map_feature_space: str = "open_clip:ViT-H-14:laion2b_s32b_b79k",
                  size_tolerance: float = 0.25, size_abs_tolerance: float = 0.05,
@@ -76,6 +87,11 @@ class Matcher:
         self.feature = feature
         self.min_similarity = float(min_similarity)
         self.clip_min_similarity = float(clip_min_similarity)
+        if window < 0 or clip_window < 0:
+            raise ValueError("matcher.window and matcher.clip_window must be >= 0")
+        self.window = float(window)
+        self.clip_window = float(clip_window)
+        self.strong_similarity = float(strong_similarity)
         self.margin = float(margin)
         self.top_k = None if top_k in (None, 0) else int(top_k)
         self.use_captions = bool(use_captions)
@@ -98,7 +114,17 @@ class Matcher:
             return False, f"map clip_ft have mixed dimensions {sorted(dims)}"
         return True, ""
 
+    @staticmethod
+    def _has_text(objects, use_captions: bool) -> bool:
+        return any(o.usable and (o.class_name.strip() or (use_captions and o.captions)) for o in objects)
+
     def similarities(self, objects, refs, embedder) -> tuple[np.ndarray, str]:
+        if self.feature == "none":
+            return np.zeros((len(refs), len(objects)), np.float32), "none"
+        if embedder is None:
+            if self.feature == "auto":
+                return np.zeros((len(refs), len(objects)), np.float32), "none"
+            raise EmbeddingSpaceError(f"matcher.feature={self.feature} needs an embedder")
         use_clip, why = self._clip_usable(objects, embedder)
         if self.feature == "clip" and not use_clip:
             raise EmbeddingSpaceError(f"matcher.feature=clip but {why}")
@@ -114,6 +140,10 @@ class Matcher:
                     v = o.clip_ft / max(np.linalg.norm(o.clip_ft), 1e-12)
                     sims[:, j] = ref_vec @ v
             return sims, "clip"
+        if self.feature == "auto" and not self._has_text(objects, self.use_captions):
+            log.info("matching on geometry only: the map has no usable clip_ft (%s) and no class names or "
+                     "captions", why)
+            return np.zeros((len(refs), len(objects)), np.float32), "none"
         if self.feature == "auto":
             log.info("matching on text (class names%s): %s", " and captions" if self.use_captions else "", why)
         per_object = []
@@ -149,20 +179,29 @@ class Matcher:
     def match(self, objects, refs, embedder) -> MatchResult:
         sims, rule = self.similarities(objects, refs, embedder)
         floor = self.clip_min_similarity if rule == "clip" else self.min_similarity
+        window = self.clip_window if rule == "clip" else self.window
         labels = np.array([r.label.strip().lower() for r in refs])
         ref_ext = [pca_extents(r.points) for r in refs]
         result = MatchResult(rule=rule, similarity=sims)
+        eligible = [j for j, o in enumerate(objects) if o.usable and not o.is_background]
         for i, ref in enumerate(refs):
             other = labels != labels[i]
+            top = max((float(sims[i, j]) for j in eligible), default=-1.0)
             passing = []
-            for j, o in enumerate(objects):
+            for j in eligible:
+                o = objects[j]
                 s = float(sims[i, j])
-                if not o.usable or s < floor:
-                    continue
-                rival = float(sims[other, j].max()) if other.any() else -1.0
-                if s < rival + self.margin:
-                    result.rejected.append(Rejection(i, j, s, f"closer to another reference label (sim {rival:.2f})"))
-                    continue
+                if rule != "none":
+                    if s < floor:
+                        continue
+                    if s < top - window and (rule == "clip" or s < self.strong_similarity):
+                        result.rejected.append(Rejection(i, j, s, f"ranks below the reference's best match "
+                                                                  f"(sim {top:.2f} - window {window:.2f})"))
+                        continue
+                    rival = float(sims[other, j].max()) if other.any() else -1.0
+                    if s < rival + self.margin:
+                        result.rejected.append(Rejection(i, j, s, f"closer to another reference label (sim {rival:.2f})"))
+                        continue
                 why = self.size_check(o.points, ref_ext[i])
                 if why:
                     result.rejected.append(Rejection(i, j, s, why))

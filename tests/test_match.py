@@ -66,3 +66,55 @@ def test_unusable_objects_are_never_candidates(embedder):
     obj = _obj(0, "chair", "chair")
     obj.usable = False
     assert not Matcher().match([obj], refs, embedder).candidates
+
+
+# what a user types, the class the map has, and distractor classes beside it
+PARAPHRASES = [
+    ("coffee table", "table"), ("side table", "table"), ("dining table", "table"), ("writing desk", "desk"),
+    ("fridge", "refrigerator"), ("couch", "sofa"), ("tall cabinet", "cabinet"), ("trash can", "garbage bin"),
+    ("bookcase", "bookshelf"), ("waste bin", "trashcan"), ("bedside table", "nightstand"), ("office chair", "chair"),
+]
+DISTRACTORS = ["bed", "lamp", "monitor", "toilet", "pillow", "plant", "door"]
+SYNONYMS = [{"garbage bin", "trashcan"}]        # one map never calls one object both
+
+
+@pytest.mark.parametrize("label,cls", PARAPHRASES)
+def test_paraphrased_labels_reach_their_class_among_distractors(embedder, label, cls):
+    """Semantic similarity ranks; every object here has the same geometry, so the size gate
+    passes all of them and only the text decides. The right class is a candidate and ranks first
+    (the old fixed floor of 0.75 missed coffee table, writing desk, trash can, bookcase, ...)."""
+    same = set().union(*[g for g in SYNONYMS if cls in g]) - {cls}
+    classes = sorted(({c for _, c in PARAPHRASES} | set(DISTRACTORS)) - same)
+    objs = [_obj(i, c, "chair") for i, c in enumerate(classes)]
+    ref = _ref("r", label, "chair")
+    res = Matcher().match(objs, [ref], embedder)
+    cands = sorted(res.candidates, key=lambda c: -c.similarity)
+    names = [classes[c.object_index] for c in cands]
+    assert cls in names, f"{label!r} did not reach {cls!r}: candidates {names}"
+    assert names[0] == cls, f"{label!r}: {names[0]!r} ranks above {cls!r}"
+    # a near neighbour may stay a candidate (the window is there so geometry can decide), but
+    # most distractors never are
+    assert len(set(names) & set(DISTRACTORS)) <= 1, f"{label!r}: distractor candidates {names}"
+
+
+def test_geometry_only_mode_tries_every_object_that_fits(embedder):
+    refs = [_ref("c", "chair", "chair"), _ref("s", "couch", "sofa")]
+    objs = [_obj(0, "lamp", "chair"), _obj(1, "", "sofa"), _obj(2, "", "table")]
+    floor = SceneObject(3, "id3", "floor", [], np.random.default_rng(0).uniform(0, 3, (500, 3)) * [1, 1, 0], None, None,
+                        is_background=True)
+    res = Matcher(feature="none").match([*objs, floor], refs, embedder)
+    assert res.rule == "none"
+    pairs = {(c.ref_index, c.object_index) for c in res.candidates}
+    assert (0, 0) in pairs and (1, 1) in pairs            # the class name says nothing in this mode
+    assert not any(c.object_index == 3 for c in res.candidates), "background is never a candidate"
+    rejected = {(r.ref_index, r.object_index): r.reason for r in res.rejected}
+    assert "larger than the reference" in rejected[(0, 1)]   # geometry still decides: a sofa is no chair
+
+
+def test_auto_falls_back_to_geometry_when_the_map_has_no_text_or_features(embedder):
+    refs = [_ref("c", "chair", "chair")]
+    objs = [_obj(0, "", "chair"), _obj(1, "", "chair")]
+    res = Matcher(feature="auto").match(objs, refs, embedder)
+    assert res.rule == "none" and len(res.candidates) == 2
+    objs[0].class_name = "chair"                            # one class name: text again
+    assert Matcher(feature="auto").match(objs, refs, embedder).rule == "text"
