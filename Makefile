@@ -18,27 +18,32 @@ install:
 test:
 	$(PYTHON) -m pytest -q
 
-demo: $(DEMO_DIR)/room0_like/traj.txt
+demo: $(DEMO_DIR)/room0_like/scene-v2
 	$(PYTHON) -m conceptgraphs_refobj.map dataset=$(DEMO_DIR)/room0_like stride=4 out=$(DEMO_DIR)/map.pkl.gz
-	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/room0_like/refs out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png obj_json=$(DEMO_DIR)/obj_json_refined.json hydra.run.dir=$(DEMO_DIR)/run
+	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/room0_like/refs dataset=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png obj_json=$(DEMO_DIR)/obj_json_refined.json hydra.run.dir=$(DEMO_DIR)/run
+	$(PYTHON) -m conceptgraphs_refobj.eval.placements refined=$(DEMO_DIR)/map_refined.pkl.gz truth=$(DEMO_DIR)/room0_like/refs/truth.yaml map=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_before.json hydra.run.dir=$(DEMO_DIR)/run_eval > $(DEMO_DIR)/metrics_before.txt
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map_refined.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_after.json hydra.run.dir=$(DEMO_DIR)/run_eval
 	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(DEMO_DIR)/metrics_before.json $(DEMO_DIR)/metrics_after.json
 
-# the default scene, rendered once and cached: 400 frames at half Replica resolution (100 mapped)
-$(DEMO_DIR)/room0_like/traj.txt:
+# the default scene, rendered once and cached: 400 frames at half Replica resolution (100 mapped);
+# the stamp names the scene's version, so a cache rendered by an older version is rendered again
+$(DEMO_DIR)/room0_like/scene-v2:
+	rm -rf $(DEMO_DIR)/room0_like
 	$(PYTHON) -m conceptgraphs_refobj.synth out=$(DEMO_DIR)/room0_like scene=room0_like seed=0 frames=400 scale=0.5
+	touch $@
 
 # the small hand-made example: a map with partial objects, a distractor chair, and its ground truth
 demo-example:
 	$(PYTHON) -m conceptgraphs_refobj.synth.example out=$(EXAMPLE_DIR)
 	$(PYTHON) -m conceptgraphs_refobj.refine map=$(EXAMPLE_DIR)/map.pkl.gz refs=$(EXAMPLE_DIR)/refs out=$(EXAMPLE_DIR)/map_refined.pkl.gz overwrite=true render=$(EXAMPLE_DIR)/before_after.png hydra.run.dir=$(EXAMPLE_DIR)/run
-	$(PYTHON) -m conceptgraphs_refobj.synth.truth $(EXAMPLE_DIR)
+	$(PYTHON) -m conceptgraphs_refobj.eval.placements refined=$(EXAMPLE_DIR)/map_refined.pkl.gz truth=$(EXAMPLE_DIR)/truth.yaml refs=$(EXAMPLE_DIR)/refs
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_before.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval > $(EXAMPLE_DIR)/metrics_before.txt
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map_refined.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_after.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval
 	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(EXAMPLE_DIR)/metrics_before.json $(EXAMPLE_DIR)/metrics_after.json
 
 bench:
+	$(PYTHON) bench/real_scan.py
 	$(PYTHON) bench/pose_accuracy.py
 	$(PYTHON) bench/stage_perf.py --mapper
 

@@ -26,7 +26,7 @@ from .errors import InputError
 
 METHOD_ORDER = ["baseline", "fpfh_0.02", "fpfh_0.10", "predator_0.025", "predator_0.08", "combined", "ours"]
 T2_COLS = ["scene", "stride", "method", "miou", "giou", "unmatched", "orphans", "n_gt", "n_pred", "placed",
-           "attempts", "refine_s", "mapping_s"]
+           "wrong", "attempts", "refine_s", "mapping_s"]
 
 
 def load_results(work: Path) -> list[dict]:

@@ -61,7 +61,9 @@ def scene_dir(cfg: DictConfig, work: Path) -> tuple[Path, str]:
         if not (path / "traj.txt").exists():
             raise InputError(path, f"not a Replica-layout scene (no traj.txt), and not one of {list(SYNTHETIC)}")
         return path, digest("scene", str(path), _folder_digest(path))
-    key = f"{name}-seed{int(cfg.seed)}-f{int(cfg.frames)}-x{float(cfg.scale):g}"
+    from .synth.scene import SCENE_VERSION
+
+    key = f"{name}-v{SCENE_VERSION}-seed{int(cfg.seed)}-f{int(cfg.frames)}-x{float(cfg.scale):g}"
     out = work / "scenes" / key
     if (out / "traj.txt").exists() and (out / "refs" / "refs.yaml").exists():
         return out, key
@@ -88,7 +90,9 @@ def map_stage(cfg: DictConfig, work: Path, scene: Path, scene_key: str) -> tuple
     return out, key, info
 
 
-def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs: Path) -> tuple[Path, str, dict]:
+def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs: Path,
+                 scene: Path | None = None) -> tuple[Path, str, dict]:
+    """`scene`: the rendered sequence; its frames give the free-space check (adaptive rules)."""
     from .config import build_stage, load_stage_library
     from .io.mapfile import apply_report, load_map, save_map
 
@@ -97,6 +101,7 @@ def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs
         return map_path, map_key, {"placed": 0, "attempts": 0, "refine_s": 0.0, "pairs": 0}
     settings = {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if k not in NOT_PART_OF_KEY}
     settings["refs"] = str(refs)
+    settings["views"] = None if scene is None else str(scene)
     key = digest("refine", map_key, settings, _library_digest(refs))
     out = work / "refined" / f"{map_path.name[:-len('.pkl.gz')]}_{cfg.method_name}_{key}.pkl.gz"
     meta = out.parent / (out.name[:-len(".pkl.gz")] + ".json")
@@ -105,7 +110,13 @@ def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs
     mapfile = load_map(map_path)
     library = load_stage_library(node, refs)
     t0 = time.perf_counter()
-    report = build_stage(node).run(mapfile.scene_objects(), library, map_voxel=mapfile.voxel_size(0.02))
+    views = None
+    if scene is not None and node.get("strategy", {}).get("acceptance", "adaptive") == "adaptive":
+        from .context import Views
+        from .io.sequence import load_sequence
+
+        views = Views.from_sequence(load_sequence(scene))
+    report = build_stage(node).run(mapfile.scene_objects(), library, map_voxel=mapfile.voxel_size(0.02), views=views)
     info = {"refine_s": time.perf_counter() - t0, "placed": len(report.placements), "attempts": report.n_attempts,
             "pairs": len(report.decisions), "rule": report.rule,
             "placements": [{k: p[k] for k in ("object_index", "ref_id", "fitness", "registrar", "voxel_size")}
@@ -113,6 +124,28 @@ def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs
     save_map(apply_report(mapfile, report), out)
     _write_json(meta, info)
     return out, key, info
+
+
+def _wrong_placements(pred: Path, map_path: Path, refs: Path, gt: Path) -> list[str]:
+    """Every placement checked against the scene's true poses (refs/truth.yaml); the wrong ones."""
+    import yaml
+
+    from .eval.placements import check, object_instances
+    from .io.mapfile import load_map
+    from .io.references import load_library
+
+    truth_path = refs / "truth.yaml"
+    if not truth_path.exists():
+        return []
+    truth = (yaml.safe_load(truth_path.read_text()) or {}).get("placements", [])
+    points = {r.id: r.points for r in load_library(refs, seed=0)}
+    rows = check(load_map(pred).data.get("refobj", {}), truth, points, object_instances(map_path, gt))
+    out = []
+    for r in rows:
+        if r["wrong"]:
+            err = "" if r["rot_deg"] is None else f": {r['rot_deg']:.1f} deg, {r['trans_m'] * 100:.1f} cm"
+            out.append(f"{r['reference']} on object {r['object']}{err} {r.get('note', '')}".strip())
+    return out
 
 
 def _folder_digest(path: Path) -> str:
@@ -159,11 +192,13 @@ def run_job(cfg: DictConfig) -> dict:
     refs = Path(to_absolute_path(str(cfg.refs))) if cfg.get("refs") else scene / "refs"
     gt = Path(to_absolute_path(str(cfg.gt))) if cfg.get("gt") else scene
     map_path, map_key, map_info = map_stage(cfg, work, scene, scene_key)
-    pred, pred_key, ref_info = refine_stage(cfg, work, map_path, map_key, refs)
+    pred, pred_key, ref_info = refine_stage(cfg, work, map_path, map_key, refs, scene)
     m = metrics_stage(cfg, work, pred, gt)
+    wrong = _wrong_placements(pred, map_path, refs, gt) if ref_info.get("placed") else []
     row = {"scene": Path(str(cfg.scene)).name, "stride": int(cfg.stride), "method": str(cfg.method_name),
            "miou": m["miou"], "giou": m["giou"], "unmatched": m["unmatched"], "orphans": m["orphans"],
            "n_gt": m.get("n_gt"), "n_pred": m.get("n_pred"), "placed": ref_info.get("placed", 0),
+           "wrong": len(wrong), "wrong_placements": wrong,
            "attempts": ref_info.get("attempts", 0), "refine_s": ref_info.get("refine_s", 0.0),
            "mapping_s": map_info.get("mapping_s"), "map": str(map_path), "pred": str(pred), "gt": str(gt),
            "job_s": time.perf_counter() - t0,
@@ -184,7 +219,10 @@ def main(cfg: DictConfig) -> None:
         print(f"experiment: error: {exc}", file=sys.stderr)
         sys.exit(2)
     print(f"{row['scene']} stride {row['stride']} {row['method']}: mIoU {row['miou']:.3f} gIoU {row['giou']:.3f} "
-          f"unmatched {row['unmatched']} orphans {row['orphans']} placed {row['placed']} ({row['job_s']:.1f} s)")
+          f"unmatched {row['unmatched']} orphans {row['orphans']} placed {row['placed']} wrong {row['wrong']} "
+          f"({row['job_s']:.1f} s)")
+    for w in row["wrong_placements"]:
+        print(f"  WRONG placement: {w}")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from conceptgraphs_refobj.io.gt import load_gt
 from conceptgraphs_refobj.io.references import load_library
 from conceptgraphs_refobj.io.replica import load_replica_sequence
 from conceptgraphs_refobj.map import build_map
-from conceptgraphs_refobj.synth.render import Camera, Renderer, trajectory
+from conceptgraphs_refobj.synth.render import Camera, Renderer
 from conceptgraphs_refobj.synth.replica import extract_references, write_sequence
 from conceptgraphs_refobj.synth.scene import build_scene, semantic_mesh
 
@@ -39,7 +39,7 @@ def test_replica_camera_and_render_geometry():
     v, f, ids, c = semantic_mesh(sc)
     r = Renderer(v, f, ids, c)
     small = cam.scaled(0.2)
-    pose = trajectory(sc.name, sc.size, 10)[3]
+    pose = sc.trajectory(10)[3]
     depth, obj, rgb = r.render(small, pose)
     assert depth.shape == (small.height, small.width) and rgb.shape == (small.height, small.width, 3)
     vv, uu = np.nonzero(depth > 0)
@@ -65,7 +65,7 @@ def test_sequence_round_trip_and_gt(tiny_scene):
     sc, out = tiny_scene
     seq = load_replica_sequence(out)
     assert len(seq) == 60 and seq.camera.width == 420
-    assert np.allclose(seq.poses, np.stack(trajectory(sc.name, sc.size, 60)), atol=1e-8)
+    assert np.allclose(seq.poses, np.stack(sc.trajectory(60)), atol=1e-8)
     d = seq.depth(0)
     assert 0.3 < d[d > 0].min() and d.max() < 8.0
     gt = load_gt(out, voxel_size=0.02)
@@ -107,11 +107,18 @@ def test_mapper_makes_partial_objects_that_refinement_completes(tiny_scene, tmp_
     from conceptgraphs_refobj.refine import run
 
     cfg = compose_app([f"map={tmp_path / 'map.pkl.gz'}", f"refs={out / 'refs'}", f"out={tmp_path / 'ref.pkl.gz'}",
-                       "progress=false"])
+                       f"dataset={out}", "progress=false"])
     record = run(cfg)
     assert record["placements"]
     refined = evaluate_map(tmp_path / "ref.pkl.gz", out)
     assert refined["giou"] > base["giou"] and refined["miou"] > base["miou"]
+    # every placement against the scene's true poses: none wrong (make demo runs the same check)
+    from conceptgraphs_refobj.eval.placements import check, object_instances
+
+    truth = yaml.safe_load((out / "refs" / "truth.yaml").read_text())["placements"]
+    refs = {r.id: r.points for r in load_library(out / "refs")}
+    rows = check(record, truth, refs, object_instances(tmp_path / "map.pkl.gz", out))
+    assert rows and not [r for r in rows if r["wrong"]], rows
 
 
 def test_map_command_bad_dataset(tmp_path):

@@ -129,7 +129,8 @@ def build_example(out: str | Path, seed: int = 0) -> Path:
         rel = f"models/{ref_id}{spec['ext']}"
         mesh.export(out / "refs" / rel)
         manifest.append({"id": ref_id, "label": spec["label"], "file": rel,
-                         "description": spec["description"], "affordances": spec["affordances"]})
+                         "description": spec["description"], "affordances": spec["affordances"],
+                         "up": [round(float(v), 6) for v in R[:, 2]]})
         for t in truth:
             if t["ref_id"] == ref_id:
                 t["T_map_ref"] = (np.asarray(t["T_map_model"]) @ np.linalg.inv(T_ref_model)).tolist()

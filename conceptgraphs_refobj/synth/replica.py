@@ -16,7 +16,7 @@ import yaml
 
 from ..geometry import random_rotation, rigid
 from ..io.atomic import atomic_write
-from .render import Camera, Renderer, trajectory
+from .render import Camera, Renderer
 from .scene import Scene, build_scene, semantic_mesh, write_replica_scene_files
 
 
@@ -27,7 +27,7 @@ def write_sequence(scene: Scene, out: Path, frames: int, camera: Camera, progres
     res.mkdir(parents=True, exist_ok=True)
     write_replica_scene_files(scene, out)
     renderer = Renderer(*semantic_mesh(scene))
-    poses = trajectory(scene.name, scene.size, frames)
+    poses = scene.trajectory(frames)
     it = range(len(poses))
     if progress:
         from tqdm import tqdm
@@ -65,7 +65,7 @@ def extract_references(scene: Scene, out: Path, classes=(), seed: int = 0, ids=(
             mesh.export(out / rel)
             manifest.append({"id": inst.model, "label": inst.class_name, "file": rel,
                              "description": f"synthetic {inst.class_name} model '{inst.model}'",
-                             "affordances": []})
+                             "affordances": [], "up": _up(R)})
             done[inst.model] = (np.linalg.inv(T_ref_room), inst)
         T_room_first, first = done[inst.model]
         # identical models: this instance's pose relative to the first one's
@@ -101,6 +101,11 @@ def render_scene(name: str, out: Path, frames: int, scale: float, seed: int = 0,
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _up(R: np.ndarray) -> list[float]:
+    """The room's up (+z) in the rotated model's frame, for refs.yaml."""
+    return [round(float(v), 6) for v in np.asarray(R)[:, 2]]
 
 
 def _rigid_from_points(A: np.ndarray, B: np.ndarray) -> np.ndarray:

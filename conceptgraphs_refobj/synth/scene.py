@@ -18,6 +18,13 @@ import trimesh
 from . import shapes
 
 STRUCTURE = ("floor", "ceiling", "wall", "door", "window")
+# The room frame is offset from round coordinates, so that the round dimensions of the
+# parametric furniture (a seat at 0.48 m, a sofa against y = 2.0) never put a flat face on a
+# plane of the evaluation's voxel grid: points sampled on such a face fall on either side of
+# the plane at random, and a perfectly placed model lost up to a third of its voxel IoU
+# (chair_b 0.65, the sofa 0.68 at the true pose, against 0.90-0.95 for the other models).
+ROOM_OFFSET = (0.013, -0.007, 0.011)
+SCENE_VERSION = 2      # bump when a scene's geometry changes (experiment caches key on it)
 
 
 @dataclass
@@ -34,6 +41,16 @@ class Scene:
     name: str
     size: tuple[float, float, float]
     instances: list[Instance] = field(default_factory=list)
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)   # room frame -> scene (map) frame
+
+    def trajectory(self, frames: int) -> list[np.ndarray]:
+        """The camera path through this room, in the scene frame (camera-to-world)."""
+        from .render import trajectory
+
+        poses = trajectory(self.name, self.size, frames)
+        for T in poses:
+            T[:3, 3] += np.asarray(self.offset, dtype=np.float64)
+        return poses
 
     def add(self, class_name, mesh, model="", structural=False) -> Instance:
         inst = Instance(len(self.instances), class_name, mesh, model, structural)
@@ -128,6 +145,9 @@ def build_scene(name: str = "room0_like", seed: int = 0) -> Scene:
         sc.add("cup", _place(_clutter("cup", rng), 0.3, 0.1, 0, z=0.75), "cup")
         sc.add("plant", _place(_clutter("plant", rng), 1.9, 1.6, 0), "plant")
         sc.add("box", _place(_clutter("box", rng), 0.9, -1.6, 70), "box")
+    for inst in sc.instances:
+        inst.mesh.apply_translation(ROOM_OFFSET)
+    sc.offset = ROOM_OFFSET
     return sc
 
 

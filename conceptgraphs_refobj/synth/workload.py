@@ -136,7 +136,7 @@ def build_workload(out: str | Path, rooms: int = 1, objects_per_room: int = 80, 
         rel = f"models/{rid}.ply"
         mesh.export(out / "refs" / rel)
         manifest.append({"id": rid, "label": label, "file": rel, "description": f"the known {label}",
-                         "affordances": []})
+                         "affordances": [], "up": [round(float(v), 6) for v in R[:, 2]]})
         for t in truth:
             if t["ref_id"] == rid:
                 t["T_map_ref"] = (np.asarray(t["T_map_model"]) @ np.linalg.inv(T_ref_model)).tolist()
