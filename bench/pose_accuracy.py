@@ -4,9 +4,12 @@
 
 For each strategy (composed from conf/ with real Hydra), every trial of
 `synth.trials` (reference and an independent half view with 5 mm noise, random
-pose) is registered; a trial is correct within 2 deg / 2 cm. A distractor set
-(a different chair observed, the reference chair given) measures false placements.
-Times are per candidate pair on this machine (median); peak RSS for the process.
+pose, no map around it) is registered and judged by the configured acceptance rules; a
+trial is correct within 2 deg / 2 cm, and "accepted" means the rules would place it (for the
+adaptive rules: plausible and not ambiguous). The distractor set measures false placements:
+the reference's own instance and a look-alike chair (arms, lower back, higher seat) seen
+side by side in one map, the exact reference given, geometry-only matching; the look-alike
+must stay free. Times are per candidate pair on this machine (median); peak RSS for the process.
 """
 
 from __future__ import annotations
@@ -20,8 +23,10 @@ import time
 
 import open3d as o3d
 
-from conceptgraphs_refobj.config import build_registrars, build_scorer, build_strategy
-from conceptgraphs_refobj.synth.trials import ASYMMETRIC, make_trial, pose_error
+from conceptgraphs_refobj.config import build_registrars, build_scorer, build_stage, build_strategy, build_verifier
+from conceptgraphs_refobj.synth.trials import ASYMMETRIC, distractor_scene, make_trial, pose_error
+
+LOOKALIKE = dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5)
 
 
 def compose(strategy: str):
@@ -29,12 +34,14 @@ def compose(strategy: str):
     from hydra import initialize_config_module
 
     with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        return hcompose(config_name="refine_app", overrides=[f"strategy={strategy}"])
+        return hcompose(config_name="refine_app", overrides=[f"strategy={strategy}", "matcher.feature=none",
+                                                             "progress=false"])
 
 
 def evaluate(strategy: str, seeds: int) -> dict:
     cfg = compose(strategy)
     regs, strat, scorer = build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
+    verifier = build_verifier(cfg, strat)
     correct = accepted = wrong_accepted = attempts = 0
     times = []
     n = 0
@@ -42,22 +49,24 @@ def evaluate(strategy: str, seeds: int) -> dict:
         for s in range(seeds):
             trial = make_trial(kind, s)
             t0 = time.perf_counter()
-            out = strat.run(regs, trial.reference, trial.observed, scorer, 0, (0, s),
-                            threshold=scorer.threshold(trial.observed, trial.reference))
+            judge = verifier.judge(scorer, trial.reference, trial.observed)
+            out = strat.run(regs, trial.reference, trial.observed, judge, 0, (0, s))
             times.append(time.perf_counter() - t0)
             rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
             ok = rot < 2 and trans < 0.02
+            placed = out.accepted and not (verifier.mode == "adaptive" and verifier.ambiguous(
+                out.chosen.evidence, out.rival.evidence if out.rival else None))
             correct += ok
-            accepted += out.accepted
-            wrong_accepted += out.accepted and not ok
+            accepted += placed
+            wrong_accepted += placed and not ok
             attempts += len(out.attempts)
             n += 1
     distractor_placed = 0
+    stage = build_stage(cfg)
     for s in range(seeds):
-        trial = make_trial("chair", s, observed_variant=dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5))
-        out = strat.run(regs, trial.reference, trial.observed, scorer, 0, (1, s),
-                        threshold=scorer.threshold(trial.observed, trial.reference))
-        distractor_placed += out.accepted
+        objs, ref, lookalike = distractor_scene("chair", s, LOOKALIKE)
+        report = stage.run(objs, [ref], map_voxel=0.01)
+        distractor_placed += any(d.object_index == lookalike for d in report.placements)
     return {"strategy": strategy, "trials": n, "correct": correct / n, "accepted": accepted / n,
             "wrong_accepted": wrong_accepted / n, "distractor_placed": distractor_placed / seeds,
             "attempts": attempts / n, "median_s": statistics.median(times), "total_s": sum(times)}

@@ -1,0 +1,60 @@
+"""The stage on a real scan: ScanNet scene0470_00 with Scan2CAD's CAD models and poses.
+
+Skips with a message in a checkout without the shared test data (`../shared/data`)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import SHARED_DATA
+from test_config import compose_app
+
+CASE = SHARED_DATA / "scan2cad_scene0470_00"
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory):
+    if not (CASE / "truth.json").exists():
+        pytest.skip(f"shared real-scan case not present: {CASE}")
+    from conceptgraphs_refobj.eval.scan2cad import score_case
+    from conceptgraphs_refobj.refine import run
+
+    out = tmp_path_factory.mktemp("real") / "refined.pkl.gz"
+    cfg = compose_app([f"map={CASE / 'map.pkl.gz'}", f"refs={CASE / 'refs'}", f"out={out}", "progress=false"])
+    record = run(cfg)
+    return record, score_case(CASE, record, out)
+
+
+def test_no_placement_in_a_wrong_pose(scored):
+    """Every placement lies within Scan2CAD's 20 deg / 20 cm of the CAD pose annotated for the
+    object it sits on (its own CAD, or the look-alike CAD Scan2CAD chose for that chair)."""
+    _, res = scored
+    assert res["wrong_pose"] == 0
+    for row in res["rows"]:
+        if row["rot"] is not None:
+            assert row["rot"] <= 20 and row["trans"] <= 0.2, row
+        for other in row.get("other_poses", []):
+            assert other is not None, f"{row['ref']} placed on an object Scan2CAD aligned nothing to"
+            assert other["rot"] <= 20 and other["trans"] <= 0.2, (row["ref"], other)
+
+
+def test_fragments_and_unannotated_objects_stay_free(scored):
+    """The scan splits three chairs into seat-and-back and legs segments; a placement on the
+    upper part completes the chair, so the legs segment is a duplicate, not a second chair."""
+    record, _ = scored
+    truth = json.loads((CASE / "truth.json").read_text())
+    annotated = {t["object_index"] for t in truth.values()}
+    placed = [p["object_index"] for p in record["placements"]]
+    assert set(placed) <= annotated, placed
+    assert len(placed) == len(set(placed)), "an object got two references"
+
+
+def test_most_references_are_placed(scored):
+    """Measured: 6 of 7 placed; 4-6 on their own objects depending on which look-alike chair
+    model the assignment gives which chair (docs/RESULTS.md)."""
+    record, res = scored
+    assert len(record["placements"]) >= 5
+    assert res["within_20"] >= 3
+    assert res["after"]["giou"] > res["before"]["giou"] + 0.05
