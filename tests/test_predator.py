@@ -240,7 +240,7 @@ def test_shipped_model_matches_better_than_chance_at_low_overlap():
 
 
 @pytest.mark.xfail(strict=True, reason="the shipped small model does not beat FPFH at low overlap yet "
-                                       "(1/12 vs 2/12); a better model turns this into a failure to notice")
+                                       "(0/12 vs 3/12); a better model turns this into a failure to notice")
 def test_shipped_model_beats_fpfh_at_low_overlap(low_overlap_results):
     assert np.mean(low_overlap_results["predator"]) > np.mean(low_overlap_results["fpfh"])
 
