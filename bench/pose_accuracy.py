@@ -27,6 +27,7 @@ from conceptgraphs_refobj.config import build_registrars, build_scorer, build_st
 from conceptgraphs_refobj.synth.trials import ASYMMETRIC, distractor_scene, make_trial, pose_error
 
 LOOKALIKE = dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5)
+EXTRA: list[str] = []
 
 
 def compose(strategy: str):
@@ -34,7 +35,7 @@ def compose(strategy: str):
     from hydra import initialize_config_module
 
     with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        return hcompose(config_name="refine_app", overrides=[f"strategy={strategy}", "matcher.feature=none",
+        return hcompose(config_name="refine_app", overrides=[f"strategy={strategy}", "matcher.feature=none", *EXTRA,
                                                              "progress=false"])
 
 
@@ -76,7 +77,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--strategies", default="default,paper")
+    ap.add_argument("overrides", nargs="*", help="stage overrides applied to every strategy, e.g. strategy.stop_quality=0.95")
     args = ap.parse_args()
+    EXTRA.extend(args.overrides)
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     rows = [evaluate(s, args.seeds) for s in args.strategies.split(",")]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -90,8 +90,11 @@ def confusion(res: dict) -> dict:
     """Per reference on its own object: right pose placed, not placed; wrong pose placed;
     placements on another object (look-alike identity swaps or worse)."""
     rows = res["rows"]
+    missed = [r for r in rows if r["rot"] is None]
     return {"right placed": sum(r["status"] in ("right", "right + wrong object") for r in rows),
-            "not placed": sum(r["status"] in ("not placed", "WRONG OBJECT") and r["rot"] is None for r in rows),
+            "not placed": len(missed),
+            "right pose refused": sum(r["rejected_pose_right"] is True for r in missed),
+            "wrong pose refused": sum(r["rejected_pose_right"] is False for r in missed),
             "wrong pose placed": res["wrong_pose"], "on another object": res["wrong_object"]}
 
 
@@ -125,11 +128,14 @@ def main() -> int:
                 print_report(res, seconds)
                 summary.append((kind, seed, res, seconds))
                 dump.append({"kind": kind, "seed": seed, **res, "seconds": seconds})
-    print(f"\n{'kind':12s} {'seed':>4s} {'right placed':>13s} {'not placed':>11s} {'wrong pose':>11s} "
+    print("\nper reference on its own object: right placed | not placed (of which the refused pose was right /"
+          " wrong / no pose) | wrong pose placed; placements on another object")
+    print(f"{'kind':12s} {'seed':>4s} {'right placed':>13s} {'not placed':>11s} {'(right/wrong)':>14s} {'wrong pose':>11s} "
           f"{'other object':>13s} {'<=20deg/20cm':>13s} {'<=10deg/10cm':>13s} {'gIoU before':>12s} {'after':>6s} {'s':>6s}")
     for kind, seed, res, seconds in summary:
         c = confusion(res)
-        print(f"{kind:12s} {seed:4d} {c['right placed']:>10d}/{res['n']:<2d} {c['not placed']:>11d} "
+        rw = f"{c['right pose refused']}/{c['wrong pose refused']}"
+        print(f"{kind:12s} {seed:4d} {c['right placed']:>10d}/{res['n']:<2d} {c['not placed']:>11d} {rw:>14s} "
               f"{c['wrong pose placed']:>11d} {c['on another object']:>13d} {res['within_20']:>10d}/{res['n']:<2d} "
               f"{res['within_10']:>10d}/{res['n']:<2d} {res['before']['giou']:12.3f} {res['after']['giou']:6.3f} "
               f"{seconds:6.1f}")

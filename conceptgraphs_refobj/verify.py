@@ -281,8 +281,10 @@ class PairJudge:
             self._sample_tree = cKDTree(self.sample)
         tree, model = self._sample_tree, self.sample
         R, t = T[:3, :3], T[:3, 3]
+        obs = self.observed if len(self.observed) <= 2000 else \
+            self.observed[np.linspace(0, len(self.observed) - 1, 2000).astype(int)]
         for _ in range(iterations):
-            obs_model = (self.observed - t) @ R            # observation in the model frame
+            obs_model = (obs - t) @ R                      # observation in the model frame
             d, idx = tree.query(obs_model, k=1)
             keep = d <= np.quantile(d, 0.8)
             shift = (obs_model[keep] - model[idx[keep]]).mean(axis=0)

@@ -33,7 +33,11 @@ def score_case(data: Path, rec: dict, refined: Path) -> dict:
         rejected = [p for p in rec.get("rejected", []) if p["ref_id"] == rid and p["object_index"] == t["object_index"]]
         row = {"ref": rid, "object": t["object_index"], "placed_on": [p["object_index"] for p in placed],
                "status": "not placed", "rot": None, "trans": None, "fitness": None, "coverage": None,
-               "quality": None, "note": rejected[0]["reason"] if rejected else ""}
+               "quality": None, "note": rejected[0]["reason"] if rejected else "", "rejected_pose_right": None}
+        if rejected and rejected[0].get("T_map_ref") is not None:     # was the refused pose right?
+            Tr = np.asarray(rejected[0]["T_map_ref"])
+            rr = sym_rotation_error(T_true[:3, :3], Tr[:3, :3], symmetry_rotations(t["sym"]))
+            row["rejected_pose_right"] = bool(rr <= 20 and centre_error(T_true, Tr, lib[rid].points) <= 0.2)
         for p in placed:
             T = np.asarray(p["T_map_ref"])
             if p["object_index"] == t["object_index"]:

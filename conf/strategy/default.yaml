@@ -5,7 +5,7 @@ mode: best_of
 acceptance: adaptive          # verify.py's rules (threshold: the paper's fitness bar)
 retries: 3
 fitness_threshold: 0.7        # used by acceptance=threshold only
-stop_quality: null            # or: a plausible result this good is not improved on (faster, fewer rivals)
+stop_quality: 0.95            # a plausible result this good is not improved on (its turned rivals are still measured)
 voxel_sizes: null             # null: the registrar's voxel_size list
 voxel_mode: relative          # voxel sizes are for a 1 m reference, scaled by its largest extent
 min_voxel: 0.015              # ... and clipped to this range (m)
