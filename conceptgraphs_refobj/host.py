@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .io.mapfile import SceneObject, scene_object
+from .io.mapfile import SceneObject, n_points_value, scene_object
 
 
 def scene_objects_from_live(objects) -> list[SceneObject]:
@@ -39,24 +39,29 @@ def apply_in_place(objects, report) -> None:
     """Write accepted placements into the live object dicts (same keys, same order)."""
     import open3d as o3d
 
-    from .geometry import bbox_is_axis_aligned, box_corners
-
     for d in report.placements:
         obj = objects[d.object_index]
         pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(np.asarray(d.points, np.float64)))
         pcd.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(d.colors, np.float64), 0, 1))
         old = obj.get("bbox")
-        axis_aligned = old is None or isinstance(old, o3d.geometry.AxisAlignedBoundingBox) or \
-            bbox_is_axis_aligned(np.asarray(old.get_box_points()))
-        corners = o3d.utility.Vector3dVector(box_corners(np.asarray(d.points), axis_aligned))
-        box = (o3d.geometry.AxisAlignedBoundingBox.create_from_points(corners) if axis_aligned
-               else o3d.geometry.OrientedBoundingBox.create_from_points(corners))
+        # the box keeps its *type* (upstream's save_obj_json reads `.extent`, which only an
+        # OrientedBoundingBox has), whatever the orientation of its edges
+        axis_aligned = old is None or isinstance(old, o3d.geometry.AxisAlignedBoundingBox)
+        pts = o3d.utility.Vector3dVector(np.asarray(d.points, np.float64))
+        if axis_aligned:
+            box = o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts)
+        else:
+            try:
+                box = o3d.geometry.OrientedBoundingBox.create_from_points(pts)
+            except RuntimeError:   # degenerate (planar) model: an OBB of its axis-aligned box
+                box = o3d.geometry.OrientedBoundingBox.create_from_axis_aligned_bounding_box(
+                    o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts))
         if old is not None and hasattr(old, "color"):
             box.color = old.color
         obj["pcd"] = pcd
         obj["bbox"] = box
         if "n_points" in obj:
-            obj["n_points"] = int(len(d.points))
+            obj["n_points"] = n_points_value(obj["n_points"], len(d.points))
 
 
 def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_tokenizer=None,

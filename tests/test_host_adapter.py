@@ -51,3 +51,31 @@ def test_refine_off_and_missing_library(example_dir):
     assert refine_objects(objects, stage_node(host_cfg(["+refine=off"]))) is None
     with pytest.raises(ConfigError, match="refine.refs"):
         refine_objects(objects, stage_node(host_cfg(["+refine=on"])))
+
+
+def test_oriented_boxes_stay_oriented_even_when_axis_parallel(example_dir):
+    """Upstream's save_obj_json reads `bbox.extent`, which only an OrientedBoundingBox has: a
+    refined object keeps the box type it came with, also when its edges happen to be axis-parallel."""
+    objects = live_objects(load_map(example_dir / "map.pkl.gz").objects)
+    for o in objects:
+        o["bbox"] = o3d.geometry.OrientedBoundingBox.create_from_axis_aligned_bounding_box(o["bbox"])
+    cfg = host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"])
+    report = refine_objects(objects, stage_node(cfg), map_voxel=0.02)
+    assert report.placements
+    for o in objects:
+        assert isinstance(o["bbox"], o3d.geometry.OrientedBoundingBox)
+        assert len(np.asarray(o["bbox"].extent)) == 3
+
+
+def test_main_layout_lists_keep_their_type(example_dir):
+    """The batch (main) branch keeps `class_name` and `n_points` as per-detection lists."""
+    objects = live_objects(load_map(example_dir / "map.pkl.gz").objects)
+    for o in objects:
+        o["class_name"] = [o["class_name"], o["class_name"], "object"]
+        o["n_points"] = [10, 20]
+    cfg = host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"])
+    report = refine_objects(objects, stage_node(cfg), map_voxel=0.02)
+    assert report.rule == "text" and {d.object_index for d in report.placements} == {0, 1, 3, 4}
+    for d in report.placements:
+        assert objects[d.object_index]["n_points"] == [len(objects[d.object_index]["pcd"].points)]
+    assert objects[2]["n_points"] == [10, 20]                  # untouched

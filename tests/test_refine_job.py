@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import pytest
 import yaml
 from omegaconf import DictConfig
@@ -207,3 +208,43 @@ def test_obj_json_carries_reference_metadata(example_copy):
     assert chair["reference"]["id"] == "chair_oak" and chair["reference"]["affordances"] == ["sit"]
     assert "reference" not in graph["object_3"]                  # the rejected distractor
     assert 0.3 < max(chair["bbox_extent"]) < 1.2 and chair["bbox_volume"] > 0
+
+
+def test_obj_json_uses_upstream_layout_for_oriented_boxes():
+    """Field by field what upstream's save_obj_json computes from an OrientedBoundingBox:
+    id = curr_obj_num, extent and centre from `.extent` / `.center` rounded to 2 decimals, in
+    the box's own axis order, volume from the rounded extents."""
+    from conceptgraphs_refobj.geometry import random_rotation
+    from conceptgraphs_refobj.io.objjson import scene_graph_entries
+
+    box = o3d.geometry.OrientedBoundingBox(np.array([1.234, -0.567, 0.891]),
+                                           random_rotation(np.random.default_rng(3)), np.array([0.517, 1.238, 0.804]))
+    obj = {"curr_obj_num": 7, "class_name": "chair", "consolidated_caption": "a chair",
+           "bbox_np": np.asarray(box.get_box_points())}
+    [entry] = scene_graph_entries([obj]).values()
+    extent = [round(v, 2) for v in box.extent]
+    assert entry["id"] == 7 and isinstance(entry["id"], int)
+    assert entry["bbox_extent"] == extent
+    assert entry["bbox_center"] == [round(v, 2) for v in box.center]
+    assert entry["bbox_volume"] == round(extent[0] * extent[1] * extent[2], 2)
+    assert entry["object_caption"] == "a chair"
+
+
+def test_obj_json_on_a_map_with_oriented_boxes(example_copy):
+    """Upstream saves oriented boxes; refine ... obj_json= used to crash on them (exit 1)."""
+    from conceptgraphs_refobj.geometry import random_rotation
+    from conceptgraphs_refobj.io.mapfile import save_map
+
+    mf = load_map(example_copy / "map.pkl.gz")
+    rng = np.random.default_rng(0)
+    for o in mf.objects:
+        box = o3d.geometry.OrientedBoundingBox.create_from_points(o3d.utility.Vector3dVector(o["pcd_np"]))
+        o["bbox_np"] = np.asarray(box.get_box_points())
+        o["curr_obj_num"] = int(rng.integers(1, 100))
+    save_map(mf, example_copy / "map.pkl.gz")
+    _, out = job(example_copy, extra=[f"obj_json={example_copy / 'obj.json'}"])
+    import json
+
+    graph = json.loads((example_copy / "obj.json").read_text())
+    assert [e["id"] for e in graph.values()] == [o["curr_obj_num"] for o in mf.objects]
+    assert all(len(e["bbox_extent"]) == 3 for e in graph.values())

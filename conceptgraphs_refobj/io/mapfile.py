@@ -97,12 +97,33 @@ def _as_text_list(value) -> list[str]:
     return out
 
 
+def class_name_of(value) -> str:
+    """An object's class name: a string (ali-dev), or the most frequent of the per-detection
+    names (main's list), first seen first on ties; "" when there is none."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (list, tuple)):
+        names = [v for v in value if isinstance(v, str) and v.strip()]
+        if names:
+            from collections import Counter
+
+            counts = Counter(names)
+            return max(names, key=lambda n: (counts[n], -names.index(n)))
+    return ""
+
+
+def n_points_value(old, n: int):
+    """A refined object's `n_points` in the type it had: an int (ali-dev) or a one-entry list
+    (main keeps one count per merged detection; upstream's merge concatenates the lists)."""
+    if isinstance(old, (list, tuple)):
+        return [int(n)]
+    return int(n)
+
+
 def scene_object(index: int, obj: dict, path: Path | None) -> SceneObject:
     """The stage's view of one object dict (serialised keys); unusable objects say why."""
     oid = str(obj.get("id", f"object_{index}"))
-    name = obj.get("class_name")
-    if not isinstance(name, str):
-        name = ""
+    name = class_name_of(obj.get("class_name"))
     captions = _as_text_list(obj.get("captions")) + _as_text_list(obj.get("consolidated_caption"))
     clip = obj.get("clip_ft")
     clip = None if clip is None else np.asarray(clip, dtype=np.float32).reshape(-1)
@@ -205,6 +226,6 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
         obj["pcd_color_np"] = np.clip(np.asarray(d.colors, dtype=col_dtype), 0.0, 1.0)
         obj["bbox_np"] = box_corners(np.asarray(d.points, dtype=np.float64), axis_aligned)
         if "n_points" in obj:
-            obj["n_points"] = int(len(d.points))
+            obj["n_points"] = n_points_value(obj["n_points"], len(d.points))
     out.data["refobj"] = report.refobj_record()
     return out

@@ -1,9 +1,15 @@
 """The scene-graph JSON that ConceptGraphs writes (`obj_json_<suffix>.json`), with reference metadata.
 
-Upstream's entries are ``object_N``: ``id``, ``object_tag``, ``object_caption``,
-``bbox_extent``, ``bbox_center``, ``bbox_volume``. A refined object's entry also
-carries ``reference``: the reference's id, label, description, affordances, the
-placement ``T_map_ref`` and its fitness, for downstream LLM planners.
+Upstream's `save_obj_json` (ali-dev `utils/general_utils.py`) writes ``object_N`` entries:
+``id`` (the object's ``curr_obj_num``, an int), ``object_tag`` (``class_name``),
+``object_caption`` (``consolidated_caption``), ``bbox_extent`` and ``bbox_center`` (the
+oriented box's ``.extent`` / ``.center``, each value rounded to 2 decimals) and
+``bbox_volume`` (the product of the *rounded* extents, rounded to 2 decimals). We write the
+same fields the same way, reading the box from the saved corners (Open3D's
+``get_box_points`` order: corner 0, then its neighbours along the box's x, y, z axes, so
+extents keep upstream's axis order). A refined object's entry also carries ``reference``:
+the reference's id, label, description, affordances, the placement ``T_map_ref`` and its
+fitness, for downstream LLM planners.
 """
 
 from __future__ import annotations
@@ -17,18 +23,33 @@ from .atomic import atomic_write
 
 
 def _box(corners) -> tuple[list[float], list[float], float]:
-    import open3d as o3d
-
-    from ..geometry import bbox_is_axis_aligned
-
+    """(extent, centre, volume) as upstream's save_obj_json rounds them, from 8 box corners in
+    Open3D's `get_box_points` order (or from points, through their oriented box)."""
     c = np.asarray(corners, float).reshape(-1, 3)
-    if len(c) < 4:
+    if len(c) < 4 or not np.isfinite(c).all():
         return [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.0
-    vec = o3d.utility.Vector3dVector(c)
-    box = (o3d.geometry.AxisAlignedBoundingBox.create_from_points(vec) if bbox_is_axis_aligned(c)
-           else o3d.geometry.OrientedBoundingBox.create_from_points(vec))
-    ext = np.asarray(box.get_extent(), float)
-    return ext.round(6).tolist(), np.asarray(box.get_center(), float).round(6).tolist(), float(np.prod(ext))
+    if len(c) == 8:
+        ext = np.linalg.norm(c[1:4] - c[0], axis=1)
+        centre = c.mean(axis=0)
+    else:
+        import open3d as o3d
+
+        try:
+            box = o3d.geometry.OrientedBoundingBox.create_from_points(o3d.utility.Vector3dVector(c))
+        except RuntimeError:      # degenerate (planar) points
+            box = o3d.geometry.AxisAlignedBoundingBox.create_from_points(o3d.utility.Vector3dVector(c))
+        corners8 = np.asarray(box.get_box_points(), float)
+        ext, centre = np.linalg.norm(corners8[1:4] - corners8[0], axis=1), corners8.mean(axis=0)
+    ext_r = [round(float(v), 2) for v in ext]
+    return ext_r, [round(float(v), 2) for v in centre], round(ext_r[0] * ext_r[1] * ext_r[2], 2)
+
+
+def _object_id(obj: dict, index: int):
+    """Upstream's id: `curr_obj_num` (an int); the list position when a map has none."""
+    num = obj.get("curr_obj_num")
+    if isinstance(num, (int, np.integer)) and not isinstance(num, bool):
+        return int(num)
+    return index
 
 
 def scene_graph_entries(objects: list[dict], refobj: dict | None = None) -> dict:
@@ -40,7 +61,7 @@ def scene_graph_entries(objects: list[dict], refobj: dict | None = None) -> dict
             caps = obj.get("captions") or []
             caption = next((c for c in caps if isinstance(c, str) and c), "")
         ext, centre, vol = _box(obj.get("bbox_np", obj.get("pcd_np", np.zeros((0, 3)))))
-        entry = {"id": str(obj.get("id", i)), "object_tag": obj.get("class_name", ""), "object_caption": caption,
+        entry = {"id": _object_id(obj, i), "object_tag": obj.get("class_name", ""), "object_caption": caption,
                  "bbox_extent": ext, "bbox_center": centre, "bbox_volume": vol}
         p = placed.get(i)
         if p is not None:
