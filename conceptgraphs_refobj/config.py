@@ -138,9 +138,19 @@ def load_stage_library(node: DictConfig, refs_dir):
     """The reference library, sampled as the stage config says."""
     from .io.references import Sampling, load_library
 
-    sampling = Sampling(n_points=node.get("reference_points"), density=float(node.get("reference_density", 10000.0)),
-                        max_points=int(node.get("reference_max_points", 200000)))
-    return load_library(refs_dir, seed=int(node.get("seed", 0)), sampling=sampling)
+    try:
+        n_points = node.get("reference_points")
+        n_points = None if n_points is None else int(n_points)
+        density, max_points = float(node.get("reference_density", 10000.0)), int(node.get("reference_max_points", 200000))
+        seed = int(node.get("seed", 0))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid stage config: {exc}") from None
+    if n_points is not None and n_points < 10:
+        raise ConfigError(f"reference_points must be >= 10 (or null), got {n_points}")
+    if not density > 0 or max_points < 10:
+        raise ConfigError("reference_density must be > 0 and reference_max_points >= 10")
+    sampling = Sampling(n_points=n_points, density=density, max_points=max_points)
+    return load_library(refs_dir, seed=seed, sampling=sampling)
 
 
 def cli_path(cfg: DictConfig, key: str, usage: str):

@@ -29,21 +29,37 @@ def _path(cfg: DictConfig, key: str) -> Path:
     return cli_path(cfg, key, USAGE)
 
 
+def _check_writable(path: Path, key: str) -> None:
+    """The output can be written: not a directory, under an existing, writable directory."""
+    import os
+
+    if path.is_dir():
+        raise InputError(path, f"{key} is a directory; give a file name such as refined.pkl.gz")
+    parent = path.parent
+    if not parent.exists():
+        raise InputError(path, f"{key}: the folder {parent} does not exist")
+    if not parent.is_dir():
+        raise InputError(path, f"{key}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(path, f"{key}: the folder {parent} is not writable")
+
+
 def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
 
     from .config import build_stage, load_stage_library
-    from .io.mapfile import apply_report, load_map, save_map
+    from .io.mapfile import DEFAULT_MAX_MAP_BYTES, apply_report, load_map, save_map
     from .report import print_summary
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     map_path, refs_path, out_path = _path(cfg, "map"), _path(cfg, "refs"), _path(cfg, "out")
     if out_path.resolve() == map_path.resolve() and not cfg.get("overwrite", False):
         raise InputError(out_path, "out is the input map; refusing to replace it (pass overwrite=true)")
-    if out_path.is_dir():
-        raise InputError(out_path, "out is a directory; give a file name such as refined.pkl.gz")
-    mapfile = load_map(map_path)
+    for key in ("out", "obj_json", "render"):
+        if cfg.get(key):
+            _check_writable(_path(cfg, key), key)      # before the stage runs, not after
+    mapfile = load_map(map_path, max_bytes=int(cfg.get("max_map_bytes") or DEFAULT_MAX_MAP_BYTES))
     library = load_stage_library(cfg, refs_path)
     log.info("map %s: %d objects (%s layout); %d references", map_path, len(mapfile.objects),
              mapfile.layout, len(library))

@@ -302,7 +302,9 @@ class RefineStage:
            duplicates an earlier one (the same physical object: a fragment) is refused."""
         from scipy.optimize import linear_sum_assignment
 
-        weight = {k: outcomes[k].chosen.score.quality * len(jobs[k][1].points) for k in ranked}
+        # qualities to 0.1 %: two references with the same geometry, registered from different
+        # seeds, differ in the 6th digit; finer differences mean nothing, so they tie and the earlier reference wins
+        weight = {k: round(outcomes[k].chosen.score.quality, 3) * len(jobs[k][1].points) for k in ranked}
         refs_ix = sorted({k[0] for k in ranked})
         objs_ix = sorted({k[1] for k in ranked})
         first: list = []
@@ -334,7 +336,7 @@ class RefineStage:
         placed_refs = {d_key[0] for d_key in first if decisions[d_key].accepted}
         rest = [k for k in ranked if k[1] not in holder and not decisions[k].accepted]
         best_for: dict[int, tuple] = {}
-        for k in sorted(rest, key=lambda k: (-outcomes[k].chosen.score.quality, k)):
+        for k in sorted(rest, key=lambda k: (-round(outcomes[k].chosen.score.quality, 3), k)):
             best_for.setdefault(k[1], k)
         for key in sorted(best_for.values(), key=lambda k: (-weight[k], k)):
             if key[0] in placed_refs and not decisions[key].reason:

@@ -11,3 +11,4 @@ out: ???          # refined map, same layout as `map`, written atomically
 overwrite: false  # allow out == map (the input is then replaced atomically)
 render: null      # optional PNG path: before/after top and perspective views
 obj_json: null    # optional scene-graph JSON (upstream's obj_json layout + reference metadata)
+max_map_bytes: 4294967296   # refuse maps that decompress to more than this (4 GiB)

@@ -66,19 +66,40 @@ class MapFile:
         return self.data["objects"]
 
     def voxel_size(self, default: float) -> float:
-        """The map's downsampling voxel (cfg.downsample_voxel_size) or `default`."""
-        cfg = self.data.get("cfg")
-        try:
-            value = cfg.get("downsample_voxel_size") if cfg is not None else None
-        except Exception:  # noqa: BLE001 - odd cfg types: fall back
-            value = None
-        return float(value) if value else float(default)
+        """The map's downsampling voxel (cfg.downsample_voxel_size) or `default`.
+
+        Read without resolving anything: a map's config is data, so an interpolation such as
+        `${oc.env:SECRET}` is refused, never evaluated; the value must be a positive, finite number."""
+        value = plain_cfg(self.data.get("cfg")).get("downsample_voxel_size")
+        if value is None:
+            return float(default)
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            shown = value if isinstance(value, str) and len(value) < 80 and "${" not in value else type(value).__name__
+            raise InputError(self.path, f"cfg.downsample_voxel_size must be a number, found {shown!r}"
+                                        + (" (an interpolation: a map's config is never resolved)"
+                                           if isinstance(value, str) and "${" in value else ""))
+        if not np.isfinite(value) or value <= 0:
+            raise InputError(self.path, f"cfg.downsample_voxel_size must be a positive, finite number, found {value}")
+        return float(value)
 
     def copy(self) -> "MapFile":
         return MapFile(copy.deepcopy(self.data), self.layout, self.path, list(self.warnings))
 
     def scene_objects(self) -> list[SceneObject]:
         return [scene_object(i, o, self.path) for i, o in enumerate(self.objects)]
+
+
+def plain_cfg(cfg) -> dict:
+    """A map's `cfg` as plain containers, interpolations left as their strings (never resolved:
+    a map must not read the environment or run resolvers)."""
+    if cfg is None:
+        return {}
+    if type(cfg).__name__ in ("DictConfig", "ListConfig"):
+        from omegaconf import OmegaConf
+
+        out = OmegaConf.to_container(cfg, resolve=False)
+        return out if isinstance(out, dict) else {}
+    return cfg if isinstance(cfg, dict) else {}
 
 
 def _as_text_list(value) -> list[str]:
@@ -147,6 +168,23 @@ def scene_object(index: int, obj: dict, path: Path | None) -> SceneObject:
     return SceneObject(index, oid, name, captions, pts, cols, clip, background, usable, reason)
 
 
+def _check_depth(data, path: Path, limit: int = 64) -> None:
+    """Refuse containers nested deeper than `limit` (a saved map is a few levels deep; a list
+    nested 20,000 deep would crash every later copy or save with a RecursionError)."""
+    stack = [(data, 0)]
+    seen = set()
+    while stack:
+        value, depth = stack.pop()
+        if depth > limit:
+            raise InputError(path, f"containers nested more than {limit} levels deep: not a ConceptGraphs map")
+        if isinstance(value, (dict, list, tuple, set, frozenset)):
+            if id(value) in seen:
+                continue
+            seen.add(id(value))
+            items = value.values() if isinstance(value, dict) else value
+            stack.extend((v, depth + 1) for v in items)
+
+
 def _validate(data, path: Path) -> str:
     if not isinstance(data, dict):
         raise InputError(path, f"expected a dict at the top of the pickle, found {type(data).__name__}")
@@ -165,27 +203,63 @@ def _validate(data, path: Path) -> str:
     return "main" if is_main else "ali-dev"
 
 
-def load_map(path: str | Path) -> MapFile:
-    """Load a saved map with the restricted unpickler; raise InputError naming the problem."""
+DEFAULT_MAX_MAP_BYTES = 4 * 1024**3
+
+
+def _read_capped(path: Path, max_bytes: int) -> bytes:
+    """The file's bytes, gunzipped when it is gzip, refusing more than `max_bytes` of them
+    (a small gzip bomb would otherwise fill the memory before the pickle is even read)."""
+    with open(path, "rb") as fh:
+        magic = fh.read(2)
+        fh.seek(0)
+        if magic != b"\x1f\x8b":
+            if path.suffix == ".gz":
+                raise InputError(path, "not gzip data although the name ends in .gz")
+            raw = fh.read(max_bytes + 1)
+        else:
+            chunks, total = [], 0
+            try:
+                with gzip.GzipFile(fileobj=fh, mode="rb") as gz:
+                    while True:
+                        chunk = gz.read(1 << 24)
+                        if not chunk:
+                            break
+                        total += len(chunk)
+                        if total > max_bytes:
+                            break
+                        chunks.append(chunk)
+            except (EOFError, OSError, zlib.error) as exc:
+                raise InputError(path, f"truncated or corrupt gzip data ({exc})") from exc
+            if total > max_bytes:
+                raise InputError(path, f"decompresses to more than {max_bytes / 1024**3:g} GiB; if the map is "
+                                       "really that large, raise the limit (max_map_bytes=...)")
+            raw = b"".join(chunks)
+    if len(raw) > max_bytes:
+        raise InputError(path, f"larger than {max_bytes / 1024**3:g} GiB; raise the limit (max_map_bytes=...)")
+    return raw
+
+
+def load_map(path: str | Path, max_bytes: int = DEFAULT_MAX_MAP_BYTES) -> MapFile:
+    """Load a saved map with the restricted unpickler; raise InputError naming the problem.
+
+    `max_bytes`: the most (decompressed) bytes a map may take."""
     path = Path(path)
     if not path.exists():
         raise InputError(path, "map file does not exist")
     if path.is_dir():
         raise InputError(path, "expected a .pkl.gz map file, got a directory")
-    raw = path.read_bytes()
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (EOFError, OSError, zlib.error) as exc:
-            raise InputError(path, f"truncated or corrupt gzip data ({exc})") from exc
-    elif path.suffix == ".gz":
-        raise InputError(path, "not gzip data although the name ends in .gz")
+    import stat
+
+    if not stat.S_ISREG(path.stat().st_mode):      # a FIFO blocks, /dev/zero never ends
+        raise InputError(path, "not a regular file (a pipe, device or socket): give a saved map file")
+    raw = _read_capped(path, max_bytes)
     try:
         data = safe_loads(raw, path)
     except UnsafeMapError:
         raise
     except Exception as exc:  # noqa: BLE001 - any unpickling failure is a corrupt file
         raise InputError(path, f"corrupt or truncated pickle ({type(exc).__name__}: {exc})") from exc
+    _check_depth(data, path)
     layout = _validate(data, path)
     mf = MapFile(data, layout, path)
     if not data["objects"]:

@@ -54,6 +54,18 @@ def parse_up(value) -> np.ndarray:
     raise ValueError(f"'up' must be x, y, z (optionally signed) or [x, y, z], got {value!r}")
 
 
+class _NoAliasLoader(yaml.SafeLoader):
+    """YAML without aliases: a manifest never needs them, and 500 bytes of nested aliases
+    expand to gigabytes (a "billion laughs" document)."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not allowed in refs.yaml",
+                                              event.start_mark)
+        return super().compose_node(parent, index)
+
+
 @dataclass
 class Reference:
     """One known object: its identity, metadata and geometry (points in model frame)."""
@@ -146,7 +158,9 @@ def _read_geometry(path: Path, sampling: Sampling, seed: int) -> tuple[np.ndarra
         if len(pts) == 0:
             raise InputError(path, "model file holds no faces and no points")
         return pts, None
-    if geom.area <= 0:
+    if not np.isfinite(np.asarray(geom.vertices, dtype=np.float64)).all():
+        raise InputError(path, "mesh has NaN/inf vertex coordinates")
+    if not np.isfinite(geom.area) or geom.area <= 0:
         raise InputError(path, "mesh has zero surface area")
     has_color = geom.visual.kind in ("vertex", "face")
     n_points = sampling.count(float(geom.area))
@@ -177,8 +191,16 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
     manifest = root / MANIFEST
     if not manifest.exists():
         raise InputError(manifest, "reference manifest is missing")
+    if not manifest.is_file():
+        raise InputError(manifest, "reference manifest is not a file")
     try:
-        doc = yaml.safe_load(manifest.read_text())
+        text = manifest.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(manifest, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise InputError(manifest, f"cannot be read ({exc.strerror or exc})") from None
+    try:
+        doc = yaml.load(text, Loader=_NoAliasLoader)   # noqa: S506 - a SafeLoader without aliases
     except yaml.YAMLError as exc:
         raise InputError(manifest, f"not valid YAML ({exc})") from exc
     if not isinstance(doc, dict) or "references" not in doc:
@@ -210,8 +232,8 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
         if not isinstance(aff, list) or not all(isinstance(a, str) for a in aff):
             raise InputError(manifest, f"{where}: 'affordances' must be a list of strings")
         scale = entry.get("scale", 1.0)
-        if not isinstance(scale, (int, float)) or scale <= 0:
-            raise InputError(manifest, f"{where}: 'scale' must be a positive number")
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
+            raise InputError(manifest, f"{where}: 'scale' must be a positive, finite number, got {scale!r}")
         supported = entry.get("supported", True)
         if not isinstance(supported, bool):
             raise InputError(manifest, f"{where}: 'supported' must be true or false, got {supported!r}")

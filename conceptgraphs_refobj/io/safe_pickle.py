@@ -5,12 +5,18 @@ builtin containers and scalars, numpy arrays/dtypes/scalars, `uuid.UUID`,
 pathlib paths and omegaconf containers (the `main` layout stores its cfg as a
 DictConfig). Anything else (``os.system``, ``builtins.eval``, torch storages,
 ...) raises `UnsafeMapError` naming the file and the refused global.
+
+A map decides nothing but its own data: setting state (`BUILD`) on anything that is not a
+plain instance (a class, a function, a module) is refused, so a map cannot rewrite an admitted
+class for the rest of the run (the pure-Python unpickler is used for that reason: its
+`BUILD` step can be checked).
 """
 
 from __future__ import annotations
 
 import io
 import pickle
+import types
 from pathlib import Path
 
 from ..errors import UnsafeMapError
@@ -50,10 +56,20 @@ _HINTS = {
 }
 
 
-class _RestrictedUnpickler(pickle.Unpickler):
+class _RestrictedUnpickler(pickle._Unpickler):
     def __init__(self, fh, source: Path | None):
         super().__init__(fh)
         self._source = source
+        self.dispatch = dict(pickle._Unpickler.dispatch)
+        self.dispatch[pickle.BUILD[0]] = _RestrictedUnpickler.load_build
+
+    def load_build(self):
+        target = self.stack[-2] if len(self.stack) >= 2 else None   # [-1] is the state
+        if isinstance(target, (type, types.FunctionType, types.BuiltinFunctionType, types.ModuleType)):
+            raise UnsafeMapError(self._source, f"refused to set state on {type(target).__name__} "
+                                               f"'{getattr(target, '__qualname__', target)}': a map may only "
+                                               "rebuild data, not change classes or functions")
+        return pickle._Unpickler.load_build(self)
 
     def find_class(self, module: str, name: str):
         allowed = _ALLOWED.get(module)
