@@ -112,9 +112,15 @@ class RefineReport:
         return sum(d.attempts for d in self.decisions)
 
     def refobj_record(self) -> dict:
-        return {"version": 1, "match_rule": self.rule,
-                "placements": [d.record() for d in self.placements],
-                "rejected": [d.record() for d in self.rejected]}
+        """The map-level record, as plain JSON-like data. It is normalised through JSON so that
+        the saved bytes do not depend on where its strings were made (a string that comes back
+        from a worker process is a separate object, and pickle's memo would differ)."""
+        import json
+
+        rec = {"version": 1, "match_rule": self.rule,
+               "placements": [d.record() for d in self.placements],
+               "rejected": [d.record() for d in self.rejected]}
+        return json.loads(json.dumps(rec))
 
 
 class RefineStage:

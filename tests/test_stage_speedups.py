@@ -126,3 +126,19 @@ def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, tmp_path):
     again = run(example_dir, [f"cache_dir={cache}"], embedder)
     assert signature(again) == signature(first)
     assert entries[0].stat().st_size > 100 and entries[1].stat().st_size > 100   # replaced
+
+
+def test_worker_count_gives_byte_identical_map_files(example_dir, tmp_path):
+    """The saved map, not just its content: the same bytes for one and two workers."""
+    import hashlib
+
+    from conceptgraphs_refobj.refine import run as job
+    from test_config import compose_app
+
+    digests = []
+    for w in (1, 2):
+        out = tmp_path / f"w{w}.pkl.gz"
+        job(compose_app([f"map={example_dir / 'map.pkl.gz'}", f"refs={example_dir / 'refs'}", f"out={out}",
+                         "progress=false", f"workers={w}"]))
+        digests.append(hashlib.sha256(out.read_bytes()).hexdigest())
+    assert digests[0] == digests[1]
