@@ -100,3 +100,18 @@ def test_combined_registrar_is_fpfh_then_predator_and_bad_members_fail():
     bad = compose_app(["registrar=combined", "registrar.members=[fpfh,icp]", "map=a", "refs=b", "out=c"])
     with pytest.raises(ConfigError, match="registrar.icp is not a registrar config"):
         build_registrars(bad)
+
+
+def test_verify_settings_are_checked():
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.errors import ConfigError
+
+    stage = build_stage(compose_app(["verify.min_quality=0.6", "strategy=paper"]))
+    assert stage.verifier.min_quality == 0.6 and stage.verifier.mode == "threshold"
+    assert build_stage(compose_app()).verifier.mode == "adaptive"
+    with pytest.raises(ConfigError, match="min_quality"):
+        build_stage(compose_app(["verify.min_quality=2"]))
+    with pytest.raises(ConfigError, match="strategy.fitness_threshold"):
+        build_stage(compose_app(["+verify.fitness_threshold=0.8"]))
+    with pytest.raises(ConfigError, match="acceptance"):
+        build_stage(compose_app(["strategy.acceptance=lenient"]))
