@@ -29,7 +29,9 @@ def evaluate_map(pred_path: Path, gt_path: Path, voxel_size: float = 0.02, exclu
     gt_groups, gt_ids, gt_names = gt.groups(exclude)
     if not gt_groups:
         raise InputError(gt_path, "no GT objects are left after removing structural classes")
-    refined = {p["object_index"] for p in mapfile.data.get("refobj", {}).get("placements", [])}
+    from .io.mapfile import placed_labels
+
+    refined = set(placed_labels(mapfile.data.get("refobj", {}), output=True))
     pred_groups, pred_names, pred_ref, pred_idx = [], [], [], []
     for obj_view in mapfile.scene_objects():
         if not obj_view.usable:

@@ -84,6 +84,9 @@ def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_toke
                                     pretrained=emb.get("pretrained", "laion2b_s32b_b79k"),
                                     model=clip_model, tokenizer=clip_tokenizer)
     stage = build_stage(refine_cfg, embedder=embedder)
+    # the live list is edited in place and the host's own edge map points into it: fragments
+    # are left where they are (absorbing them would remove objects the host still indexes)
+    stage.absorb = False
     if library is None:
         if not refine_cfg.get("refs"):
             from .errors import ConfigError

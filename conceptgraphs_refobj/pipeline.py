@@ -170,11 +170,15 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
 
 
 def _visualise(node: DictConfig, before, after, report, exp_dir: Path, run: PipelineRun) -> None:
-    labels = {d.object_index: d.ref.label for d in report.placements}
+    from .io.mapfile import placed_labels
+
+    rec = after.data.get("refobj", {})
     if node.get("render_png", False):
         from .viz import render_before_after
 
-        run.render_path = render_before_after(before.objects, after.objects, labels, exp_dir / "refine_before_after.png")
+        run.render_path = render_before_after(before.objects, after.objects, placed_labels(rec, output=False),
+                                              exp_dir / "refine_before_after.png",
+                                              after_refined=placed_labels(rec, output=True))
     rr_cfg = node.get("rerun", {}) or {}
     if rr_cfg.get("enabled", False):
         from .viz_rerun import log_refinement

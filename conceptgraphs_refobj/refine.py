@@ -88,9 +88,11 @@ def run(cfg: DictConfig) -> dict:
     if cfg.get("render"):
         from .viz import render_before_after
 
-        png = render_before_after(mapfile.objects, refined.objects,
-                                  {d.object_index: d.ref.label for d in report.placements},
-                                  _path(cfg, "render"))
+        from .io.mapfile import placed_labels
+
+        rec = refined.data["refobj"]
+        png = render_before_after(mapfile.objects, refined.objects, placed_labels(rec, output=False),
+                                  _path(cfg, "render"), after_refined=placed_labels(rec, output=True))
         print(f"wrote {png}")
     return refined.data["refobj"]
 

@@ -98,6 +98,7 @@ class RefineReport:
     runtime_s: float = 0.0
     skipped_objects: list[tuple[int, str]] = field(default_factory=list)
     full_pairs: int = 0        # pairs that got the full attempt schedule (the rest: the first look only)
+    absorbed: list[tuple[int, int]] = field(default_factory=list)   # (object index, placement's object index)
 
     @property
     def placements(self) -> list[Decision]:
@@ -120,6 +121,8 @@ class RefineReport:
         rec = {"version": 1, "match_rule": self.rule,
                "placements": [d.record() for d in self.placements],
                "rejected": [d.record() for d in self.rejected]}
+        if self.absorbed:
+            rec["absorbed"] = [{"object_index": int(o), "into": int(p)} for o, p in self.absorbed]
         return json.loads(json.dumps(rec))
 
 
@@ -127,7 +130,7 @@ class RefineStage:
     def __init__(self, embedder, matcher: Matcher, registrars: list, strategy: Strategy,
                  scorer: Scorer, verifier: Verifier | None = None, seed: int = 0,
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
-                 progress: bool = True, workers: int = 1):
+                 progress: bool = True, workers: int = 1, absorb: bool = True, absorb_min: float = 0.8):
         if not registrars:
             raise ValueError("RefineStage needs at least one registrar")
         if int(workers) < 1:
@@ -142,6 +145,10 @@ class RefineStage:
                                              min_coverage=strategy.min_coverage)
         self.seed = int(seed)
         self.duplicate_max = float(duplicate_max)
+        if not 0 < absorb_min <= 1:
+            raise ValueError(f"absorb_min must be in (0, 1], got {absorb_min}")
+        self.absorb = bool(absorb)
+        self.absorb_min = float(absorb_min)
         self.output_voxel_size = output_voxel_size
         self.progress = progress
 
@@ -182,6 +189,8 @@ class RefineStage:
         sims = {(c.ref_index, c.object_index): c.similarity for c in match.candidates}
         report.full_pairs = len(full_keys)
         report.decisions = self._decide(outcomes, jobs, sims, context, voxel, set(full_keys))
+        if self.absorb:
+            report.absorbed = self._absorb(report, objects, voxel)
         matched = {c.ref_index for c in match.candidates}
         report.unmatched_refs = [r for i, r in enumerate(refs) if i not in matched]
         report.runtime_s = time.perf_counter() - t0
@@ -360,6 +369,33 @@ class RefineStage:
             else:
                 d.reason = "the assignment placed this reference elsewhere or not at all"
         return accepted
+
+    def _absorb(self, report: RefineReport, objects: list[SceneObject], voxel: float) -> list[tuple[int, int]]:
+        """Map objects that are fragments or duplicates of a completed object: at least
+        `absorb_min` of their points lie on the placed model (within a tenth of the model's size,
+        as for duplicates), and their class is the placed object's, the reference's label, or
+        none. They go into the placement (the caller removes them from the map and remaps
+        indices and edges); each absorbed object's own decision says so."""
+        placed = {d.object_index: d for d in report.placements}
+        out = []
+        for o in objects:
+            if o.index in placed or not o.usable or o.is_background or not len(o.points):
+                continue
+            name = o.class_name.strip().lower()
+            for d in sorted(report.placements, key=lambda d: (-(d.quality or 0.0), d.object_index)):
+                host = objects[d.object_index].class_name.strip().lower()
+                if name and name not in (host, d.ref.label.strip().lower()):
+                    continue
+                thr = max(0.1 * self.scorer.model_extent(d.ref.points), 2.0 * voxel)
+                dist, _ = d.tree().query(o.points, k=1, distance_upper_bound=thr)
+                if float(np.isfinite(dist).mean()) >= self.absorb_min:
+                    out.append((o.index, d.object_index))
+                    for r in report.decisions:
+                        if r.object_index == o.index and not r.accepted:
+                            r.reason = (f"absorbed into the placement of '{d.ref.id}' on object {d.object_index} "
+                                        f"(a fragment of it; was: {r.reason})")
+                    break
+        return out
 
     def _duplicate(self, placed: np.ndarray, accepted: list[Decision], extent: float, voxel: float) -> str:
         """The same physical object as an accepted placement: more than `duplicate_max` of this

@@ -33,20 +33,23 @@ def _scatter_inputs(objects: list[dict], highlight: set[int], max_points: int, s
 
 
 def render_before_after(before: list[dict], after: list[dict], refined: dict[int, str], path: str | Path,
-                        max_points: int = 30000) -> Path:
-    """PNG with 2x2 panels: before/after x top/perspective. `refined` maps object index -> label."""
+                        max_points: int = 30000, after_refined: dict[int, str] | None = None) -> Path:
+    """PNG with 2x2 panels: before/after x top/perspective. `refined` maps object index -> label
+    in `before`; `after_refined` the same in `after` (default: the same indices; they differ when
+    fragments were absorbed and removed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    hl = set(refined)
+    after_refined = refined if after_refined is None else after_refined
     fig = plt.figure(figsize=(13, 11))
     allp = np.concatenate([np.asarray(o["pcd_np"], float) for o in before + after
                            if len(o.get("pcd_np", [])) and not o.get("is_background")] or [np.zeros((1, 3))])
     lo, hi = np.percentile(allp, 0.5, axis=0), np.percentile(allp, 99.5, axis=0)
-    for col, (objs, title) in enumerate(((before, "before"), (after, "after refinement"))):
-        pts, cols = _scatter_inputs(objs, hl, max_points)
+    for col, (objs, title, labels) in enumerate(((before, "before", refined),
+                                                 (after, "after refinement", after_refined))):
+        pts, cols = _scatter_inputs(objs, set(labels), max_points)
         ax = fig.add_subplot(2, 2, 1 + col)
         order = np.argsort(pts[:, 2])
         ax.scatter(pts[order, 0], pts[order, 1], c=cols[order], s=0.6, linewidths=0)
@@ -54,7 +57,7 @@ def render_before_after(before: list[dict], after: list[dict], refined: dict[int
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_title(f"{title}: top view")
-        for idx, label in refined.items():
+        for idx, label in labels.items():
             p = np.asarray(objs[idx]["pcd_np"], float)
             if len(p):
                 ax.annotate(label, p[:, :2].mean(axis=0), fontsize=8, ha="center",

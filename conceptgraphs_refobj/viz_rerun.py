@@ -43,6 +43,16 @@ def log_refinement(before: list[dict], after: list[dict], report, save: str | Pa
     if spawn:
         rec.spawn()
     placed = {d.object_index: d for d in report.placements}
+    absorbed = {o for o, _ in getattr(report, "absorbed", [])}
+    if absorbed and len(after) < len(before):   # the refined map lost its absorbed fragments
+        index_map, k = {}, 0
+        for i in range(len(before)):
+            if i not in absorbed:
+                index_map[i] = k
+                k += 1
+        placed_after = {index_map[i]: d for i, d in placed.items()}
+    else:
+        placed_after = placed
     for stage, objects in (("before", before), ("after", after)):
         for i, obj in enumerate(objects):
             pts = np.asarray(obj.get("pcd_np", np.zeros((0, 3))), np.float32)
@@ -51,8 +61,8 @@ def log_refinement(before: list[dict], after: list[dict], report, save: str | Pa
             if len(pts) > max_points:
                 pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
             label = obj.get("class_name", "")
-            if stage == "after" and i in placed:
-                label = f"{placed[i].ref.label} (reference {placed[i].ref.id})"
+            if stage == "after" and i in placed_after:
+                label = f"{placed_after[i].ref.label} (reference {placed_after[i].ref.id})"
             rec.log(f"world/{stage}/{i}", rr.Points3D(pts, colors=np.tile(_colour(i), (len(pts), 1)), radii=0.01,
                                                       labels=[label] if label else None))
     for i, d in placed.items():

@@ -301,5 +301,93 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
         obj["bbox_np"] = box_corners(np.asarray(d.points, dtype=np.float64), axis_aligned)
         if "n_points" in obj:
             obj["n_points"] = n_points_value(obj["n_points"], len(d.points))
-    out.data["refobj"] = report.refobj_record()
+    record = report.refobj_record()
+    absorbed = {int(a["object_index"]): int(a["into"]) for a in record.get("absorbed", [])}
+    if absorbed:
+        edges = out.data.get("edges")
+        if edges is not None and not _edges_layout(edges):
+            log.warning("%s: edges in an unknown layout: fragments are not absorbed (the edges could not be "
+                        "remapped)", mapfile.path)
+            record["absorb_skipped"] = "edges in an unknown layout"
+            absorbed = {}
+        else:
+            _remove_absorbed(out, absorbed, record)
+    edges = out.data.get("edges")
+    if report.placements and edges is not None and _edges_layout(edges) == "mapping":
+        # ali-dev's edge mapping carries its own copy of the objects: it must show the refined ones
+        out.data["edges"] = dict(edges, objects=copy.deepcopy(out.data["objects"]))
+    out.data["refobj"] = record
     return out
+
+
+def placed_labels(record: dict, output: bool) -> dict[int, str]:
+    """Object index -> reference label of every placement, in the input map's indices or (with
+    `output`) in the refined map's (they differ when fragments were absorbed)."""
+    key = "output_index" if output else "object_index"
+    return {int(p.get(key, p["object_index"])): p["ref_label"] for p in (record or {}).get("placements", [])}
+
+
+def _edges_layout(edges) -> str:
+    """'list' (edge dicts with obj1_index / obj2_index), 'mapping' (ali-dev's
+    `MapEdgeMapping.to_serializable()`: {'edges': [...], 'objects': [...]}) or '' (unknown)."""
+    def edge_list(v):
+        return isinstance(v, list) and all(isinstance(e, dict) and "obj1_index" in e and "obj2_index" in e for e in v)
+
+    if edge_list(edges):
+        return "list"
+    if isinstance(edges, dict) and edge_list(edges.get("edges", None)) and "objects" in edges:
+        return "mapping"
+    return ""
+
+
+def _remap_edges(edges: list[dict], index_map: list, absorbed: dict[int, int]) -> list[dict]:
+    """Edges in new indices: an edge of an absorbed object now joins the object it went into;
+    loops are dropped; two edges that become one add their detections (as upstream's
+    `MapEdgeMapping.update_indices` does)."""
+    out: dict[tuple, dict] = {}
+    for e in edges:
+        a, b = int(e["obj1_index"]), int(e["obj2_index"])
+        a, b = absorbed.get(a, a), absorbed.get(b, b)
+        if not (0 <= a < len(index_map) and 0 <= b < len(index_map)):
+            continue
+        na, nb = index_map[a], index_map[b]
+        if na is None or nb is None or na == nb:
+            continue
+        key = (na, nb, e.get("rel_type"))
+        if key in out:
+            if "num_detections" in out[key] and "num_detections" in e:
+                out[key]["num_detections"] += e["num_detections"]
+            continue
+        out[key] = dict(e, obj1_index=na, obj2_index=nb)
+    return list(out.values())
+
+
+def _remove_absorbed(out: "MapFile", absorbed: dict[int, int], record: dict) -> None:
+    """Remove absorbed objects from `out`, keeping every other object (and its order); write
+    `index_map` (old index -> new index, None for an absorbed one), each placement's
+    `output_index` and each absorbed object's id and size into the record; remap the edges."""
+    objs = out.data["objects"]
+    index_map, kept, new = [], [], 0
+    for i, o in enumerate(objs):
+        if i in absorbed:
+            index_map.append(None)
+        else:
+            index_map.append(new)
+            kept.append(o)
+            new += 1
+    for a in record["absorbed"]:
+        o = objs[a["object_index"]]
+        a["object_id"] = str(o.get("id", a["object_index"]))
+        a["n_points"] = int(len(np.asarray(o.get("pcd_np", np.zeros((0, 3))))))
+        a["into_output_index"] = index_map[a["into"]]
+    for p in record["placements"]:
+        p["output_index"] = index_map[p["object_index"]]
+    record["index_map"] = index_map
+    out.data["objects"] = kept
+    edges = out.data.get("edges")
+    layout = _edges_layout(edges) if edges is not None else ""
+    if layout == "list":
+        out.data["edges"] = _remap_edges(edges, index_map, absorbed)
+    elif layout == "mapping":
+        out.data["edges"] = dict(edges, edges=_remap_edges(edges["edges"], index_map, absorbed),
+                                 objects=copy.deepcopy(kept))

@@ -53,7 +53,7 @@ def _object_id(obj: dict, index: int):
 
 
 def scene_graph_entries(objects: list[dict], refobj: dict | None = None) -> dict:
-    placed = {p["object_index"]: p for p in (refobj or {}).get("placements", [])}
+    placed = {int(p.get("output_index", p["object_index"])): p for p in (refobj or {}).get("placements", [])}
     out = {}
     for i, obj in enumerate(objects):
         caption = obj.get("consolidated_caption")

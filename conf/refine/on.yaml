@@ -14,6 +14,8 @@ reference_points: null        # or a fixed count per model
 output_voxel_size: null       # null: the map's cfg.downsample_voxel_size ...
 fallback_voxel_size: 0.01     # ... or this when the map has none
 duplicate_max: 0.5            # a placement overlapping a better one this much is the same object
+absorb: true                  # fragments and duplicates of a completed object go into it (removed; edges remapped)
+absorb_min: 0.8               # ... when at least this share of their points lies on the placed model
 dataset: null                 # posed RGB-D frames of the map (Replica or Redwood layout): free-space check
 progress: true
 cache_dir: null               # folder for reference features on disk (keyed by content + parameters)

@@ -1,0 +1,177 @@
+"""Map repair: fragments and duplicates of a completed object are absorbed into it, the map's
+indices and edges are remapped, every other object stays byte-identical and in order."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from conceptgraphs_refobj.geometry import transform_points
+from conceptgraphs_refobj.io.mapfile import load_map
+from conceptgraphs_refobj.io.references import Reference
+from conceptgraphs_refobj.synth.trials import make_trial
+from conftest import make_object, write_map
+from test_config import compose_app
+
+
+def _split_chair(seed=0):
+    """An upright chair on a floor, seen from the front and above, its segment split into the
+    upper part and the legs (as the real scan's segmentation does); the reference model."""
+    from types import SimpleNamespace
+
+    from conceptgraphs_refobj.geometry import rigid
+    from conceptgraphs_refobj.synth import shapes
+    from conceptgraphs_refobj.synth.partial import observe_partial, sample_mesh
+    from conceptgraphs_refobj.verify import _axis_angle
+
+    rng = np.random.default_rng(100 + seed)
+    mesh = shapes.chair()
+    reference, _ = sample_mesh(mesh, 20000, seed=2 * seed + 1, with_color=False)
+    full, _ = sample_mesh(mesh, 40000, seed=2 * seed + 2, with_color=False)
+    yaw = rng.uniform(0, 2 * np.pi)
+    T = rigid(_axis_angle(np.array([0.0, 0.0, 1.0]), yaw), np.array([1.0, 0.5, 0.0]))
+    world = transform_points(T, full)
+    view = np.array([np.cos(yaw + 0.3), np.sin(yaw + 0.3), 0.6])
+    observed, _ = observe_partial(world, None, rng, keep_fraction=0.6, noise=0.004, voxel=0.01, direction=view)
+    z = observed[:, 2]
+    legs, upper = observed[z < 0.2], observed[z >= 0.2]
+    return SimpleNamespace(reference=reference, T_map_ref=T, observed=observed), upper, legs
+
+
+def _floor(rng):
+    fx, fy = np.meshgrid(np.arange(-1.5, 3.5, 0.02), np.arange(-1.5, 2.5, 0.02))
+    return np.c_[fx.ravel(), fy.ravel(), rng.normal(0, 0.002, fx.size)]
+
+
+def _refs(tmp_path, points) -> object:
+    import open3d as o3d
+    import yaml
+
+    d = tmp_path / "refs"
+    d.mkdir()
+    o3d.io.write_point_cloud(str(d / "chair.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    (d / "refs.yaml").write_text(yaml.safe_dump({"references": [{"id": "chair_ref", "label": "chair",
+                                                                  "file": "chair.ply"}]}))
+    return d
+
+
+def _run(tmp_path, data, *extra):
+    from conceptgraphs_refobj.refine import run
+
+    m = write_map(tmp_path / "map.pkl.gz", data)
+    out = tmp_path / "out.pkl.gz"
+    rec = run(compose_app([f"map={m}", f"refs={tmp_path / 'refs'}", f"out={out}", "progress=false",
+                           "matcher.feature=none", *extra]))
+    return rec, load_map(out)
+
+
+@pytest.fixture()
+def split_map(tmp_path):
+    t, upper, legs = _split_chair()
+    _refs(tmp_path, t.reference)
+    rng = np.random.default_rng(5)
+    lamp = rng.uniform(0, 0.3, (300, 3)) + t.observed.mean(axis=0) + np.array([3.0, 0.0, 0.0])
+    objs = [make_object(lamp, "lamp", rng), make_object(upper, "chair", rng), make_object(legs, "chair", rng),
+            make_object(lamp + np.array([0.0, 3.0, 0.0]), "lamp", rng),
+            make_object(_floor(rng), "floor", rng, is_background=True)]
+    edges = [{"obj1_index": 2, "obj2_index": 0, "rel_type": "next to", "num_detections": 2},
+             {"obj1_index": 1, "obj2_index": 0, "rel_type": "next to", "num_detections": 3},
+             {"obj1_index": 3, "obj2_index": 0, "rel_type": "next to", "num_detections": 1},
+             {"obj1_index": 1, "obj2_index": 2, "rel_type": "on", "num_detections": 1}]
+    data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair", "lamp"],
+            "class_colors": {}, "edges": edges}
+    return t, data
+
+
+def test_a_chair_split_in_two_becomes_one_complete_object(tmp_path, split_map):
+    t, data = split_map
+    before = [pickle.dumps(o, protocol=4) for o in data["objects"]]
+    rec, out = _run(tmp_path, data)
+    assert [p["object_index"] for p in rec["placements"]] == [1]
+    assert rec["absorbed"] == [{"object_index": 2, "into": 1, "object_id": str(data["objects"][2]["id"]),
+                                "n_points": len(data["objects"][2]["pcd_np"]), "into_output_index": 1}]
+    assert rec["index_map"] == [0, 1, None, 2, 3]
+    assert rec["placements"][0]["output_index"] == 1
+    assert len(out.objects) == 4
+    # untouched objects: same order, byte-identical
+    assert pickle.dumps(out.objects[0], protocol=4) == before[0]
+    assert pickle.dumps(out.objects[2], protocol=4) == before[3]
+    # the completed chair covers the legs too
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(out.objects[1]["pcd_np"]).query(data["objects"][2]["pcd_np"])
+    assert np.mean(d < 0.03) > 0.9
+    # edges: the legs' edge to the lamp now joins the chair (and adds its detections), the
+    # chair-legs edge became a loop and is gone, the last lamp's edge follows its new index
+    got = sorted((e["obj1_index"], e["obj2_index"], e["rel_type"], e["num_detections"]) for e in out.data["edges"])
+    assert got == [(1, 0, "next to", 5), (2, 0, "next to", 1)]
+
+
+def test_absorb_off_keeps_every_object(tmp_path, split_map):
+    _, data = split_map
+    rec, out = _run(tmp_path, data, "absorb=false")
+    assert "absorbed" not in rec and "index_map" not in rec
+    assert len(out.objects) == 5 and len(out.data["edges"]) == 4
+
+
+def test_a_duplicated_table_is_one_object(tmp_path):
+    t = make_trial("table", 1)
+    _refs(tmp_path, t.reference)
+    rng = np.random.default_rng(2)
+    twin = t.observed + rng.normal(scale=0.003, size=t.observed.shape)
+    objs = [make_object(t.observed, "table", rng), make_object(twin, "table", rng)]
+    data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["table"], "class_colors": {},
+            "edges": None}
+    rec, out = _run(tmp_path, data)
+    assert len(rec["placements"]) == 1 and len(out.objects) == 1
+    assert [a["object_index"] for a in rec["absorbed"]] == [1 - rec["placements"][0]["object_index"]]
+    assert out.data["edges"] is None
+
+
+def test_alidev_edge_mapping_and_its_copy_of_the_objects(tmp_path, split_map):
+    """ali-dev saves `MapEdgeMapping.to_serializable()`: its edges and its own copy of the
+    objects. Both follow the repair: loading the edges gives back the refined objects."""
+    _, data = split_map
+    data["edges"] = {"edges": data["edges"], "objects": [dict(o) for o in data["objects"]]}
+    rec, out = _run(tmp_path, data)
+    e = out.data["edges"]
+    assert len(e["objects"]) == len(out.objects) == 4
+    for a, b in zip(e["objects"], out.objects):
+        assert np.array_equal(a["pcd_np"], b["pcd_np"])
+    assert sorted((x["obj1_index"], x["obj2_index"]) for x in e["edges"]) == [(1, 0), (2, 0)]
+
+
+def test_edges_of_an_unknown_layout_stop_the_removal(tmp_path, split_map):
+    _, data = split_map
+    data["edges"] = {"something": "else"}
+    rec, out = _run(tmp_path, data)
+    assert rec["absorb_skipped"] and len(out.objects) == 5 and "index_map" not in rec
+
+
+def test_the_stage_reports_absorbed_fragments_in_memory(embedder):
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.io.mapfile import SceneObject
+
+    t, upper, legs = _split_chair(1)
+    stage = build_stage(compose_app(["progress=false", "matcher.feature=none"]), embedder=embedder)
+    floor = SceneObject(2, "f", "floor", [], _floor(np.random.default_rng(0)), None, None, is_background=True)
+    objs = [SceneObject(0, "a", "chair", [], upper, None, None), SceneObject(1, "b", "", [], legs, None, None), floor]
+    report = stage.run(objs, [Reference("c", "chair", None, t.reference)], map_voxel=0.01)
+    assert [d.object_index for d in report.placements] == [0] and report.absorbed == [(1, 0)]
+    [legs_decision] = [d for d in report.decisions if d.object_index == 1]
+    assert "absorbed into the placement" in legs_decision.reason
+
+
+def test_alidev_edge_mapping_copy_shows_the_refined_objects_without_absorption(tmp_path, split_map):
+    """Even with nothing removed, the edge mapping's copy of the objects is the refined list
+    (loading the edges used to give back the old, partial geometry)."""
+    _, data = split_map
+    data["edges"] = {"edges": data["edges"], "objects": [dict(o) for o in data["objects"]]}
+    rec, out = _run(tmp_path, data, "absorb=false")
+    assert rec["placements"]
+    copy_objs = out.data["edges"]["objects"]
+    assert len(copy_objs) == len(out.objects) == 5
+    for a, b in zip(copy_objs, out.objects):
+        assert np.array_equal(a["pcd_np"], b["pcd_np"])
