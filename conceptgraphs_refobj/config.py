@@ -127,6 +127,7 @@ def build_stage(node: DictConfig, embedder=None):
             duplicate_max=float(node.get("duplicate_max", 0.5)),
             absorb=bool(node.get("absorb", True)),
             absorb_min=float(node.get("absorb_min", 0.8)),
+            split=bool(node.get("split", True)),
             output_voxel_size=node.get("output_voxel_size"),
             progress=bool(node.get("progress", True)),
             workers=int(node.get("workers", 1)),
@@ -149,6 +150,8 @@ def load_stage_library(node: DictConfig, refs_dir):
         raise ConfigError(f"invalid stage config: {exc}") from None
     if n_points is not None and n_points < 10:
         raise ConfigError(f"reference_points must be >= 10 (or null), got {n_points}")
+    if seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed}")
     if not density > 0 or max_points < 10:
         raise ConfigError("reference_density must be > 0 and reference_max_points >= 10")
     sampling = Sampling(n_points=n_points, density=density, max_points=max_points)

@@ -169,6 +169,9 @@ class SceneContext:
         solid = [o for o in usable if not o.is_background]
         self.solid_owners = np.concatenate([np.full(len(o.points), o.index) for o in solid]) if solid else np.zeros(0, int)
         self.solid_tree = cKDTree(np.concatenate([o.points for o in solid])) if solid else None
+        # every object: what a split segment's rest may belong to
+        self.all_owners = np.concatenate([np.full(len(o.points), o.index) for o in usable]) if usable else np.zeros(0, int)
+        self.all_tree = cKDTree(np.concatenate([o.points for o in usable])) if usable else None
         # support surfaces: the floor, and horizontal surfaces of every other object
         self.support_tree, self.support_owners = None, np.zeros(0, int)
         if self.floor is not None:
@@ -200,6 +203,24 @@ class SceneContext:
         ok = np.isfinite(dist)
         own = self.support_owners[np.where(ok, idx, 0)]
         return float((ok & (own != own_index)).any(axis=1).mean())
+
+    def elsewhere(self, points: np.ndarray, own_index: int, dist: float) -> np.ndarray:
+        """Per point: on the floor (within a band above its plane) or within `dist` of another
+        map object's points: the part of a segment that belongs to something else."""
+        out = np.zeros(len(points), bool)
+        if not len(points):
+            return out
+        if self.floor is not None:
+            band = max(2.0 * self.voxel, 0.02) + 3.0 * self.floor.noise
+            out |= (points @ self.floor.up - self.floor.height) <= band
+        if self.all_tree is not None:
+            k = min(4, len(self.all_owners))
+            d, idx = self.all_tree.query(points, k=k, distance_upper_bound=dist)
+            d, idx = d.reshape(len(points), k), idx.reshape(len(points), k)
+            valid = np.isfinite(d)
+            own = self.all_owners[np.where(valid, idx, 0)]
+            out |= (valid & (own != own_index)).any(axis=1)
+        return out
 
     def below_floor(self, placed: np.ndarray, tol: float) -> float | None:
         """Fraction of the placed model deeper than `tol` under the floor plane."""

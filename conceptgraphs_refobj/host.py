@@ -35,10 +35,48 @@ def scene_objects_from_live(objects) -> list[SceneObject]:
     return out
 
 
-def apply_in_place(objects, report) -> None:
-    """Write accepted placements into the live object dicts (same keys, same order)."""
+def _rest_objects(objects, report) -> list[tuple[object, dict]]:
+    """(decision, new live object) for the rest of every split segment: a copy of the live
+    object holding only the rest's points (read before the placement replaces them)."""
+    import copy
+
     import open3d as o3d
 
+    out = []
+    for d in report.placements:
+        if d.rest_index is None or not len(d.rest_index):
+            continue
+        src = objects[d.object_index]
+        pcd = src["pcd"]
+        idx = np.asarray(d.rest_index, dtype=np.int64)
+        rest = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(np.asarray(pcd.points)[idx]))
+        if pcd.has_colors():
+            rest.colors = o3d.utility.Vector3dVector(np.asarray(pcd.colors)[idx])
+        new = {k: copy.deepcopy(v) for k, v in src.items() if k not in ("pcd", "bbox")}
+        new["pcd"] = rest
+        old = src.get("bbox")
+        pts = rest.points
+        if old is None or isinstance(old, o3d.geometry.AxisAlignedBoundingBox):
+            new["bbox"] = o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts)
+        else:
+            try:
+                new["bbox"] = o3d.geometry.OrientedBoundingBox.create_from_points(pts)
+            except RuntimeError:
+                new["bbox"] = o3d.geometry.OrientedBoundingBox.create_from_axis_aligned_bounding_box(
+                    o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts))
+        if "n_points" in new:
+            new["n_points"] = n_points_value(new["n_points"], len(idx))
+        out.append((d, new))
+    return out
+
+
+def apply_in_place(objects, report) -> None:
+    """Write accepted placements into the live object dicts (same keys, same order); the rest
+    of a split segment is appended to the list as a new object (indices of the others do not
+    change, so the host's edge map stays valid)."""
+    import open3d as o3d
+
+    rests = _rest_objects(objects, report)
     for d in report.placements:
         obj = objects[d.object_index]
         pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(np.asarray(d.points, np.float64)))
@@ -62,6 +100,9 @@ def apply_in_place(objects, report) -> None:
         obj["bbox"] = box
         if "n_points" in obj:
             obj["n_points"] = n_points_value(obj["n_points"], len(d.points))
+    for d, new in rests:
+        d.split["new_index"] = len(objects)
+        objects.append(new)
 
 
 def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_tokenizer=None,
@@ -85,7 +126,8 @@ def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_toke
                                     model=clip_model, tokenizer=clip_tokenizer)
     stage = build_stage(refine_cfg, embedder=embedder)
     # the live list is edited in place and the host's own edge map points into it: fragments
-    # are left where they are (absorbing them would remove objects the host still indexes)
+    # are left where they are (absorbing them would remove objects the host still indexes);
+    # the rest of a split segment is appended, which moves no index
     stage.absorb = False
     if library is None:
         if not refine_cfg.get("refs"):

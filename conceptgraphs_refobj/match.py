@@ -33,7 +33,10 @@ Which features are compared ("rule used", logged and reported):
 
 Size gate: the candidate's principal extents (sorted) must fit inside the
 reference's within `size_tolerance` (relative) + `size_abs_tolerance` (m), and its
-largest extent must be at least `min_extent_ratio` of the reference's.
+largest extent must be at least `min_extent_ratio` of the reference's. A segment larger than
+that but within `split_max_ratio` x the reference's extents is an *oversize* candidate: it may
+hold the object and something else (a patch of floor, a neighbour), and the stage judges it on
+the part the placed model explains (see `verify.py`, split).
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ class Candidate:
     object_index: int
     similarity: float
     rule: str
+    oversize: bool = False     # larger than the reference: judged on the part the model explains (split)
 
 
 @dataclass
@@ -81,7 +85,7 @@ class Matcher:
                  margin: float = 0.02, top_k: int | None = None, use_captions: bool = True,
                  map_feature_space: str = "open_clip:ViT-H-14:laion2b_s32b_b79k",
                  size_tolerance: float = 0.25, size_abs_tolerance: float = 0.05,
-                 min_extent_ratio: float = 0.2, min_points: int = 30):
+                 min_extent_ratio: float = 0.2, min_points: int = 30, split_max_ratio: float = 2.0):
         if feature not in FEATURE_MODES:
             raise ValueError(f"matcher.feature must be one of {FEATURE_MODES}, got '{feature}'")
         self.feature = feature
@@ -100,6 +104,9 @@ class Matcher:
         self.size_abs_tolerance = float(size_abs_tolerance)
         self.min_extent_ratio = float(min_extent_ratio)
         self.min_points = int(min_points)
+        if split_max_ratio < 0:
+            raise ValueError(f"matcher.split_max_ratio must be >= 0 (0: no oversize candidates), got {split_max_ratio}")
+        self.split_max_ratio = float(split_max_ratio)
 
     # -- semantic ----------------------------------------------------------------------
     def _clip_usable(self, objects, embedder) -> tuple[bool, str]:
@@ -176,6 +183,15 @@ class Matcher:
                     f"{ref_extents[0]:.2f} m")
         return ""
 
+    def oversize_ok(self, obj_points: np.ndarray, ref_extents: np.ndarray) -> bool:
+        """A segment larger than the reference that may still hold it, with something else
+        (floor, a neighbour): every extent within `split_max_ratio` x the reference's (plus
+        the absolute tolerance). Such a candidate is judged on the part the model explains."""
+        if self.split_max_ratio <= 0:
+            return False
+        ext = pca_extents(obj_points)
+        return bool(np.all(ext <= ref_extents * self.split_max_ratio + self.size_abs_tolerance))
+
     def match(self, objects, refs, embedder) -> MatchResult:
         sims, rule = self.similarities(objects, refs, embedder)
         floor = self.clip_min_similarity if rule == "clip" else self.min_similarity
@@ -203,6 +219,9 @@ class Matcher:
                         result.rejected.append(Rejection(i, j, s, f"closer to another reference label (sim {rival:.2f})"))
                         continue
                 why = self.size_check(o.points, ref_ext[i])
+                if why.startswith("larger") and self.oversize_ok(o.points, ref_ext[i]):
+                    passing.append(Candidate(i, j, s, rule, oversize=True))
+                    continue
                 if why:
                     result.rejected.append(Rejection(i, j, s, why))
                     continue

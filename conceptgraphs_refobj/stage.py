@@ -58,6 +58,8 @@ class Decision:
     copy: bool = False                 # a second object of a reference already placed (copies)
     points: np.ndarray | None = None   # placed reference, resampled at the map's voxel
     colors: np.ndarray | None = None
+    split: dict | None = None          # an oversize segment placed on its claimed part: point counts
+    rest_index: np.ndarray | None = None   # ... its points that become a new object (input order)
     _tree: cKDTree | None = field(default=None, repr=False, compare=False)
 
     def tree(self) -> cKDTree:
@@ -84,6 +86,8 @@ class Decision:
             "description": self.ref.description,
             "affordances": list(self.ref.affordances),
         }
+        if self.split is not None:
+            rec["split"] = dict(self.split)
         if not self.accepted:
             rec["reason"] = self.reason
         return rec
@@ -123,6 +127,10 @@ class RefineReport:
                "rejected": [d.record() for d in self.rejected]}
         if self.absorbed:
             rec["absorbed"] = [{"object_index": int(o), "into": int(p)} for o, p in self.absorbed]
+        splits = [d for d in self.placements if d.split is not None]
+        if splits:
+            rec["splits"] = [{"object_index": int(d.object_index), "object_id": d.object_id, "ref_id": d.ref.id,
+                              **d.split} for d in sorted(splits, key=lambda d: d.object_index)]
         return json.loads(json.dumps(rec))
 
 
@@ -130,7 +138,8 @@ class RefineStage:
     def __init__(self, embedder, matcher: Matcher, registrars: list, strategy: Strategy,
                  scorer: Scorer, verifier: Verifier | None = None, seed: int = 0,
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
-                 progress: bool = True, workers: int = 1, absorb: bool = True, absorb_min: float = 0.8):
+                 progress: bool = True, workers: int = 1, absorb: bool = True, absorb_min: float = 0.8,
+                 split: bool = True):
         if not registrars:
             raise ValueError("RefineStage needs at least one registrar")
         if int(workers) < 1:
@@ -144,10 +153,13 @@ class RefineStage:
         self.verifier = verifier or Verifier(mode=strategy.acceptance, fitness_threshold=strategy.fitness_threshold,
                                              min_coverage=strategy.min_coverage)
         self.seed = int(seed)
+        if self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed}")
         self.duplicate_max = float(duplicate_max)
         if not 0 < absorb_min <= 1:
             raise ValueError(f"absorb_min must be in (0, 1], got {absorb_min}")
         self.absorb = bool(absorb)
+        self.split = bool(split)
         self.absorb_min = float(absorb_min)
         self.output_voxel_size = output_voxel_size
         self.progress = progress
@@ -164,6 +176,8 @@ class RefineStage:
         refs = list(library)
         voxel = float(self.output_voxel_size or map_voxel)
         match = self.matcher.match(objects, refs, self.embedder)
+        if not (self.split and self.verifier.mode == "adaptive"):
+            self._drop_oversize(match, objects, refs)
         report = RefineReport(rule=match.rule, match=match,
                               skipped_objects=[(o.index, o.skip_reason) for o in objects if not o.usable])
         context = SceneContext(objects, voxel, views) if self.verifier.mode == "adaptive" else \
@@ -174,7 +188,8 @@ class RefineStage:
             same_label.setdefault(labels[c.ref_index], set()).add(c.object_index)
         pairs = sorted(match.candidates, key=lambda c: (c.ref_index, c.object_index))
         jobs = {(c.ref_index, c.object_index): (refs[c.ref_index], objects[c.object_index],
-                                                same_label.get(labels[c.ref_index], set())) for c in pairs}
+                                                same_label.get(labels[c.ref_index], set()), c.oversize)
+                for c in pairs}
         payload = {"strategy": self.strategy, "registrars": self.registrars, "scorer": self.scorer,
                    "verifier": self.verifier, "context": context, "seed": self.seed}
         keys = list(jobs)
@@ -195,6 +210,21 @@ class RefineStage:
         report.unmatched_refs = [r for i, r in enumerate(refs) if i not in matched]
         report.runtime_s = time.perf_counter() - t0
         return report
+
+    def _drop_oversize(self, match: MatchResult, objects, refs) -> None:
+        """Without split (or with the paper's threshold acceptance), a segment larger than the
+        reference is refused by the size gate, as before."""
+        from .geometry import pca_extents
+        from .match import Rejection
+
+        keep = []
+        for c in match.candidates:
+            if c.oversize:
+                why = self.matcher.size_check(objects[c.object_index].points, pca_extents(refs[c.ref_index].points))
+                match.rejected.append(Rejection(c.ref_index, c.object_index, c.similarity, why))
+            else:
+                keep.append(c)
+        match.candidates = keep
 
     # -- computing outcomes -------------------------------------------------------------
     def _compute(self, payload: dict, jobs: dict, keys: list, budget, desc: str, resume=None) -> dict:
@@ -255,7 +285,7 @@ class RefineStage:
         decisions: dict[tuple, Decision] = {}
         plausible: list[tuple] = []
         for key in sorted(outcomes):
-            ref, obj, _ = jobs[key]
+            ref, obj = jobs[key][:2]
             out = outcomes[key]
             d = Decision(obj.index, obj.object_id, ref, sims[key], False, attempts=len(out.attempts),
                          runtime_s=sum(a.result.runtime_s for a in out.attempts))
@@ -319,7 +349,8 @@ class RefineStage:
 
         # qualities to 0.1 %: two references with the same geometry, registered from different
         # seeds, differ in the 6th digit; finer differences mean nothing, so they tie and the earlier reference wins
-        weight = {k: round(outcomes[k].chosen.score.quality, 3) * len(jobs[k][1].points) for k in ranked}
+        weight = {k: round(outcomes[k].chosen.score.quality, 3) * self._explained_points(outcomes[k], jobs[k][1])
+                  for k in ranked}
         refs_ix = sorted({k[0] for k in ranked})
         objs_ix = sorted({k[1] for k in ranked})
         first: list = []
@@ -334,12 +365,14 @@ class RefineStage:
 
         def place(key, copy: bool) -> None:
             d = decisions[key]
-            ref, obj, _ = jobs[key]
+            ref, obj, _, oversize = jobs[key]
             points, colors = voxel_downsample(transform_points(d.T_map_ref, ref.points), voxel, ref.colors)
             why = self._duplicate(points, accepted, self.scorer.model_extent(ref.points), voxel)
             if why:
                 d.reason = why
                 return
+            if oversize:
+                self._split(d, ref, obj, context, voxel)
             d.accepted, d.points = True, points
             d.colors = colors if colors is not None else self._transfer_colors(points, obj)
             d.copy = copy
@@ -369,6 +402,29 @@ class RefineStage:
             else:
                 d.reason = "the assignment placed this reference elsewhere or not at all"
         return accepted
+
+    @staticmethod
+    def _explained_points(out: Outcome, obj: SceneObject) -> float:
+        """Observed points a pair explains: the claimed part of an oversize segment, else all."""
+        ev = out.chosen.evidence
+        share = ev.claimed if ev is not None and ev.claimed is not None else 1.0
+        return share * len(obj.points)
+
+    def _split(self, d: Decision, ref: Reference, obj: SceneObject, context, voxel: float) -> None:
+        """An oversize segment placed on the part the model claims: the rest on the floor or on
+        another object is already held there; what is left is a new object (if it has at least
+        `matcher.min_points` points; fewer are dropped as noise)."""
+        judge = self.verifier.judge(self.scorer, ref.points, obj.points, context, obj.index, split=True)
+        claimed = judge.claimed_mask(d.T_map_ref)
+        rest = np.flatnonzero(~claimed)
+        elsewhere = context.elsewhere(obj.points[rest], obj.index, max(2.0 * voxel, judge.tol.fit))
+        new = rest[~elsewhere]
+        dropped = 0
+        if len(new) < self.matcher.min_points:
+            dropped, new = len(new), new[:0]
+        d.rest_index = new
+        d.split = {"claimed_points": int(claimed.sum()), "elsewhere_points": int(elsewhere.sum()),
+                   "new_object_points": int(len(new)), "dropped_points": int(dropped)}
 
     def _absorb(self, report: RefineReport, objects: list[SceneObject], voxel: float) -> list[tuple[int, int]]:
         """Map objects that are fragments or duplicates of a completed object: at least
@@ -419,10 +475,10 @@ class RefineStage:
 
 
 def _pair_outcome(w: dict, key: tuple[int, int], ref: Reference, obj: SceneObject, same: set[int],
-                  budget, resume: Outcome | None = None) -> Outcome:
+                  oversize: bool, budget, resume: Outcome | None = None) -> Outcome:
     with digest_memo():
         judge = w["verifier"].judge(w["scorer"], ref.points, obj.points, w["context"], obj.index,
-                                    exempt=same, supported=ref.supported, up=ref.up)
+                                    exempt=same, supported=ref.supported, up=ref.up, split=oversize)
         return w["strategy"].run(w["registrars"], ref.points, obj.points, judge, w["seed"], key, budget=budget,
                                  resume=resume)
 

@@ -65,6 +65,8 @@ class Evidence:
     colliders: tuple[int, ...] = ()
     free_space: float | None = None
     tilt: float | None = None          # degrees between the model's declared up and the map's
+    claimed: float | None = None       # split (oversize segment): share of its points in the model's box
+    attached: float | None = None      # ... share of the rest that continues the claimed part
 
     def record(self) -> dict:
         out = {"quality": round(self.score.quality, 4), "coverage": round(self.score.coverage, 4),
@@ -73,7 +75,16 @@ class Evidence:
         for k in ("support", "below_floor", "free_space", "tilt"):
             v = getattr(self, k)
             out[k] = None if v is None else round(float(v), 4)
+        for k in ("claimed", "attached"):
+            v = getattr(self, k)
+            if v is not None:
+                out[k] = round(float(v), 4)
         return out
+
+    def but(self, **kw) -> "Evidence":
+        from dataclasses import replace
+
+        return replace(self, **kw)
 
 
 @dataclass(frozen=True)
@@ -90,13 +101,15 @@ class Verifier:
                  support: bool = True, min_support: float = 0.1, max_below_floor: float = 0.05,
                  collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 15.0,
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
-                 exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7):
+                 exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
+                 split_min_claim: float = 0.4, split_attached_max: float = 0.1):
         if mode not in MODES:
             raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
-                        ("fitness_threshold", fitness_threshold)):
+                        ("fitness_threshold", fitness_threshold), ("split_min_claim", split_min_claim),
+                        ("split_attached_max", split_attached_max)):
             if not 0.0 <= float(v) <= 1.0:
                 raise ValueError(f"verify.{name} must be in [0, 1], got {v}")
         if ambiguity_margin < 0 or exact_ratio < 1 or ambiguity_ratio < 1:
@@ -117,12 +130,15 @@ class Verifier:
         self.exact_ratio = float(exact_ratio)
         self.exact_floor = float(exact_floor)
         self.fitness_threshold = float(fitness_threshold)
+        self.split_min_claim = float(split_min_claim)
+        self.split_attached_max = float(split_attached_max)
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
-              exempt: set[int] | None = None, supported: bool = True, up=None) -> "PairJudge":
-        """`up`: the reference's declared up axis (model frame), or None."""
+              exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False) -> "PairJudge":
+        """`up`: the reference's declared up axis (model frame), or None. `split`: the observed
+        segment is larger than the reference and is judged on the part the model explains."""
         return PairJudge(self, scorer, reference, observed, context, own_index,
-                         set(exempt or ()) | {own_index}, supported, up)
+                         set(exempt or ()) | {own_index}, supported, up, split)
 
     # -- stage-level rules ----------------------------------------------------------------
     def ambiguous(self, best: Evidence, rival: Evidence | None) -> bool:
@@ -144,7 +160,7 @@ class PairJudge:
     """Verdicts for hypotheses of one (reference, observed object) pair."""
 
     def __init__(self, verifier: Verifier, scorer, reference, observed, context, own_index, exempt, supported,
-                 ref_up=None):
+                 ref_up=None, split: bool = False):
         self.v = verifier
         self.ref_up = None if ref_up is None else np.asarray(ref_up, dtype=np.float64) / np.linalg.norm(ref_up)
         self.scorer = scorer
@@ -158,6 +174,11 @@ class PairJudge:
         self.sample = scorer.model_sample(reference)        # <= coverage_points model points
         self._sample_tree = None
         self.extent = scorer.model_extent(reference)
+        self.split = bool(split)
+        if self.split:
+            ref = np.asarray(reference, dtype=np.float64)
+            margin = self.tol.loose
+            self._box = (ref.min(axis=0) - margin, ref.max(axis=0) + margin)
 
     @property
     def up(self):
@@ -166,11 +187,68 @@ class PairJudge:
     def placed(self, T: np.ndarray) -> np.ndarray:
         return transform_points(np.asarray(T, dtype=np.float64), self.sample)
 
+    # -- split: an oversize segment judged on the part the model explains -------------------
+    def claimed_mask(self, T: np.ndarray) -> np.ndarray:
+        """Observed points inside the placed model's box (its bounding box in the model frame,
+        grown by the loose tolerance): the part this placement claims; all points without split."""
+        if not self.split:
+            return np.ones(len(self.observed), bool)
+        T = np.asarray(T, dtype=np.float64)
+        local = (self.observed - T[:3, 3]) @ T[:3, :3]
+        lo, hi = self._box
+        return np.all((local >= lo) & (local <= hi), axis=1)
+
+    def attached_share(self, claimed: np.ndarray) -> float:
+        """Share of the unclaimed points that *continue* the claimed part: connected to it (a
+        radius graph at a few point spacings) and neither on the floor nor on another map
+        object. A correct pose leaves a rest that is something else (floor, a neighbour, a
+        separate cluster: ~0); a pose shifted off the object leaves the object's own other half
+        attached to it."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        rest = ~claimed
+        if not rest.any():
+            return 0.0
+        other, comp = self._rest_graph()
+        touching = np.zeros(comp.max() + 1, bool)
+        touching[np.unique(comp[claimed & ~other])] = True
+        attached = rest & ~other & touching[comp]
+        return float(attached.sum() / rest.sum())
+
+    def _rest_graph(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points on the floor or on another object, connected components of the others):
+        independent of the pose, so computed once per pair."""
+        if getattr(self, "_graph", None) is None:
+            from scipy.sparse import coo_matrix
+            from scipy.sparse.csgraph import connected_components
+
+            pts = self.observed
+            voxel = self.context.voxel if self.context is not None else 0.0
+            other = np.zeros(len(pts), bool)
+            if self.context is not None:
+                other = self.context.elsewhere(pts, self.own_index, max(2.0 * voxel, self.tol.fit))
+            r = max(2.5 * voxel, 1.5 * self.tol.fit)
+            pairs = cKDTree(pts).query_pairs(r, output_type="ndarray")
+            if len(pairs):
+                pairs = pairs[~other[pairs[:, 0]] & ~other[pairs[:, 1]]]
+            n = len(pts)
+            g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+            self._graph = (other, connected_components(g, directed=False)[1])
+        return self._graph
+
     def evidence(self, T: np.ndarray, score: Score | None = None) -> Evidence:
+        claimed_share = attached = None
+        if self.split:
+            mask = self.claimed_mask(T)
+            claimed_share = float(mask.mean())
+            sub = self.observed[mask] if mask.sum() >= 10 else self.observed
+            score = score or self.scorer.score(sub, self.reference, T, threshold=self.tol)
+            attached = self.attached_share(mask)
         score = score or self.scorer.score(self.observed, self.reference, T, threshold=self.tol)
         ctx = self.context
         if ctx is None:
-            return Evidence(score)
+            return Evidence(score, claimed=claimed_share, attached=attached)
         placed = self.placed(T)
         contact = max(self.tol.loose, 3.0 * ctx.voxel)
         band = max(2.0 * ctx.voxel, 0.02)
@@ -181,13 +259,12 @@ class PairJudge:
         if self.ref_up is not None and ctx.up is not None:
             cos = float(np.clip((np.asarray(T)[:3, :3] @ self.ref_up) @ ctx.up, -1.0, 1.0))
             tilt = float(np.degrees(np.arccos(cos)))
-        return Evidence(score, support, below, coll, tuple(who), None, tilt)
+        return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached)
 
     def with_free_space(self, T: np.ndarray, ev: Evidence) -> Evidence:
         if self.context is None or self.context.views is None:
             return ev
-        fs = self.context.free_space(self.placed(T), self.tol.loose)
-        return Evidence(ev.score, ev.support, ev.below_floor, ev.collision, ev.colliders, fs, ev.tilt)
+        return ev.but(free_space=self.context.free_space(self.placed(T), self.tol.loose))
 
     def __call__(self, T: np.ndarray, score: Score | None = None) -> Verdict:
         ev = self.evidence(T, score)
@@ -206,6 +283,12 @@ class PairJudge:
         if s.coverage < v.min_coverage:
             return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.min_coverage:.2f} "
                                       "(observation too small a part)")
+        if ev.claimed is not None and ev.claimed < v.split_min_claim:
+            return Verdict(ev, False, f"explains only {ev.claimed:.0%} of a segment larger than the model "
+                                      f"(< {v.split_min_claim:.0%})")
+        if ev.attached is not None and ev.attached > v.split_attached_max:
+            return Verdict(ev, False, f"{ev.attached:.0%} of the segment outside the model continues it "
+                                      f"(> {v.split_attached_max:.0%}): not a separable part")
         if v.support and ev.support is not None and ev.support < v.min_support:
             return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "
                                       f"(< {v.min_support:.0%}; turned over, or floating)")
@@ -281,8 +364,11 @@ class PairJudge:
             self._sample_tree = cKDTree(self.sample)
         tree, model = self._sample_tree, self.sample
         R, t = T[:3, :3], T[:3, 3]
-        obs = self.observed if len(self.observed) <= 2000 else \
-            self.observed[np.linspace(0, len(self.observed) - 1, 2000).astype(int)]
+        obs = self.observed
+        if self.split:                                     # only the part the model claims
+            mask = self.claimed_mask(T)
+            obs = obs[mask] if mask.sum() >= 10 else obs
+        obs = obs if len(obs) <= 2000 else obs[np.linspace(0, len(obs) - 1, 2000).astype(int)]
         for _ in range(iterations):
             obs_model = (obs - t) @ R                      # observation in the model frame
             d, idx = tree.query(obs_model, k=1)

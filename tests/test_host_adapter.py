@@ -79,3 +79,26 @@ def test_main_layout_lists_keep_their_type(example_dir):
     for d in report.placements:
         assert objects[d.object_index]["n_points"] == [len(objects[d.object_index]["pcd"].points)]
     assert objects[2]["n_points"] == [10, 20]                  # untouched
+
+
+def test_a_split_segment_rest_is_appended_to_the_live_list(tmp_path):
+    """The host path runs the same under-segmentation repair: the placed chair replaces its
+    part of the segment, the separate cluster it carried is appended as a new live object
+    (no index moves, so the host's edge map stays valid)."""
+    from test_repair import _chair_with_floor_and_blob, _floor, _refs
+    from conftest import make_object
+
+    t, patch, blob = _chair_with_floor_and_blob()
+    refs = _refs(tmp_path, t.reference)
+    rng = np.random.default_rng(4)
+    objects = live_objects([make_object(np.concatenate([t.observed, patch, blob]), "chair", rng),
+                            make_object(_floor(rng), "floor", rng, is_background=True)])
+    cfg = host_cfg(["+refine=on", f"refine.refs={refs}", "refine.progress=false", "refine.matcher.feature=none"])
+    report = refine_objects(objects, stage_node(cfg), map_voxel=0.01)
+    [d] = report.placements
+    assert d.object_index == 0 and d.split["new_index"] == 2 and len(objects) == 3
+    rest = np.asarray(objects[2]["pcd"].points)
+    assert np.array_equal(np.sort(rest, axis=0), np.sort(blob, axis=0))
+    assert isinstance(objects[2]["bbox"], o3d.geometry.AxisAlignedBoundingBox)
+    assert objects[2]["class_name"] == objects[0]["class_name"]
+    assert report.refobj_record()["splits"][0]["new_index"] == 2

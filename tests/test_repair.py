@@ -175,3 +175,90 @@ def test_alidev_edge_mapping_copy_shows_the_refined_objects_without_absorption(t
     assert len(copy_objs) == len(out.objects) == 5
     for a, b in zip(copy_objs, out.objects):
         assert np.array_equal(a["pcd_np"], b["pcd_np"])
+
+
+# -- under-segmentation: a segment larger than its reference -----------------------------------
+def _chair_with_floor_and_blob(seed=0):
+    """A chair segment that also carries a patch of the floor it stands on and a small separate
+    cluster beside it (masks that bled); the map has its own floor object."""
+    t, _, _ = _split_chair(seed)
+    rng = np.random.default_rng(30 + seed)
+    centre = t.T_map_ref[:3, 3]
+    g = np.arange(-0.4, 0.4, 0.015)
+    fx, fy = np.meshgrid(g, g)
+    patch = np.c_[fx.ravel() + centre[0], fy.ravel() + centre[1], rng.normal(0, 0.002, fx.size)]
+    blob = transform_points(t.T_map_ref, rng.uniform(-0.03, 0.03, (80, 3)) + np.array([0.37, 0.0, 0.3]))
+    return t, patch, blob
+
+
+def test_a_chair_segment_with_a_floor_patch_is_placed_on_the_chair_and_the_rest_split_off(tmp_path):
+    t, patch, blob = _chair_with_floor_and_blob()
+    _refs(tmp_path, t.reference)
+    rng = np.random.default_rng(4)
+    segment = np.concatenate([t.observed, patch, blob])
+    lamp = rng.uniform(0, 0.3, (300, 3)) + np.array([4.0, 0.0, 0.0])
+    objs = [make_object(lamp, "lamp", rng), make_object(segment, "chair", rng),
+            make_object(_floor(rng), "floor", rng, is_background=True)]
+    data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair", "lamp"],
+            "class_colors": {}, "edges": [{"obj1_index": 1, "obj2_index": 0, "rel_type": "next to",
+                                           "num_detections": 2}]}
+    before = [pickle.dumps(o, protocol=4) for o in objs]
+    rec, out = _run(tmp_path, data)
+    [p] = rec["placements"]
+    assert p["object_index"] == 1 and p["split"]["claimed_points"] >= len(t.observed)
+    # the pose is the true one
+    from conceptgraphs_refobj.geometry import rotation_angle_deg
+
+    T = np.asarray(p["T_map_ref"])
+    assert rotation_angle_deg(T[:3, :3], t.T_map_ref[:3, :3]) < 3.0
+    assert np.linalg.norm(T[:3, 3] - t.T_map_ref[:3, 3]) < 0.03
+    [s] = rec["splits"]
+    assert s["object_index"] == 1 and s["new_index"] == 3
+    # the floor patch outside the chair's box is held by the floor object (under the chair it is
+    # inside the box and replaced by the model, whose base stands there)
+    assert 0.3 * len(patch) < s["elsewhere_points"] <= len(patch)
+    assert s["new_object_points"] == len(blob)                    # the separate cluster: a new object
+    assert s["claimed_points"] + s["elsewhere_points"] + s["new_object_points"] + s["dropped_points"] == len(segment)
+    assert rec["index_map"] == [0, 1, 2] and p["output_index"] == 1
+    assert len(out.objects) == 4
+    assert np.array_equal(np.sort(out.objects[3]["pcd_np"], axis=0), np.sort(blob, axis=0))
+    assert out.objects[3]["id"] != objs[1]["id"] and out.objects[3]["n_points"] == len(blob)
+    assert pickle.dumps(out.objects[0], protocol=4) == before[0]
+    assert pickle.dumps(out.objects[2], protocol=4) == before[2]
+    assert [(e["obj1_index"], e["obj2_index"]) for e in out.data["edges"]] == [(1, 0)]
+
+
+def test_split_off_refuses_the_oversize_segment(tmp_path):
+    t, patch, blob = _chair_with_floor_and_blob()
+    _refs(tmp_path, t.reference)
+    rng = np.random.default_rng(4)
+    objs = [make_object(np.concatenate([t.observed, patch, blob]), "chair", rng),
+            make_object(_floor(rng), "floor", rng, is_background=True)]
+    data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair"], "class_colors": {},
+            "edges": None}
+    rec, out = _run(tmp_path, data, "split=false")
+    assert rec["placements"] == [] and "splits" not in rec and len(out.objects) == 2
+
+
+def test_a_pose_shifted_off_the_object_leaves_its_other_half_attached():
+    """The separability rule: a model placed on half of a larger segment, whose other half
+    continues it (not floor, not another object), is refused."""
+    from conceptgraphs_refobj.context import SceneContext
+    from conceptgraphs_refobj.io.mapfile import SceneObject
+    from conceptgraphs_refobj.registration.base import Scorer
+    from conceptgraphs_refobj.verify import Verifier
+
+    t, patch, _ = _chair_with_floor_and_blob(1)
+    rng = np.random.default_rng(0)
+    segment = np.concatenate([t.observed, patch])
+    objs = [SceneObject(0, "c", "chair", [], segment, None, None),
+            SceneObject(1, "f", "floor", [], _floor(rng), None, None, is_background=True)]
+    ctx = SceneContext(objs, 0.01)
+    judge = Verifier().judge(Scorer(), t.reference, segment, ctx, 0, split=True)
+    right = judge(t.T_map_ref)
+    assert right.passed and right.evidence.attached < 0.05 and right.evidence.claimed > 0.5
+    shifted = t.T_map_ref.copy()
+    shifted[:3, 3] += t.T_map_ref[:3, 0] * 0.25                  # half a chair along its own x axis
+    wrong = judge(shifted)
+    assert not wrong.passed
+    assert wrong.evidence.attached > 0.1 or wrong.evidence.score.quality < 0.5

@@ -16,6 +16,8 @@ fallback_voxel_size: 0.01     # ... or this when the map has none
 duplicate_max: 0.5            # a placement overlapping a better one this much is the same object
 absorb: true                  # fragments and duplicates of a completed object go into it (removed; edges remapped)
 absorb_min: 0.8               # ... when at least this share of their points lies on the placed model
+split: true                   # a segment larger than its reference (floor, a neighbour fused in) is placed on
+                              # the part the model explains; the rest stays a map object (record: splits)
 dataset: null                 # posed RGB-D frames of the map (Replica or Redwood layout): free-space check
 progress: true
 cache_dir: null               # folder for reference features on disk (keyed by content + parameters)
@@ -43,6 +45,7 @@ matcher:
   size_abs_tolerance: 0.05
   min_extent_ratio: 0.2       # candidate's largest extent >= ratio * reference's
   min_points: 30
+  split_max_ratio: 2.0        # oversize segments up to this x the reference's extents are split candidates
 
 scorer:
   distance_factor: 2.0        # inlier distance to the model surface = factor * observed spacing / 2
@@ -66,3 +69,5 @@ verify:
   ambiguity_margin: 0.02      # ... plus this, or the pose is ambiguous and not placed
   exact_ratio: 3.0            # unexplained share <= 3x the reference's best match ...
   exact_floor: 0.1            # ... or this: exact references do not sit on look-alikes
+  split_min_claim: 0.4        # split: the model's box must hold at least this share of the segment ...
+  split_attached_max: 0.1     # ... and at most this share of the rest may continue the claimed part
