@@ -5,7 +5,7 @@ DEMO_DIR ?= demo_out
 EXAMPLE_DIR ?= example_out
 METHODS ?= baseline,fpfh_0.02,fpfh_0.10,predator_0.025,predator_0.08,combined,ours
 
-.PHONY: install test demo demo-example bench experiments clean
+.PHONY: install test fuzz demo demo-example bench experiments clean
 
 install:
 	bash .ci/install_system_deps.sh
@@ -17,6 +17,11 @@ install:
 
 test:
 	$(PYTHON) -m pytest -q
+
+# the property-based fuzz suite with many more examples and fresh randomness (make test runs 20
+# derandomised examples of each property)
+fuzz:
+	REFOBJ_FUZZ_EXAMPLES=$${REFOBJ_FUZZ_EXAMPLES:-500} REFOBJ_FUZZ_RANDOM=1 $(PYTHON) -m pytest -q tests/test_fuzz.py
 
 demo: $(DEMO_DIR)/room0_like/scene-v2
 	$(PYTHON) -m conceptgraphs_refobj.map dataset=$(DEMO_DIR)/room0_like stride=4 out=$(DEMO_DIR)/map.pkl.gz

@@ -31,7 +31,11 @@ def evaluate_map(pred_path: Path, gt_path: Path, voxel_size: float = 0.02, exclu
         raise InputError(gt_path, "no GT objects are left after removing structural classes")
     from .io.mapfile import placed_labels
 
-    refined = set(placed_labels(mapfile.data.get("refobj", {}), output=True))
+    try:
+        refined = set(placed_labels(mapfile.data.get("refobj") or {}, output=True))
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise InputError(pred_path, f"its refobj record is malformed ({type(exc).__name__}: {exc}); "
+                                    "remove the 'refobj' key or refine the map again") from exc
     pred_groups, pred_names, pred_ref, pred_idx = [], [], [], []
     for obj_view in mapfile.scene_objects():
         if not obj_view.usable:

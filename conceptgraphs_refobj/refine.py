@@ -44,12 +44,25 @@ def _check_writable(path: Path, key: str) -> None:
         raise InputError(path, f"{key}: the folder {parent} is not writable")
 
 
+def max_map_bytes(cfg: DictConfig) -> int:
+    """`max_map_bytes` (null: the default) as a positive integer, or a ConfigError."""
+    from .errors import ConfigError
+    from .io.mapfile import DEFAULT_MAX_MAP_BYTES
+
+    value = cfg.get("max_map_bytes")
+    if value is None:
+        return DEFAULT_MAX_MAP_BYTES
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ConfigError(f"max_map_bytes must be a positive number of bytes, got {value!r}")
+    return value
+
+
 def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
 
     from .config import build_stage, load_stage_library
-    from .io.mapfile import DEFAULT_MAX_MAP_BYTES, apply_report, load_map, save_map
+    from .io.mapfile import apply_report, load_map, save_map
     from .report import print_summary
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -59,7 +72,7 @@ def run(cfg: DictConfig) -> dict:
     for key in ("out", "obj_json", "render"):
         if cfg.get(key):
             _check_writable(_path(cfg, key), key)      # before the stage runs, not after
-    mapfile = load_map(map_path, max_bytes=int(cfg.get("max_map_bytes") or DEFAULT_MAX_MAP_BYTES))
+    mapfile = load_map(map_path, max_bytes=max_map_bytes(cfg))
     library = load_stage_library(cfg, refs_path)
     log.info("map %s: %d objects (%s layout); %d references", map_path, len(mapfile.objects),
              mapfile.layout, len(library))

@@ -163,3 +163,94 @@ def test_the_command_exits_2_with_one_line(tmp_path):
     p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", f"map={tmp_path / 'm.fifo'}",
                         f"refs={tmp_path}", f"out={tmp_path / 'o.pkl.gz'}"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "not a regular file" in p.stderr and "Traceback" not in p.stderr
+
+
+# -- typed validation of a map's objects at load ---------------------------------------------------
+@pytest.mark.parametrize("key,value,match", [
+    ("pcd_np", "not points", "object 0: pcd_np is a str"),
+    ("pcd_np", np.array([["a", "b", "c"]]), "object 0: pcd_np holds <U1"),
+    ("pcd_np", np.zeros((5, 2)), r"object 0: pcd_np has shape \(5, 2\)"),
+    ("pcd_np", np.array([pathlib.Path("x")] * 3, dtype=object), "object 0: pcd_np holds object"),
+    ("pcd_color_np", np.zeros((3, 3)), "pcd_color_np has 3 rows for 200 points"),
+    ("clip_ft", "abc", "object 0: clip_ft is a str"),
+    ("clip_ft", np.full(8, np.nan), "clip_ft holds NaN"),
+    ("bbox_np", np.full((8, 3), np.inf), "bbox_np holds NaN or inf"),
+    ("pcd_np", np.zeros((4, 3), dtype=np.longdouble), "expected float32 or float64"),
+])
+def test_malformed_object_arrays_are_named_at_load(tmp_path, alidev_map_data, key, value, match):
+    alidev_map_data["objects"][0][key] = value
+    with pytest.raises(InputError, match=match):
+        load_map(write_map(tmp_path / "m.pkl.gz", alidev_map_data))
+
+
+def test_lone_surrogates_in_class_names_are_replaced(tmp_path, alidev_map_data):
+    alidev_map_data["objects"][0]["class_name"] = "ch\udc80air"
+    alidev_map_data["objects"][0]["captions"] = ["a \ud800 chair"]
+    obj = load_map(write_map(tmp_path / "m.pkl.gz", alidev_map_data)).scene_objects()[0]
+    assert obj.class_name == "ch?air" and obj.captions[0] == "a ? chair"
+    obj.class_name.encode("utf-8")
+
+
+# -- ground truth files ----------------------------------------------------------------------------
+def _replica(tmp_path, info=None, ply=None):
+    hab = tmp_path / "gt" / "habitat"
+    hab.mkdir(parents=True)
+    (hab / "info_semantic.json").write_text(info if info is not None else
+                                            '{"classes": [{"id": 1, "name": "chair"}], "objects": [{"id": 7, "class_id": 1}]}')
+    header = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+              "element face 1\nproperty list uchar int vertex_indices\nproperty int object_id\nend_header\n")
+    (hab / "mesh_semantic.ply").write_text(ply if ply is not None else header + "0 0 0\n1 0 0\n0 1 0\n3 0 1 2 7\n")
+    return tmp_path / "gt", header
+
+
+@pytest.mark.parametrize("info,match", [
+    ('{"objects": [{"class_id": 1}]}', r"objects\[0\] has no 'id'"),
+    ('[1, 2]', "expected a JSON object at the top, found list"),
+    ('{"objects": [{"id": "seven"}]}', "is not an integer"),
+    ('{"objects": [', "not valid JSON"),
+])
+def test_bad_semantic_json_is_named(tmp_path, info, match):
+    from conceptgraphs_refobj.io.gt import load_gt
+
+    gt, _ = _replica(tmp_path, info=info)
+    with pytest.raises(InputError, match=match) as err:
+        load_gt(gt, voxel_size=0.1)
+    assert "info_semantic.json" in str(err.value)
+
+
+@pytest.mark.parametrize("body,match", [
+    ("0 0 0\n1 0 0\n", "malformed PLY mesh"),                          # short ASCII data
+    ("0 0 0\n1 0 0\n0 1 0\n3 0 1 9 7\n", "face 0 has 3 indices"),       # index out of range
+])
+def test_bad_gt_meshes_are_named(tmp_path, body, match):
+    from conceptgraphs_refobj.io.gt import load_gt
+
+    _, header = _replica(tmp_path / "probe")
+    gt, _ = _replica(tmp_path, ply=header + body)
+    with pytest.raises(InputError, match=match) as err:
+        load_gt(gt, voxel_size=0.1)
+    assert "mesh_semantic.ply" in str(err.value)
+
+
+def test_float128_gt_property_is_named(tmp_path):
+    from conceptgraphs_refobj.io.gt import load_gt
+
+    _, header = _replica(tmp_path / "probe")
+    gt, _ = _replica(tmp_path, ply=header.replace("format ascii 1.0", "format binary_little_endian 1.0")
+                     .replace("property float x", "property float128 x") + "\x00" * 64)
+    with pytest.raises(InputError, match="unknown PLY property type 'float128'"):
+        load_gt(gt, voxel_size=0.1)
+
+
+@pytest.mark.parametrize("record", ["garbage", {"placements": [{"object_index": [1, 2], "ref_label": "x"}]},
+                                    {"placements": "x"}])
+def test_evaluate_refuses_a_garbage_record(tmp_path, alidev_map_data, record):
+    from conceptgraphs_refobj.evaluate import evaluate_map
+
+    gt = tmp_path / "gt.npz"
+    np.savez(gt, points=np.random.default_rng(0).uniform(0, 3, (500, 3)), instance=np.zeros(500, int),
+             labels=np.array(["chair"] * 500))
+    m = write_map(tmp_path / "m.pkl.gz", dict(alidev_map_data, refobj=record))
+    with pytest.raises(InputError, match="refobj record is malformed") as err:
+        evaluate_map(m, gt)
+    assert "m.pkl.gz" in str(err.value)

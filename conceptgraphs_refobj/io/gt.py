@@ -70,7 +70,29 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
 
 
 def read_ply_with_face_ids(path: Path) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
-    """Vertices (V,3), faces (list of index arrays) and per-face object ids of a PLY mesh."""
+    """Vertices (V,3), faces (list of index arrays) and per-face object ids of a PLY mesh;
+    any malformed content (short data, unknown property types, indices out of range) is an
+    InputError naming the file."""
+    try:
+        verts, faces, ids = _read_ply(path)
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - truncated bodies, bad tokens, unknown types
+        why = f"unknown PLY property type {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {exc}"
+        raise InputError(path, f"malformed PLY mesh ({why})") from exc
+    if verts is None or verts.ndim != 2 or verts.shape[1] != 3 or not np.isfinite(verts).all():
+        raise InputError(path, "PLY vertices are missing, not (V, 3), or hold NaN/inf")
+    nv = len(verts)
+    for i, f in enumerate(faces):
+        if len(f) < 3 or f.min() < 0 or f.max() >= nv:
+            raise InputError(path, f"face {i} has {len(f)} indices {f[:4].tolist()}... outside 0..{nv - 1} "
+                                   "or fewer than 3")
+    if ids is not None and len(ids) != len(faces):
+        raise InputError(path, f"{len(ids)} face object ids for {len(faces)} faces")
+    return verts, faces, ids
+
+
+def _read_ply(path: Path):
     raw = path.read_bytes()
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
@@ -182,11 +204,7 @@ def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:
     for p in (mesh_path, info_path):
         if not p.exists():
             raise InputError(p, "Replica-layout GT needs habitat/mesh_semantic.ply and habitat/info_semantic.json")
-    info = json.loads(info_path.read_text())
-    classes = {c["id"]: c["name"] for c in info.get("classes", [])}
-    names = {}
-    for o in info.get("objects", []):
-        names[int(o["id"])] = o.get("class_name") or classes.get(o.get("class_id"), "")
+    names = _semantic_names(info_path)
     verts, faces, ids = read_ply_with_face_ids(mesh_path)
     if ids is None:
         raise InputError(mesh_path, "faces carry no object_id property")
@@ -208,6 +226,38 @@ def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:
     if len(pts) == 0:
         raise InputError(mesh_path, "semantic mesh has no area to sample")
     return GroundTruth(pts, inst, labels, folder)
+
+
+def _semantic_names(info_path: Path) -> dict[int, str]:
+    """Object id -> class name from Replica's info_semantic.json; malformed content is an
+    InputError naming the file and what is wrong."""
+    try:
+        info = json.loads(info_path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise InputError(info_path, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    except json.JSONDecodeError as exc:
+        raise InputError(info_path, f"not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") from exc
+    if not isinstance(info, dict):
+        raise InputError(info_path, f"expected a JSON object at the top, found {type(info).__name__}")
+    classes_raw, objects = info.get("classes", []), info.get("objects", [])
+    if not isinstance(classes_raw, list) or not isinstance(objects, list):
+        raise InputError(info_path, "'classes' and 'objects' must be lists")
+    classes = {}
+    for i, c in enumerate(classes_raw):
+        if not isinstance(c, dict) or "id" not in c or not isinstance(c.get("name", ""), str):
+            raise InputError(info_path, f"classes[{i}] needs an 'id' and a string 'name'")
+        classes[c["id"]] = c.get("name", "")
+    names = {}
+    for i, o in enumerate(objects):
+        if not isinstance(o, dict) or "id" not in o:
+            raise InputError(info_path, f"objects[{i}] has no 'id'")
+        try:
+            oid = int(o["id"])
+        except (TypeError, ValueError):
+            raise InputError(info_path, f"objects[{i}]: id {o['id']!r} is not an integer") from None
+        name = o.get("class_name") or classes.get(o.get("class_id") if not isinstance(o.get("class_id"), (list, dict)) else None, "")
+        names[oid] = name if isinstance(name, str) else str(name)
+    return names
 
 
 def load_gt(path: str | Path, voxel_size: float = 0.02, seed: int = 0) -> GroundTruth:

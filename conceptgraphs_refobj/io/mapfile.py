@@ -102,17 +102,23 @@ def plain_cfg(cfg) -> dict:
     return cfg if isinstance(cfg, dict) else {}
 
 
+def _text(value: str) -> str:
+    """A string any encoder accepts: lone surrogates (which a pickle can carry, and which every
+    tokenizer refuses) become '?'."""
+    return value.encode("utf-8", "replace").decode("utf-8")
+
+
 def _as_text_list(value) -> list[str]:
     if value is None:
         return []
     if isinstance(value, str):
-        return [value]
+        return [_text(value)]
     if isinstance(value, dict):
         value = list(value.values())
     out = []
     for v in value if isinstance(value, (list, tuple)) else [value]:
         if isinstance(v, str) and v.strip():
-            out.append(v.strip())
+            out.append(_text(v.strip()))
         elif isinstance(v, dict):
             out.extend(s for s in _as_text_list(v) if s)
     return out
@@ -122,9 +128,9 @@ def class_name_of(value) -> str:
     """An object's class name: a string (ali-dev), or the most frequent of the per-detection
     names (main's list), first seen first on ties; "" when there is none."""
     if isinstance(value, str):
-        return value
+        return _text(value)
     if isinstance(value, (list, tuple)):
-        names = [v for v in value if isinstance(v, str) and v.strip()]
+        names = [_text(v) for v in value if isinstance(v, str) and v.strip()]
         if names:
             from collections import Counter
 
@@ -199,8 +205,57 @@ def _validate(data, path: Path) -> str:
         missing = [k for k in ("pcd_np",) if k not in obj]
         if missing:
             raise InputError(path, f"object {i} lacks {missing}: not a serialised map object")
+        _validate_object(i, obj, path)
     is_main = "bg_objects" in data or type(data.get("cfg")).__name__ == "DictConfig"
     return "main" if is_main else "ali-dev"
+
+
+# per-object arrays the stage reads: key -> (allowed trailing shape, may be None)
+_ARRAYS = {"pcd_np": ((3,), False), "pcd_color_np": ((3,), True), "bbox_np": ((3,), True),
+           "clip_ft": (None, True), "text_ft": (None, True)}
+
+
+def _numeric(value, path: Path, where: str) -> np.ndarray:
+    """`value` as a real-number array, or an InputError naming the object and key."""
+    if isinstance(value, (str, bytes, dict, set)) or value is None:
+        raise InputError(path, f"{where} is a {type(value).__name__}, expected a numeric array")
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # noqa: BLE001 - ragged lists and odd objects
+        raise InputError(path, f"{where} cannot be read as an array ({type(exc).__name__}: {exc})") from exc
+    if arr.dtype.kind not in "fiub":
+        raise InputError(path, f"{where} holds {arr.dtype} values, expected numbers")
+    if arr.dtype.kind == "f" and arr.dtype.itemsize > 8:
+        raise InputError(path, f"{where} is {arr.dtype}, expected float32 or float64")
+    return arr
+
+
+def _validate_object(i: int, obj: dict, path: Path) -> None:
+    """Shapes, dtypes and lengths of the arrays the stage reads, checked once at load; the
+    error names the object and the key. NaN points are not an error (the object is skipped
+    with a warning when the stage reads it)."""
+    name = f"object {i}"
+    for key, (tail, optional) in _ARRAYS.items():
+        if key not in obj or (optional and obj[key] is None):
+            continue
+        arr = _numeric(obj[key], path, f"{name}: {key}")
+        if tail is None:
+            if arr.size and arr.squeeze().ndim > 1:
+                raise InputError(path, f"{name}: {key} has shape {arr.shape}, expected a feature vector")
+            if arr.size and not np.isfinite(arr.astype(np.float64)).all():
+                raise InputError(path, f"{name}: {key} holds NaN or inf")
+            continue
+        if arr.size == 0:
+            continue
+        if arr.ndim != 2 or arr.shape[1:] != tail:
+            raise InputError(path, f"{name}: {key} has shape {arr.shape}, expected (N, 3)")
+    pts = np.asarray(obj["pcd_np"])
+    cols = obj.get("pcd_color_np")
+    if cols is not None and np.asarray(cols).size and pts.size and len(np.asarray(cols)) != len(pts):
+        raise InputError(path, f"{name}: pcd_color_np has {len(np.asarray(cols))} rows for {len(pts)} points")
+    bbox = obj.get("bbox_np")
+    if bbox is not None and np.asarray(bbox).size and not np.isfinite(np.asarray(bbox, dtype=np.float64)).all():
+        raise InputError(path, f"{name}: bbox_np holds NaN or inf")
 
 
 DEFAULT_MAX_MAP_BYTES = 4 * 1024**3
@@ -312,6 +367,7 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
             absorbed = {}
         else:
             _remove_absorbed(out, absorbed, record)
+    _append_rests(out, mapfile, report, record)
     edges = out.data.get("edges")
     if report.placements and edges is not None and _edges_layout(edges) == "mapping":
         # ali-dev's edge mapping carries its own copy of the objects: it must show the refined ones
@@ -320,11 +376,67 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
     return out
 
 
+def _append_rests(out: "MapFile", source: "MapFile", report, record: dict) -> None:
+    """The rest of every split segment becomes a new object at the end of the list: a copy of
+    the input object (its detections, features and class) holding only the rest's points. Its
+    `new_index` goes into the record's `splits`; `index_map` is written (identity when nothing was
+    absorbed) since objects were added."""
+    from ..geometry import bbox_is_axis_aligned, box_corners
+
+    rests = {d.object_index: d for d in report.placements if d.rest_index is not None and len(d.rest_index)}
+    splits = record.get("splits", [])
+    if not splits:
+        return
+    for entry in splits:
+        d = rests.get(int(entry["object_index"]))
+        entry["new_index"] = None
+        if d is None:
+            continue
+        src = source.objects[d.object_index]
+        new = copy.deepcopy(src)
+        idx = np.asarray(d.rest_index, dtype=np.int64)
+        pts = np.asarray(src["pcd_np"])[idx]
+        new["pcd_np"] = pts
+        if src.get("pcd_color_np") is not None and len(np.asarray(src["pcd_color_np"])) == len(np.asarray(src["pcd_np"])):
+            new["pcd_color_np"] = np.asarray(src["pcd_color_np"])[idx]
+        old_bbox = src.get("bbox_np")
+        if old_bbox is not None:
+            new["bbox_np"] = box_corners(np.asarray(pts, dtype=np.float64), bbox_is_axis_aligned(np.asarray(old_bbox)))
+        if "n_points" in new:
+            new["n_points"] = n_points_value(new["n_points"], len(pts))
+        if "id" in new:
+            new["id"] = _derived_id(src["id"], "rest")
+        entry["new_index"] = len(out.data["objects"])
+        entry["new_object_id"] = str(new.get("id", entry["new_index"]))
+        out.data["objects"].append(new)
+    if "index_map" not in record:
+        record["index_map"] = list(range(len(source.objects)))
+        for p in record["placements"]:
+            p["output_index"] = p["object_index"]
+
+
+def _derived_id(old, tag: str):
+    """A new object's id, derived deterministically from its source's (same type)."""
+    import uuid
+
+    if isinstance(old, uuid.UUID):
+        return uuid.uuid5(old, f"refobj-{tag}")
+    if isinstance(old, (int, np.integer)) and not isinstance(old, bool):
+        return old                        # integer counters are the host's to assign; kept
+    return f"{old}-{tag}"
+
+
 def placed_labels(record: dict, output: bool) -> dict[int, str]:
     """Object index -> reference label of every placement, in the input map's indices or (with
     `output`) in the refined map's (they differ when fragments were absorbed)."""
     key = "output_index" if output else "object_index"
-    return {int(p.get(key, p["object_index"])): p["ref_label"] for p in (record or {}).get("placements", [])}
+    out = {}
+    for p in (record or {}).get("placements", []):
+        i = p.get(key, p["object_index"])
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+            raise ValueError(f"a placement's {key} is {i!r}, not an integer")
+        out[int(i)] = str(p["ref_label"])
+    return out
 
 
 def _edges_layout(edges) -> str:

@@ -160,6 +160,10 @@ def _read_geometry(path: Path, sampling: Sampling, seed: int) -> tuple[np.ndarra
         return pts, None
     if not np.isfinite(np.asarray(geom.vertices, dtype=np.float64)).all():
         raise InputError(path, "mesh has NaN/inf vertex coordinates")
+    faces = np.asarray(geom.faces)
+    if faces.min() < 0 or faces.max() >= len(geom.vertices):
+        raise InputError(path, f"mesh faces index vertices outside 0..{len(geom.vertices) - 1} "
+                               f"(found {int(faces.min())}..{int(faces.max())}): a corrupt file")
     if not np.isfinite(geom.area) or geom.area <= 0:
         raise InputError(path, "mesh has zero surface area")
     has_color = geom.visual.kind in ("vertex", "face")
