@@ -125,3 +125,29 @@ def test_save_is_atomic_and_leaves_no_temp_on_failure(tmp_path, alidev_map_data)
         save_map(m, target)
     assert target.read_bytes() == b"previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.pkl.gz", "out.pkl.gz"]
+
+
+def test_saved_maps_load_under_numpy_1_module_names(tmp_path, alidev_map_data, main_map_data):
+    """Upstream pins numpy 1.24, which has no `numpy._core`: a map written here must name only
+    modules numpy 1.x has. Unpickled with `numpy._core` missing, as numpy 1.24 would."""
+    import io
+
+    from conceptgraphs_refobj.io.mapfile import MapFile, save_map
+
+    class Numpy124(pickle.Unpickler):
+        def find_class(self, module, name):
+            if module == "numpy._core" or module.startswith("numpy._core."):
+                raise ModuleNotFoundError("No module named 'numpy._core'")
+            return super().find_class(module, name)
+
+    for layout, data in (("ali-dev", alidev_map_data), ("main", main_map_data)):
+        data = dict(data, extra_scalar=np.float32(2.5), extra_int=np.int64(7))
+        out = save_map(MapFile(data, layout, None), tmp_path / f"{layout}.pkl.gz")
+        raw = gzip.decompress(out.read_bytes())
+        back = Numpy124(io.BytesIO(raw)).load()
+        assert back["extra_scalar"] == np.float32(2.5) and isinstance(back["extra_int"], np.int64)
+        for a, b in zip(back["objects"], data["objects"]):
+            assert np.array_equal(a["pcd_np"], b["pcd_np"]) and a["pcd_np"].dtype == b["pcd_np"].dtype
+        assert b"numpy._core" not in raw
+        # and the plain numpy-2 reader still reads it
+        assert len(pickle.loads(raw)["objects"]) == len(data["objects"])

@@ -323,10 +323,37 @@ def load_map(path: str | Path, max_bytes: int = DEFAULT_MAX_MAP_BYTES) -> MapFil
     return mf
 
 
+class _Numpy1Pickler(pickle._Pickler):
+    """Writes numpy's 1.x module names (`numpy.core.multiarray`), which numpy 2 still reads
+    (as an alias of `numpy._core`), so a map written here loads in upstream's pinned
+    environment (numpy 1.24, which has no `numpy._core`) as well as under numpy 2."""
+
+    def save_global(self, obj, name=None):
+        module = getattr(obj, "__module__", None)
+        if isinstance(module, str) and (module == "numpy._core" or module.startswith("numpy._core.")):
+            name = name or getattr(obj, "__qualname__", None) or obj.__name__
+            self.save(module.replace("numpy._core", "numpy.core", 1))
+            self.save(name)
+            self.write(pickle.STACK_GLOBAL)
+            self.memoize(obj)
+            return
+        super().save_global(obj, name)
+
+
+def dumps_compatible(data) -> bytes:
+    """`pickle.dumps(data, protocol=4)` with numpy's 1.x module names (see `_Numpy1Pickler`)."""
+    import io
+
+    buf = io.BytesIO()
+    _Numpy1Pickler(buf, protocol=PICKLE_PROTOCOL).dump(data)
+    return buf.getvalue()
+
+
 def save_map(mapfile: MapFile, path: str | Path) -> Path:
-    """Write the map atomically as gzip pickle, in the layout it was loaded in."""
+    """Write the map atomically as gzip pickle, in the layout it was loaded in, loadable under
+    numpy 1.x and 2.x."""
     path = Path(path)
-    payload = pickle.dumps(mapfile.data, protocol=PICKLE_PROTOCOL)
+    payload = dumps_compatible(mapfile.data)
     with atomic_write(path, "wb") as fh:
         with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
             gz.write(payload)
