@@ -105,6 +105,38 @@ def apply_in_place(objects, report) -> None:
         objects.append(new)
 
 
+def model_device(model) -> str:
+    """The device a torch model's weights are on ("cpu" when it has none)."""
+    try:
+        return str(next(iter(model.parameters())).device)
+    except (AttributeError, StopIteration, TypeError):
+        return "cpu"
+
+
+def host_embedder(refine_cfg, clip_model, clip_tokenizer):
+    """The host's already-loaded CLIP as the stage's embedder, on the device the host put it on
+    (upstream moves it to `cfg.device`), when `refine.use_host_clip` (default) and the host
+    hands one over; otherwise None: the configured `refine.embedder` is built."""
+    import logging
+
+    from .embed.openclip import OpenClipEmbedder
+
+    log = logging.getLogger(__name__)
+    if clip_model is None:
+        return None
+    if not refine_cfg.get("use_host_clip", True):
+        log.info("refine.use_host_clip=false: the configured refine.embedder is used, not the host's CLIP")
+        return None
+    emb = refine_cfg.get("embedder", {}) or {}
+    is_clip = str(emb.get("_target_", "")).endswith("OpenClipEmbedder")
+    device = model_device(clip_model)
+    log.info("the host's CLIP model (on %s) embeds the reference labels (refine.use_host_clip=true)", device)
+    return OpenClipEmbedder(model_name=emb.get("model_name", "ViT-H-14") if is_clip else "ViT-H-14",
+                            pretrained=emb.get("pretrained", "laion2b_s32b_b79k") if is_clip else "laion2b_s32b_b79k",
+                            prompt=emb.get("prompt", "an image of {}") if is_clip else "an image of {}",
+                            device=device, model=clip_model, tokenizer=clip_tokenizer)
+
+
 def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_tokenizer=None,
                    map_voxel: float | None = None):
     """The host call: refine `objects` in place; returns the RefineReport.
@@ -118,12 +150,7 @@ def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_toke
 
     if not refine_cfg.get("enabled", True):
         return None
-    embedder = None
-    if clip_model is not None:
-        emb = refine_cfg.get("embedder", {})
-        embedder = OpenClipEmbedder(model_name=emb.get("model_name", "ViT-H-14"),
-                                    pretrained=emb.get("pretrained", "laion2b_s32b_b79k"),
-                                    model=clip_model, tokenizer=clip_tokenizer)
+    embedder = host_embedder(refine_cfg, clip_model, clip_tokenizer)
     stage = build_stage(refine_cfg, embedder=embedder)
     # the live list is edited in place and the host's own edge map points into it: fragments
     # are left where they are (absorbing them would remove objects the host still indexes);

@@ -97,6 +97,43 @@ class StageHook:
             json.dump(entries, fh, indent=2)
 
 
+def refine_off(cfg) -> bool:
+    """The host config has a `refine` node that disables the stage (`+refine=off`)."""
+    from .config import stage_node
+
+    if cfg is None or not hasattr(cfg, "get") or cfg.get("refine") is None:
+        return False
+    node = stage_node(cfg)
+    return node is None or not node.get("enabled", True)
+
+
+def without_refine(cfg):
+    """A copy of the host's cfg without our `refine` node (the original is not changed)."""
+    import copy
+
+    from omegaconf import DictConfig, open_dict
+
+    out = copy.deepcopy(cfg)
+    if isinstance(out, DictConfig):
+        with open_dict(out):
+            out.pop("refine", None)
+    elif isinstance(out, dict):
+        out.pop("refine", None)
+    return out
+
+
+def in_frame_loop(caller: dict) -> bool:
+    """Whether upstream's `main()` calls from inside its frame loop (`for frame_idx in
+    trange(len(dataset))`): a periodic save before the last frame."""
+    frame, dataset = caller.get("frame_idx"), caller.get("dataset")
+    if not isinstance(frame, int) or dataset is None:
+        return False
+    try:
+        return frame < len(dataset) - 1
+    except TypeError:
+        return False
+
+
 def install_hooks(module) -> StageHook:
     """Wrap the module's captioning and saving functions; returns the hook (for its report)."""
     hook = StageHook()
@@ -123,6 +160,20 @@ def install_hooks(module) -> StageHook:
         def save_pointcloud(*args, **kwargs):
             caller = sys._getframe(1).f_locals
             given = dict(zip(("exp_suffix", "exp_out_path", "cfg", "objects"), args)) | kwargs
+            cfg_now = given.get("cfg", caller.get("cfg"))
+            if refine_off(cfg_now) and "refine" in cfg_now:
+                # upstream saves the whole cfg: without the stage it must not carry our node, so
+                # that `+refine=off` writes what a run without this package writes
+                off = without_refine(cfg_now)
+                if "cfg" in kwargs:
+                    kwargs["cfg"] = off
+                else:
+                    args = tuple(off if i == 2 else a for i, a in enumerate(args))
+            if in_frame_loop(caller):
+                # `periodically_save_pcd`: a snapshot of the map being built; the stage runs on
+                # the finished map only (later merges would invalidate a record written now)
+                hook.begin(given.get("cfg", caller.get("cfg")))
+                return original_save(*args, **kwargs)
             hook.run_once(given.get("objects", caller.get("objects")), given.get("cfg", caller.get("cfg")),
                           caller.get("clip_model"), caller.get("clip_tokenizer"), trigger="save_pointcloud")
             out = original_save(*args, **kwargs)
@@ -154,10 +205,54 @@ def install_hooks(module) -> StageHook:
     return hook
 
 
+SLAM_CLASSES = "conceptgraph.slam.slam_classes"
+
+
+def fix_list_classes() -> list[str]:
+    """Python 3.11: upstream's `MapObjectList` and `DetectionList` subclass `list` without an
+    `__init__` and are built with `device=...`, which `list()` no longer accepts. Replace them,
+    in `conceptgraph.slam.slam_classes` and in every upstream module that already imported
+    them, by subclasses whose `__init__` takes `device=` (no upstream file is edited). Import
+    this before upstream's other modules so their `from ... import MapObjectList` gets the
+    fixed class. Returns the names replaced (none where upstream works as it is)."""
+    import importlib
+
+    sc = importlib.import_module(SLAM_CLASSES)
+    fixed = []
+    for name in ("DetectionList", "MapObjectList"):
+        cls = getattr(sc, name, None)
+        if cls is None or getattr(cls, "_refobj_py311_fix", False):
+            continue
+        try:
+            cls(device="cpu")
+            continue                              # works as it is (Python 3.10)
+        except TypeError:
+            pass
+
+        def __init__(self, *args, device=None, **kwargs):
+            list.__init__(self, *args, **kwargs)
+            self.device = device
+
+        new = type(name, (cls,), {"__init__": __init__, "__module__": sc.__name__, "__qualname__": cls.__qualname__,
+                                  "_refobj_py311_fix": True,
+                                  "__doc__": f"{cls.__doc__ or name} (with an __init__ taking device=: Python 3.11)"})
+        setattr(sc, name, new)
+        for mod in list(sys.modules.values()):
+            if getattr(mod, "__name__", "").startswith("conceptgraph.") and getattr(mod, name, None) is cls:
+                setattr(mod, name, new)
+        fixed.append(name)
+    if fixed:
+        log.info("upstream on Python %d.%d: %s given an __init__ that accepts device= (list() takes no "
+                 "keywords since 3.11); no upstream file is changed", sys.version_info[0], sys.version_info[1],
+                 " and ".join(fixed))
+    return fixed
+
+
 def run_upstream() -> StageHook:
     """Import upstream's realtime mapping module, hook the stage in, run its Hydra `main()`."""
     import importlib
 
+    fix_list_classes()
     module = importlib.import_module(UPSTREAM_MODULE)
     hook = install_hooks(module)
     # Hydra resolves `config_path="../hydra_configs/"` relative to the *file* when the task

@@ -21,6 +21,7 @@ split: true                   # a segment larger than its reference (floor, a ne
 dataset: null                 # posed RGB-D frames of the map (Replica or Redwood layout): free-space check
 progress: true
 cache_dir: null               # folder for reference features on disk (keyed by content + parameters)
+use_host_clip: true           # host pipelines: embed labels with the host's loaded CLIP (on its device), not refine.embedder
 workers: 1                    # processes registering candidate pairs in parallel (same map for any count)
 # host pipelines only (the refine app has its own render=/obj_json= paths):
 render_png: false             # write exps/<suffix>/refine_before_after.png (top + perspective, before/after)
