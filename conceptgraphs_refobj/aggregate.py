@@ -79,7 +79,7 @@ def table1(rows: list[dict]) -> tuple[str, str]:
             vals.append("" if r is None else f"{r['miou']:.3f} / {r['giou']:.3f}")
         md.append(f"| {m} | " + " | ".join(vals) + " |")
     md.append("")
-    md.append("Cells: mean per-object IoU / global IoU (DESIGN §4).")
+    md.append("Cells: mean per-object IoU / global IoU (README, "Evaluation"); unmatched GT and orphans are in table2.")
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["method", "scene", "stride", "miou", "giou"])

@@ -39,12 +39,38 @@ class Floor:
     noise: float           # robust spread of the floor points about the plane (m)
 
 
+def _dominant_plane(pts: np.ndarray, dist: float = 0.03, trials: int = 256) -> np.ndarray:
+    """Inliers of the plane through the most points (a fixed-seed RANSAC): a floor segment
+    that also holds furniture, wall or clutter points (a real or simulated mask that bled)
+    still has the floor as its dominant plane."""
+    rng = np.random.default_rng(0)
+    sample = pts if len(pts) <= 20000 else pts[rng.choice(len(pts), 20000, replace=False)]
+    best, best_n = None, -1
+    for _ in range(trials):
+        a, b, c = sample[rng.choice(len(sample), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n /= norm
+        count = int((np.abs((sample - a) @ n) <= dist).sum())
+        if count > best_n:
+            best, best_n = (n, a), count
+    if best is None:
+        return np.ones(len(pts), bool)
+    n, a = best
+    return np.abs((pts - a) @ n) <= dist
+
+
 def fit_floor(floor_points: np.ndarray, other_points: np.ndarray | None) -> Floor | None:
-    """Robust plane through the floor points (trimmed PCA); None if they do not form a plane."""
+    """Robust plane through the floor points (the dominant plane, then trimmed PCA); None if
+    they do not form a plane."""
     pts = np.asarray(floor_points, dtype=np.float64)
     if len(pts) < 50:
         return None
-    keep = np.ones(len(pts), bool)
+    keep = _dominant_plane(pts)
+    if keep.mean() < 0.3:                          # no plane holds a third of the points
+        return None
     normal, centre = np.array([0.0, 0.0, 1.0]), pts.mean(axis=0)
     for _ in range(4):
         sel = pts[keep]

@@ -19,7 +19,7 @@ scale: 0.5                 # ... at this fraction of Replica's 1200x680
 refs: null                 # reference library; null: the synthetic scene's refs/
 gt: null                   # ground truth; null: the scene folder (Replica layout)
 voxel_size: 0.02           # mapper voxel
-eval_voxel: 0.02           # evaluation voxel (DESIGN §4)
+eval_voxel: 0.02           # evaluation voxel (README, "Evaluation")
 mapper: {}                 # further MapperConfig fields
 work_dir: experiments      # cache of scenes, maps, refined maps, metrics and results (relative to the launch dir)
 progress: false

@@ -118,3 +118,18 @@ def test_global_assignment_gives_each_object_the_reference_that_explains_it(stag
     report = stage.run(objs, refs, map_voxel=0.01)
     got = {d.object_index: d.ref.id for d in report.placements}
     assert got == {0: "b", 1: "a"}, [(d.ref.id, d.object_index, d.accepted, d.reason) for d in report.decisions]
+
+
+def test_floor_is_found_in_a_floor_segment_that_also_holds_furniture_and_wall():
+    """A floor mask that bled (room2_like's floor segment holds cabinet, wall, sofa and table
+    points, 44 % of it) still gives the floor plane: its dominant plane, not the PCA of all."""
+    from conceptgraphs_refobj.context import fit_floor
+
+    rng = np.random.default_rng(3)
+    floor = np.c_[rng.uniform(0, 4, (6000, 2)), rng.normal(0.0, 0.003, 6000)]
+    wall = np.c_[rng.uniform(0, 4, 2500), np.full(2500, 4.0) + rng.normal(0, 0.003, 2500), rng.uniform(0, 2.5, 2500)]
+    cabinet = rng.uniform([0.5, 0.5, 0.0], [1.3, 1.1, 0.9], (2300, 3))
+    f = fit_floor(np.concatenate([floor, wall, cabinet]), other_points=cabinet)
+    assert f is not None
+    assert f.up @ np.array([0.0, 0.0, 1.0]) > 0.999 and abs(f.height) < 0.01 and f.noise < 0.01
+    assert fit_floor(rng.uniform(0, 1, (3000, 3)), None) is None            # a blob is no floor
