@@ -79,7 +79,7 @@ def table1(rows: list[dict]) -> tuple[str, str]:
             vals.append("" if r is None else f"{r['miou']:.3f} / {r['giou']:.3f}")
         md.append(f"| {m} | " + " | ".join(vals) + " |")
     md.append("")
-    md.append("Cells: mean per-object IoU / global IoU (README, "Evaluation"); unmatched GT and orphans are in table2.")
+    md.append('Cells: mean per-object IoU / global IoU (README, "Evaluation"); unmatched GT and orphans are in table2.')
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["method", "scene", "stride", "miou", "giou"])
@@ -229,20 +229,24 @@ def aggregate(work: Path, out: Path, renders: bool = True) -> dict:
     return written
 
 
+USAGE = "python -m conceptgraphs_refobj.aggregate [work_dir=experiments] [out=WORK/report] [renders=true]"
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv) if "=" in a)
-    work = Path(args.get("work_dir", "experiments"))
-    out = Path(args.get("out", work / "report"))
-    try:
-        written = aggregate(work, out, renders=args.get("renders", "true") != "false")
-    except InputError as exc:
-        print(f"aggregate: error: {exc}", file=sys.stderr)
-        return 2
-    print((out / "table1.md").read_text())
-    for k, v in written.items():
-        for p in (v if isinstance(v, list) else [v]):
-            print(f"wrote {p}")
-    return 0
+    from .cli import as_bool, parse_kv, run_command
+
+    def body():
+        args = parse_kv(argv, {"work_dir": "experiments", "out": None, "renders": "true"})
+        work = Path(args["work_dir"])
+        out = Path(args.get("out") or work / "report")
+        written = aggregate(work, out, renders=as_bool(args, "renders"))
+        print((out / "table1.md").read_text())
+        for k, v in written.items():
+            for p in (v if isinstance(v, list) else [v]):
+                print(f"wrote {p}")
+        return 0
+
+    return run_command("aggregate", USAGE, body)
 
 
 if __name__ == "__main__":

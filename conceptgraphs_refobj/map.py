@@ -27,7 +27,7 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, featu
     unknown = set(overrides) - set(known)
     if unknown:
         raise RefobjError(f"unknown mapper option(s) {sorted(unknown)}; known: {sorted(known)}")
-    cfg = MapperConfig(**{k: type(getattr(MapperConfig(), k))(v) for k, v in overrides.items()})
+    cfg = MapperConfig(**{k: _typed(k, v, getattr(MapperConfig(), k)) for k, v in overrides.items()})
     segmenter = None
     if (Path(dataset) / "trajectory.log").exists():  # Redwood/Open3D layout: no semantic mesh
         from .io.redwood import load_redwood_sequence
@@ -54,24 +54,46 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, featu
     return data
 
 
+def _typed(key: str, value, default):
+    """A command-line string as the type of the mapper option's default."""
+    from .cli import as_bool, as_float, as_int
+
+    if not isinstance(value, str):
+        return value
+    if isinstance(default, bool):
+        return as_bool({key: value}, key)
+    if isinstance(default, int):
+        return as_int({key: value}, key)
+    if isinstance(default, float):
+        return as_float({key: value}, key)
+    return value
+
+
+USAGE = "python -m conceptgraphs_refobj.map dataset=DIR out=MAP.pkl.gz [stride=10] [voxel_size=0.02] [mapper options]"
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv) if "=" in a)
-    try:
+    from .cli import as_bool, parse_kv, run_command
+    from .mapping.mapper import MapperConfig
+
+    def body():
+        known = {"dataset": None, "out": None, "progress": "true", "features": "sentence"}
+        known.update({f.name: None for f in fields(MapperConfig)})
+        args = parse_kv(argv, known, required=("dataset", "out"))
         dataset, out = args.pop("dataset"), args.pop("out")
-    except KeyError:
-        print("usage: python -m conceptgraphs_refobj.map dataset=DIR out=MAP.pkl.gz [stride=10] [voxel_size=0.02]",
-              file=sys.stderr)
-        return 2
-    progress = args.pop("progress", "true") != "false"
-    features = args.pop("features", "sentence")
-    try:
-        data = build_map(dataset, out, progress=progress, features=features, **args)
-    except (RefobjError, FileNotFoundError) as exc:
-        print(f"map: error: {exc}", file=sys.stderr)
-        return 2
-    names = [o["class_name"] for o in data["objects"]]
-    print(f"wrote {out}: {len(names)} objects ({', '.join(sorted(set(names)))}) in {data['cfg']['mapping_time_s']} s")
-    return 0
+        progress = as_bool(args, "progress")
+        args.pop("progress")
+        features = args.pop("features")
+        try:
+            data = build_map(dataset, out, progress=progress, features=features, **args)
+        except FileNotFoundError as exc:
+            raise RefobjError(str(exc)) from None
+        names = [o["class_name"] for o in data["objects"]]
+        print(f"wrote {out}: {len(names)} objects ({', '.join(sorted(set(names)))}) in "
+              f"{data['cfg']['mapping_time_s']} s")
+        return 0
+
+    return run_command("map", USAGE, body)
 
 
 if __name__ == "__main__":

@@ -97,13 +97,15 @@ def main(argv: list[str] | None = None) -> int:
     from ..io.mapfile import load_map
     from ..io.references import load_library
 
-    argv = sys.argv[1:] if argv is None else argv
-    opts = dict(a.split("=", 1) for a in argv if "=" in a)
-    unknown = set(opts) - {"refined", "truth", "map", "gt", "refs"}
-    if unknown or "refined" not in opts or "truth" not in opts:
-        print("usage: python -m conceptgraphs_refobj.eval.placements refined=REFINED.pkl.gz truth=truth.yaml "
-              "[map=INPUT.pkl.gz gt=GT] [refs=DIR]" + (f" (unknown: {sorted(unknown)})" if unknown else ""),
-              file=sys.stderr)
+    from ..cli import UsageError, parse_kv
+
+    usage = ("python -m conceptgraphs_refobj.eval.placements refined=REFINED.pkl.gz truth=truth.yaml "
+             "[map=INPUT.pkl.gz gt=GT] [refs=DIR]")
+    try:
+        opts = parse_kv(argv, {"refined": None, "truth": None, "map": None, "gt": None, "refs": None},
+                        required=("refined", "truth"))
+    except UsageError as exc:
+        print(f"placements: error: {exc}\nusage: {usage}", file=sys.stderr)
         return 2
     try:
         truth_path = Path(opts["truth"])

@@ -153,10 +153,15 @@ def build_example(out: str | Path, seed: int = 0) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv) if "=" in a)
-    out = build_example(args.get("out", "demo_out"), seed=int(args.get("seed", 0)))
-    print(f"wrote example map and references to {out}/ (map.pkl.gz, refs/refs.yaml, truth.yaml, gt.npz)")
-    return 0
+    from ..cli import as_int, parse_kv, run_command
+
+    def body():
+        args = parse_kv(argv, {"out": "demo_out", "seed": 0})
+        out = build_example(args["out"], seed=as_int(args, "seed"))
+        print(f"wrote example map and references to {out}/ (map.pkl.gz, refs/refs.yaml, truth.yaml, gt.npz)")
+        return 0
+
+    return run_command("synth.example", "python -m conceptgraphs_refobj.synth.example [out=demo_out] [seed=0]", body)
 
 
 if __name__ == "__main__":

@@ -117,14 +117,38 @@ def _rigid_from_points(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return rigid(R, cb - R @ ca)
 
 
+USAGE = ("python -m conceptgraphs_refobj.synth out=DIR [scene=room0_like] [seed=0] [frames=2000] [scale=1.0] "
+         "[refs=chair,table,sofa] [ref_ids=] [progress=true]")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv) if "=" in a)
-    out = Path(args.get("out", "synthetic_scene"))
-    scene = build_scene(args.get("scene", "room0_like"), seed=int(args.get("seed", 0)))
-    cam = Camera().scaled(float(args.get("scale", 1.0)))
-    write_sequence(scene, out, int(args.get("frames", 2000)), cam, progress=args.get("progress", "true") != "false")
-    classes = [c for c in args.get("refs", "chair,table,sofa").split(",") if c]
-    ids = [int(i) for i in args.get("ref_ids", "").split(",") if i]
-    extract_references(scene, out / "refs", classes, seed=int(args.get("seed", 0)), ids=ids)
-    print(f"wrote {scene.name} ({len(scene.instances)} instances) to {out}/ in Replica layout, references in {out}/refs")
-    return 0
+    from ..cli import as_bool, as_float, as_int, parse_kv, run_command
+
+    def body():
+        args = parse_kv(argv, {"out": "synthetic_scene", "scene": "room0_like", "seed": 0, "frames": 2000,
+                               "scale": 1.0, "refs": "chair,table,sofa", "ref_ids": "", "progress": "true"})
+        out = Path(args["out"])
+        seed = as_int(args, "seed")
+        try:
+            scene = build_scene(args["scene"], seed=seed)
+        except ValueError as exc:
+            from ..cli import UsageError
+
+            raise UsageError(str(exc)) from None
+        cam = Camera().scaled(as_float(args, "scale"))
+        write_sequence(scene, out, as_int(args, "frames"), cam, progress=as_bool(args, "progress"))
+        classes = [c for c in args["refs"].split(",") if c]
+        try:
+            ids = [int(i) for i in args["ref_ids"].split(",") if i]
+        except ValueError:
+            from ..cli import UsageError
+
+            raise UsageError(f"ref_ids={args['ref_ids']!r} is not a comma-separated list of integers") from None
+        extract_references(scene, out / "refs", classes, seed=seed, ids=ids)
+        print(f"wrote {scene.name} ({len(scene.instances)} instances) to {out}/ in Replica layout, "
+              f"references in {out}/refs")
+        return 0
+
+    return run_command("synth", USAGE, body)
+
+
