@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-FLOOR_CLASSES = frozenset({"floor", "ground", "rug", "carpet", "mat", "floor mat"})
+from .vocab import FLOOR_CLASSES  # noqa: E402
 HORIZONTAL_COS = float(np.cos(np.radians(30.0)))
 
 

@@ -93,7 +93,8 @@ def _path(cfg, key) -> Path:
 @hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf", config_name="evaluate_app")
 def main(cfg: DictConfig) -> None:
     try:
-        m = evaluate_map(_path(cfg, "pred"), _path(cfg, "gt"), float(cfg.voxel_size), list(cfg.exclude_classes),
+        m = evaluate_map(_path(cfg, "pred"), _path(cfg, "gt"), float(cfg.voxel_size),
+                         None if cfg.exclude_classes is None else list(cfg.exclude_classes),
                          bool(cfg.exclude_pred_background), float(cfg.min_frame_overlap), int(cfg.seed))
         print_metrics(m)
         if cfg.get("out"):

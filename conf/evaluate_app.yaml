@@ -4,6 +4,6 @@ gt: ???                   # .npz (points, instance, labels) or a Replica-layout 
 voxel_size: 0.02          # common voxel support (sparse scans want a coarser one)
 out: null                 # optional JSON with every number
 seed: 0                   # GT mesh sampling
-exclude_classes: [wall, floor, ceiling, door, window, vent, beam, pillar, stair, wall-plug, blinds, undefined, background, frame]
+exclude_classes: null     # null: vocab.STRUCTURAL_CLASSES (the grid uses the same); or a list of class names
 exclude_pred_background: true   # drop map objects flagged is_background or named like an excluded class
 min_frame_overlap: 0.1    # fraction of predicted voxels that must fall inside the GT's bounds

@@ -55,3 +55,23 @@ def test_hungarian_is_one_to_one():
 def test_structural_classes():
     assert is_structural("wall") and is_structural("floor") and is_structural("wall-plug")
     assert not is_structural("chair") and not is_structural("sofa")
+
+
+def test_one_class_vocabulary_for_the_evaluate_command_the_grid_and_the_stage():
+    """The evaluate command used its own list of structural classes (without curtain-rod and
+    wall-cabinet-frame), so it and the experiment grid scored the same map differently."""
+    from hydra import compose, initialize_config_module
+
+    from conceptgraphs_refobj import vocab
+    from conceptgraphs_refobj.context import FLOOR_CLASSES
+    from conceptgraphs_refobj.eval import metrics
+    from conceptgraphs_refobj.io import mapfile
+    from conceptgraphs_refobj.mapping import mapper
+
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        cfg = compose(config_name="evaluate_app", overrides=["pred=p", "gt=g"])
+    assert cfg.exclude_classes is None                      # -> vocab.STRUCTURAL_CLASSES, as the grid
+    assert metrics.STRUCTURAL_CLASSES is vocab.STRUCTURAL_CLASSES
+    assert mapfile.SUPPORT_CLASSES is vocab.BACKGROUND_CLASSES and mapper.BACKGROUND is vocab.BACKGROUND_CLASSES
+    assert FLOOR_CLASSES is vocab.FLOOR_CLASSES
+    assert vocab.is_structural("curtain-rod") and vocab.is_structural("Wall_Plug") and not vocab.is_structural("chair")

@@ -18,16 +18,7 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import linear_sum_assignment
 
-#: classes removed from the GT before evaluation (the paper removes walls, floor, ceiling, doors, windows, vents)
-STRUCTURAL_CLASSES = (
-    "wall", "floor", "ceiling", "door", "window", "vent", "beam", "pillar", "stair", "wall-plug",
-    "wall-cabinet-frame", "blinds", "curtain-rod", "undefined", "background", "frame",
-)
-
-
-def is_structural(label: str, classes=STRUCTURAL_CLASSES) -> bool:
-    name = str(label).strip().lower().replace("_", "-")
-    return any(name == c or name.startswith(c + "-") or name.endswith("-" + c) for c in classes)
+from ..vocab import STRUCTURAL_CLASSES, is_structural  # noqa: F401 - re-exported for callers
 
 
 @dataclass

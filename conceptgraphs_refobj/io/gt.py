@@ -27,7 +27,7 @@ class GroundTruth:
 
     def groups(self, exclude=None) -> tuple[list[np.ndarray], list[int], list[str]]:
         """Per-instance point arrays, their ids and class names, structural classes removed."""
-        from ..eval.metrics import is_structural
+        from ..vocab import is_structural
 
         out, ids, names = [], [], []
         for inst in np.unique(self.instance):

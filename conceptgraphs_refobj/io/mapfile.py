@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 GEOMETRY_KEYS = ("pcd_np", "pcd_color_np", "bbox_np")
 PICKLE_PROTOCOL = 4
 # background classes: a placed model may touch them without that counting as a collision
-SUPPORT_CLASSES = {"floor", "wall", "ceiling", "rug", "carpet", "mat", "door", "window", "background"}  # readable by the Python 3.10 that upstream runs on
+from ..vocab import BACKGROUND_CLASSES as SUPPORT_CLASSES  # noqa: E402
 
 
 @dataclass

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 from ..geometry import box_corners, voxel_downsample
 from ..io.replica import ReplicaSequence
 
-BACKGROUND = {"wall", "floor", "ceiling", "door", "window"}
+from ..vocab import BACKGROUND_CLASSES as BACKGROUND  # noqa: E402
 
 
 @dataclass

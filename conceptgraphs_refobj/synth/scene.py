@@ -17,7 +17,6 @@ import trimesh
 
 from . import shapes
 
-STRUCTURE = ("floor", "ceiling", "wall", "door", "window")
 # The room frame is offset from round coordinates, so that the round dimensions of the
 # parametric furniture (a seat at 0.48 m, a sofa against y = 2.0) never put a flat face on a
 # plane of the evaluation's voxel grid: points sampled on such a face fall on either side of
