@@ -217,7 +217,11 @@ def fix_list_classes() -> list[str]:
     fixed class. Returns the names replaced (none where upstream works as it is)."""
     import importlib
 
-    sc = importlib.import_module(SLAM_CLASSES)
+    try:
+        sc = importlib.import_module(SLAM_CLASSES)
+    except ImportError:
+        log.debug("%s is not importable: no list classes to fix", SLAM_CLASSES)
+        return []
     fixed = []
     for name in ("DetectionList", "MapObjectList"):
         cls = getattr(sc, name, None)

@@ -45,7 +45,10 @@ def test_every_method_composes_into_a_stage(method):
             assert plan == [(family, float(voxel))]
         if method == "combined":
             assert plan == [("fpfh", 0.02), ("fpfh", 0.1), ("predator", 0.025), ("predator", 0.08)]
-        if method != "ours":
+        if method in ("ours", "ours_norepair"):
+            assert stage.strategy.mode == "best_of"
+            assert (stage.absorb, stage.split) == ((True, True) if method == "ours" else (False, False))
+        else:
             assert stage.strategy.mode == "first_accept" and stage.strategy.fitness_threshold == 0.7
 
 

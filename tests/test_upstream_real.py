@@ -251,6 +251,7 @@ def main_run(example_dir, tmp_path_factory):
 def test_list_classes_need_and_get_the_py311_fix(branch, caplog):
     import logging
 
+    before = {n: m for n, m in sys.modules.items() if n == "conceptgraph" or n.startswith("conceptgraph.")}
     with caplog.at_level(logging.INFO, logger="conceptgraphs_refobj.upstream"), upstream_session(branch) as up:
         original = up.original_classes["MapObjectList"]
         if sys.version_info >= (3, 11):
@@ -265,7 +266,8 @@ def test_list_classes_need_and_get_the_py311_fix(branch, caplog):
         if sys.version_info >= (3, 11):
             assert up.fixed_names == ["DetectionList", "MapObjectList"]
             assert "given an __init__ that accepts device=" in caplog.text     # the shim says so
-    assert not any(n == "conceptgraph" or n.startswith("conceptgraph.") for n in sys.modules)
+    # the snapshot's modules are gone again (a stand-in imported earlier by another test is back)
+    assert {n: m for n, m in sys.modules.items() if n == "conceptgraph" or n.startswith("conceptgraph.")} == before
 
 
 def test_upstream_save_pointcloud_writes_a_map_our_loader_reads(ali_dev_run):
