@@ -16,7 +16,8 @@ from conceptgraphs_refobj.registration.predator.registrar import PredatorRegistr
 from conceptgraphs_refobj.strategy import Strategy
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-REGISTRAR_TYPES = {"fpfh": FPFHRegistrar, "predator": PredatorRegistrar, "combined": (FPFHRegistrar, PredatorRegistrar)}
+REGISTRAR_TYPES = {"fpfh": FPFHRegistrar, "predator": PredatorRegistrar, "predator_official": PredatorRegistrar,
+                   "combined": (FPFHRegistrar, PredatorRegistrar)}
 
 
 def options(group: str) -> list[str]:

@@ -1,16 +1,22 @@
 # PREDATOR (learned overlap-aware features) + correspondence RANSAC + ICP. Needs torch.
 # voxel_size may be one value or a list: one registrar per value (the paper's 2.5 cm and 8 cm).
+# recipe auto: with weights: null (the shipped model) the settings left null below take our
+# recipe (the values in the comments); with an official checkpoint (preset set) they take the
+# official demo's recipe from predator_official.yaml. Set a value to override either recipe.
 _target_: conceptgraphs_refobj.registration.predator.registrar.PredatorRegistrar
 voxel_size: [0.025, 0.08]
 weights: null                 # null: the shipped small model (registration/predator/weights/small_refobj.pt)
 preset: null                  # only for official checkpoints: indoor | modelnet
-n_points: 1000                # points sampled per cloud by overlap x matchability
-max_points: 3000              # cap per cloud fed to the network (as in training)
-mutual: true                  # mutual nearest neighbours in feature space
-ransac_distance_factor: 2.0   # inlier distance = factor * voxel (official: 5 cm at 2.5 cm)
-ransac_max_iteration: 50000
-ransac_confidence: 0.999      # < 1: RANSAC stops early once this confident
-edge_length_threshold: 0.9
+recipe: auto                  # auto | ours | official
+n_points: null                # points sampled per cloud by overlap x matchability (ours 1000, official 1000)
+max_points: null              # cap per cloud fed to the network (ours 3000 as in training; official 30000)
+mutual: null                  # mutual nearest neighbours in feature space (ours true; official false)
+subsample: null               # level-0 grid subsampling (ours true; official auto: not when already at the voxel)
+neighbor_limits: null         # per level (ours: the model's; official: calibrated on the pair)
+ransac_distance_factor: null  # inlier distance = factor * voxel (both 2.0: 5 cm at 2.5 cm)
+ransac_max_iteration: null    # both 50000
+ransac_confidence: null       # < 1: RANSAC stops early once this confident (both 0.999)
+edge_length_threshold: null   # both 0.9
 icp_fine_voxel: 0.01
 icp_max_iteration: 30
 min_points: 20

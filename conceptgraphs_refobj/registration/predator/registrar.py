@@ -7,6 +7,16 @@ Scale: the network was trained at `first_subsampling_dl` (2.5 cm for the shipped
 model). At another `voxel_size` both clouds are scaled by first_dl / voxel_size
 before the network sees them, so the network always works at the resolution
 it was trained for; RANSAC and ICP run in metres.
+
+Recipes (`recipe`): ``ours`` is what the shipped model was trained and tuned with (grid cells
+anchored at the cloud's minimum, fixed neighbour limits, at most 3000 points per cloud, mutual
+matches); ``official`` is the official PREDATOR demo's recipe for official checkpoints
+(conf/registrar/predator_official.yaml: the official preprocessing conventions, neighbour
+limits calibrated on the pair unless given, the official loader's cap of 30,000 points, no
+level-0 subsampling of a cloud already at the voxel, 1000 points per cloud sampled by overlap x
+saliency, non-mutual feature matching, RANSAC at 5 cm / 50,000 iterations / confidence 0.999).
+``auto`` (the default) is ``official`` when `preset` is given (an official checkpoint), else
+``ours``. Settings left None take the recipe's value; explicit ones override it.
 """
 
 from __future__ import annotations
@@ -20,9 +30,30 @@ from ...geometry import points_digest
 from ..base import RegistrationResult
 from ..icp import refine_icp
 from ..ransac import ransac as run_ransac
-from .neighbors import cloud_pyramid, grid_subsample, stack_pyramids
+from .features import SUBSAMPLE_MODES, pair_batch, prepare_cloud
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small_refobj.pt"
+RECIPES = ("auto", "ours", "official")
+#: settings a recipe decides when they are left None
+RECIPE_KEYS = ("n_points", "max_points", "mutual", "subsample", "neighbor_limits", "ransac_distance_factor",
+               "ransac_max_iteration", "ransac_confidence", "edge_length_threshold")
+OURS_RECIPE = {"n_points": 1000, "max_points": 3000, "mutual": True, "subsample": True, "neighbor_limits": None,
+               "ransac_distance_factor": 2.0, "ransac_max_iteration": 50000, "ransac_confidence": 0.999,
+               "edge_length_threshold": 0.9}
+
+
+def official_recipe() -> dict:
+    """The recipe keys of conf/registrar/predator_official.yaml (the one place they are set)."""
+    from importlib.resources import files
+
+    import yaml
+
+    text = (files("conceptgraphs_refobj.conf") / "registrar" / "predator_official.yaml").read_text()
+    data = yaml.safe_load(text) or {}
+    missing = [k for k in RECIPE_KEYS if k not in data]
+    if missing:
+        raise KeyError(f"predator_official.yaml lacks {missing}")
+    return {k: data[k] for k in RECIPE_KEYS}
 
 
 def _resolve(path) -> Path:
@@ -45,22 +76,48 @@ class PredatorRegistrar:
     threads: torch intra-op threads during the forward pass (restored afterwards); None = torch's
         setting. One thread is much faster than two on a shared, loaded CPU and gives the same result.
     network: an in-memory `Predator` instead of `weights` (not a config option).
-    n_points: points sampled per cloud by overlap x matchability before mutual matching.
+    recipe: auto | ours | official (module docstring); None settings below come from it.
+    n_points: points sampled per cloud by overlap x matchability before matching.
     max_points: cap on the points per cloud the network sees (a seeded random subset).
+    mutual: keep only mutual nearest neighbours in feature space (official: False).
+    subsample: level-0 grid subsampling at the network voxel: True, False (points used as they
+        are, after scaling) or "auto" (skipped when it would keep >= 90 % of the points).
+    neighbor_limits: per-level neighbour limits; None = the model's (ours) or calibrated on the
+        pair the official way (official).
     """
 
     name = "predator"
 
     def __init__(self, voxel_size: float = 0.025, weights: str | None = None, preset: str | None = None,
-                 n_points: int = 1000, max_points: int = 3000, mutual: bool = True,
-                 ransac_distance_factor: float = 2.0, ransac_max_iteration: int = 50000,
-                 ransac_confidence: float = 0.999, edge_length_threshold: float = 0.9,
+                 n_points: int | None = None, max_points: int | None = None, mutual: bool | None = None,
+                 ransac_distance_factor: float | None = None, ransac_max_iteration: int | None = None,
+                 ransac_confidence: float | None = None, edge_length_threshold: float | None = None,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30, min_points: int = 20,
-                 device: str = "cpu", threads: int | None = 1, network=None):
+                 device: str = "cpu", threads: int | None = 1, network=None, recipe: str = "auto",
+                 subsample=None, neighbor_limits=None):
         if isinstance(voxel_size, (list, tuple)):
             raise TypeError("PredatorRegistrar takes one voxel_size; build one registrar per voxel size")
         if voxel_size <= 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        if recipe not in RECIPES:
+            raise ValueError(f"recipe must be one of {', '.join(RECIPES)}, got '{recipe}'")
+        if recipe == "auto":
+            recipe = "official" if preset is not None and network is None else "ours"
+        self.recipe = recipe
+        given = {"n_points": n_points, "max_points": max_points, "mutual": mutual, "subsample": subsample,
+                 "neighbor_limits": neighbor_limits, "ransac_distance_factor": ransac_distance_factor,
+                 "ransac_max_iteration": ransac_max_iteration, "ransac_confidence": ransac_confidence,
+                 "edge_length_threshold": edge_length_threshold}
+        base = official_recipe() if recipe == "official" else OURS_RECIPE
+        v = {k: (base[k] if given[k] is None else given[k]) for k in RECIPE_KEYS}
+        n_points, max_points, mutual, subsample, neighbor_limits = (v["n_points"], v["max_points"], v["mutual"],
+                                                                    v["subsample"], v["neighbor_limits"])
+        ransac_distance_factor, ransac_max_iteration = v["ransac_distance_factor"], v["ransac_max_iteration"]
+        ransac_confidence, edge_length_threshold = v["ransac_confidence"], v["edge_length_threshold"]
+        if subsample not in SUBSAMPLE_MODES:
+            raise ValueError(f"subsample must be true, false or auto, got {subsample!r}")
+        self.subsample = subsample
+        self.neighbor_limits = None if neighbor_limits is None else tuple(int(x) for x in neighbor_limits)
         if not 0 < ransac_confidence < 1:
             raise ValueError("ransac_confidence must be in (0, 1): 1.0 disables RANSAC's early stop")
         self.voxel_size = float(voxel_size)
@@ -99,7 +156,12 @@ class PredatorRegistrar:
         return clone  # model and caches are shared: cache entries are keyed by voxel size
 
     def __repr__(self) -> str:
-        return f"PredatorRegistrar(voxel_size={self.voxel_size}, weights={self.weights.name})"
+        return f"PredatorRegistrar(voxel_size={self.voxel_size}, weights={self.weights.name}, recipe={self.recipe})"
+
+    @property
+    def style(self) -> str:
+        """Neighbour/grid conventions of the recipe (`neighbors.STYLES`)."""
+        return "official" if self.recipe == "official" else "ours"
 
     # -- network -------------------------------------------------------------------
     def model(self):
@@ -110,43 +172,31 @@ class PredatorRegistrar:
         return self._shared["model"], self._shared["cfg"]
 
     def _prepare(self, points: np.ndarray, seed: int) -> dict:
-        """Network-scale subsampled points, their pyramid and the metric points."""
+        """Network-scale level-0 points, their pyramid (and neighbourhood histogram) and the
+        metric points."""
         _, cfg = self.model()
         scale = cfg.first_subsampling_dl / self.voxel_size
-        sub = grid_subsample(np.asarray(points, float) * scale, cfg.first_subsampling_dl)
-        if len(sub) > self.max_points:
-            keep = np.random.default_rng(seed).choice(len(sub), self.max_points, replace=False)
-            sub = sub[np.sort(keep)]
-        pyr = cloud_pyramid(sub, cfg.num_layers, cfg.first_subsampling_dl, cfg.conv_radius, cfg.neighbor_limits)
-        coarse = len(pyr["points"][-1])
-        return {"pyramid": pyr, "metric": sub / scale, "coarse": coarse}
+        prep = prepare_cloud(points, cfg, self.style, self.subsample, self.max_points, seed, scale)
+        return {"pyramid": prep["pyramid"], "hist": prep["hist"],
+                "metric": np.asarray(prep["points"], np.float64) / scale, "coarse": len(prep["pyramid"]["points"][-1])}
 
     def _reference_entry(self, points: np.ndarray) -> tuple[dict, tuple]:
         key = points_digest(points)
         entry = self._cache.setdefault(key, {})
-        pkey = ("predator", round(self.voxel_size, 6), self.max_points)
+        pkey = ("predator", round(self.voxel_size, 6), self.max_points, self.style, self.subsample)
         if pkey not in entry:
             entry[pkey] = self._prepare(points, seed=0)
         return entry, pkey
 
     def infer(self, ref: dict, obs: dict):
         """(ref feats, ref scores, obs feats, obs scores) as numpy; scores = overlap x matchability."""
-        import torch
-
-        from .neighbors import to_torch_batch
+        from .features import forward
 
         model, _ = self.model()
-        batch = to_torch_batch(stack_pyramids(ref["pyramid"], obs["pyramid"]), self.device)
-        previous = torch.get_num_threads()
-        if self.threads:
-            torch.set_num_threads(self.threads)
-        try:
-            with torch.no_grad():
-                feats, overlap, match = model(batch)
-        finally:
-            torch.set_num_threads(previous)
+        pyramid, _ = pair_batch(ref, obs, self.neighbor_limits)
+        feats, overlap, match = forward(model, pyramid, self.device, self.threads)
         n = len(ref["metric"])
-        feats, score = feats.cpu().numpy().astype(np.float64), (overlap * match).cpu().numpy().astype(np.float64)
+        feats, score = feats.astype(np.float64), (overlap * match).astype(np.float64)
         return feats[:n], score[:n], feats[n:], score[n:]
 
     # -- correspondences -----------------------------------------------------------
