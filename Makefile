@@ -5,7 +5,7 @@ DEMO_DIR ?= demo_out
 EXAMPLE_DIR ?= example_out
 METHODS ?= baseline,fpfh_0.02,fpfh_0.10,predator_0.025,predator_0.08,combined,ours
 
-.PHONY: install test fuzz demo demo-example bench experiments clean
+.PHONY: install test test-quick fuzz demo demo-example bench experiments clean
 
 install:
 	bash .ci/install_system_deps.sh
@@ -17,6 +17,13 @@ install:
 
 test:
 	$(PYTHON) -m pytest -q
+
+# the inner loop (about a minute): input handling, matching, repair, metrics, the stage's rules
+QUICK_TESTS = tests/test_cli.py tests/test_mapfile.py tests/test_hostile_input.py tests/test_fuzz.py \
+	tests/test_metrics.py tests/test_geometry.py tests/test_references.py tests/test_match.py \
+	tests/test_repair.py tests/test_crash_safety.py tests/test_stage.py
+test-quick:
+	$(PYTHON) -m pytest -q $(QUICK_TESTS)
 
 # the property-based fuzz suite with many more examples and fresh randomness (make test runs 20
 # derandomised examples of each property)
