@@ -80,6 +80,11 @@ def test_same_seed_same_transform_and_seed_matters(default_parts):
     a = _run(default_parts, trial, seed=5).chosen.result.transformation
     b = _run(default_parts, trial, seed=5).chosen.result.transformation
     assert np.array_equal(a, b)
+    # the seed reaches RANSAC: one registration with another seed draws other hypotheses
+    reg = default_parts[0][0]
+    one = reg.register(trial.reference, trial.observed, seed=5).transformation
+    assert np.array_equal(one, reg.register(trial.reference, trial.observed, seed=5).transformation)
+    assert not np.array_equal(one, reg.register(trial.reference, trial.observed, seed=6).transformation)
 
 
 def test_too_coarse_voxel_is_reported_not_crashed(default_parts):
