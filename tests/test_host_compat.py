@@ -23,13 +23,21 @@ def live_keys(serialised: dict) -> set[str]:
     return {SERIALISED_GEOMETRY.get(k, k) for k in serialised}
 
 
+# upstream's own key after main()'s captioning: its merge rejects it too (the real-code test
+# tests/test_upstream_real.py::test_ali_dev_merge_of_refined_objects), so a saved, captioned map
+# cannot be merged by upstream as it is, refined or not; we neither add nor drop it
+UPSTREAM_CAPTIONED = {"consolidated_caption"}
+
+
 def test_refined_objects_only_carry_keys_upstream_merging_handles(example_copy):
     record, out = job(example_copy)
     handled = UPSTREAM_EXTEND | UPSTREAM_ADD | UPSTREAM_SKIP | UPSTREAM_CUSTOM
     refined = load_map(out)
+    source = load_map(example_copy / "map.pkl.gz")
     for p in record["placements"]:
         obj = refined.objects[p["object_index"]]
-        assert live_keys(obj) <= handled, live_keys(obj) - handled
+        assert live_keys(obj) == live_keys(source.objects[p["object_index"]])      # no key added or dropped
+        assert live_keys(obj) - UPSTREAM_CAPTIONED <= handled, live_keys(obj) - handled
     # our metadata lives at map level, keyed by object id and index
     ids = {str(o["id"]) for o in refined.objects}
     assert {p["object_id"] for p in refined.data["refobj"]["placements"]} <= ids
