@@ -82,3 +82,14 @@ def main_map_data(alidev_map_data):
     data["cfg"] = OmegaConf.create({"downsample_voxel_size": 0.025, "spatial_sim_type": "overlap",
                                     "nested": {"list": [1, 2, "x"], "flag": True}})
     return data
+
+
+@pytest.fixture()
+def one_torch_thread():
+    """One intra-op torch thread (restored after): much faster than two on a loaded 2-core machine."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

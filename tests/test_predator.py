@@ -27,14 +27,9 @@ from conceptgraphs_refobj.synth.trials import make_trial, pose_error  # noqa: E4
 ROOT = Path(__file__).resolve().parents[1]
 CHAIR_B = {"arms": True, "back_h": 0.3, "seat_h": 0.48, "seat": 0.5}
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """One intra-op thread (restored after): much faster than two on a loaded 2-core machine."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+
 
 
 @pytest.fixture(scope="module")

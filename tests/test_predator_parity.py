@@ -32,18 +32,12 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "predator_parity"
 FILES = ("official_random_indoor.pth", "src_cloud_bin_21.npy", "tgt_cloud_bin_34.npy", "official_outputs.npz")
 
-pytestmark = pytest.mark.skipif(not all((DATA / f).is_file() for f in FILES),
-                                reason=f"PREDATOR parity data not found ({DATA}: needs {', '.join(FILES)})")
+pytestmark = [pytest.mark.usefixtures("one_torch_thread"), pytest.mark.skipif(not all((DATA / f).is_file() for f in FILES),
+                                reason=f"PREDATOR parity data not found ({DATA}: needs {', '.join(FILES)})")]
 
 WEIGHTS, SRC, TGT = DATA / FILES[0], DATA / FILES[1], DATA / FILES[2]
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")

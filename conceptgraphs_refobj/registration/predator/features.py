@@ -127,24 +127,14 @@ def pair_features(model, cfg, source: np.ndarray, target: np.ndarray, limits=Non
 KEYS = {"weights": None, "preset": None, "source": None, "target": None, "out": None, "limits": None,
         "subsample": "auto", "style": "official", "threads": None, "device": "cpu"}
 REQUIRED = ("weights", "source", "target", "out")
-
-
-class UsageError(RefobjError):
-    pass
+from ...cli import UsageError  # noqa: E402 - the shared command-line error (exit 2)
 
 
 def parse_args(argv: list[str]) -> dict:
+    from ...cli import parse_kv
+
     values = dict(KEYS)
-    for arg in argv:
-        if "=" not in arg:
-            raise UsageError(f"arguments are key=value, got '{arg}' (keys: {', '.join(KEYS)})")
-        key, value = arg.split("=", 1)
-        if key not in KEYS:
-            raise UsageError(f"unknown key '{key}' (keys: {', '.join(KEYS)})")
-        values[key] = value
-    missing = [k for k in REQUIRED if not values[k]]
-    if missing:
-        raise UsageError(f"missing {', '.join(k + '=' for k in missing)} (keys: {', '.join(KEYS)})")
+    values.update(parse_kv(argv, KEYS, required=REQUIRED))
     sub = str(values["subsample"]).lower()
     if sub not in ("true", "false", "auto"):
         raise UsageError(f"subsample must be true, false or auto, got '{values['subsample']}'")
