@@ -21,7 +21,11 @@ Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible*
 4. it sinks no more than `max_below_floor` of its points under the floor, and, when the
    reference declares its `up` axis, it stands within `max_tilt` degrees of upright,
 5. it collides with other solid objects on no more than `collision_max` of its points,
-6. with camera views, no more than `free_space_max` of it lies where a camera saw through.
+6. with camera views, no more than `free_space_max` of it lies where a camera saw through,
+7'. on a segment larger than the reference (`split`, see `stage.py`): Q is measured on the
+   observed points inside the placed model's box (grown by the loose tolerance); they must be at
+   least `split_min_claim` of the segment, and at most `split_attached_max` of the rest may be
+   connected to that part while on neither the floor nor another map object.
 
 It is *accepted* when, in addition (stage level, `RefineStage`):
 
