@@ -2,6 +2,12 @@
 
     python -m conceptgraphs_refobj.registration.predator.train out=DIR [refs=LIB_DIR] [scene=room0_like]
         [preset=small] [iterations=3000] [minutes=45] [seed=0] [init=CKPT] [val_every=500] [threads=1]
+    python -m conceptgraphs_refobj.registration.predator.train overfit=true [iterations=300] [log_every=20]
+        [overfit_points=600] [seed=0] [out=DIR]
+
+`overfit=true` trains on ONE fixed pair and logs the losses and the feature-match recall
+(`feature_match_recall`) every `log_every` iterations: the check that the losses, the
+correspondences and the data pipeline can learn at all (`overfit`).
 
 Every pair is drawn from a generator seeded by (seed, iteration), so a run that
 is resumed (DIR/last.pt exists) continues the same stream. Writes DIR/last.pt
@@ -62,6 +68,12 @@ class TrainConfig:
     w_circle: float = 1.0
     w_overlap: float = 1.0
     w_match: float = 1.0
+    pair_points: int = 3000        # cap per cloud of the training pairs (PairRecipe.max_points)
+    fmr_radius: float = 0.05       # feature-match recall: a match is correct within this (2 voxels)
+    log_every: int = 50            # log losses and running recall every this many iterations
+    # single-pair overfit (`overfit`)
+    overfit: bool = False
+    overfit_points: int = 600      # cap per cloud of the overfit pair
 
 
 # ----------------------------------------------------------------------------- losses
@@ -91,6 +103,28 @@ def circle_loss(coords_dist, feats_dist, cfg: TrainConfig, pos_optimal: float = 
     if not row.any() or not col.any():
         return None
     return (loss_row[row].mean() + loss_col[col].mean()) / 2
+
+
+def feature_match_recall(feats_src, feats_tgt, source, target, T, overlap_radius: float = 0.0375,
+                         radius: float = 0.05) -> float:
+    """Feature-match recall of one pair (the trainer's and the overfit check's definition).
+
+    The ground-truth overlapping source points are those with a target point within
+    `overlap_radius` of T @ s (T = T_target_source). For each of them, take its nearest
+    neighbour in feature space (Euclidean, on the unit features) among ALL target points;
+    it is correct when that target point lies within `radius` (default 5 cm = 2 voxels of
+    the shipped 2.5 cm model) of T @ s, the true corresponding location. Returns the
+    fraction correct (0.0 when nothing overlaps)."""
+    fs = np.asarray(feats_src.detach().cpu().numpy() if hasattr(feats_src, "detach") else feats_src, np.float64)
+    ft = np.asarray(feats_tgt.detach().cpu().numpy() if hasattr(feats_tgt, "detach") else feats_tgt, np.float64)
+    src_w = transform_points(T, np.asarray(source, np.float64))
+    target = np.asarray(target, np.float64)
+    d, _ = cKDTree(target).query(src_w, distance_upper_bound=overlap_radius)
+    over = np.isfinite(d)
+    if not over.any():
+        return 0.0
+    _, nn = cKDTree(ft).query(fs[over])
+    return float((np.linalg.norm(target[nn] - src_w[over], axis=1) < radius).mean())
 
 
 def pair_losses(feats, overlap, match, source, target, T, cfg: TrainConfig, rng) -> dict | None:
@@ -132,7 +166,8 @@ def pair_losses(feats, overlap, match, source, target, T, cfg: TrainConfig, rng)
     if c is None:
         return None
     out["circle"] = c
-    out["feature_match_recall"] = float((d1 < cfg.matchability_radius).mean())
+    out["feature_match_recall"] = feature_match_recall(feats[:n], feats[n:], source, target, T,
+                                                       cfg.overlap_radius, cfg.fmr_radius)
     return out
 
 
@@ -200,7 +235,7 @@ def train(cfg: TrainConfig) -> dict:
         model.train()
     else:
         model = Predator(preset(cfg.preset))
-    recipe = PairRecipe(dl=model.cfg.first_subsampling_dl)
+    recipe = PairRecipe(dl=model.cfg.first_subsampling_dl, max_points=int(cfg.pair_points))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_decay)
     start, best, elapsed = 0, -1.0, 0.0
@@ -222,6 +257,8 @@ def train(cfg: TrainConfig) -> dict:
 
     def validate(it):
         nonlocal best
+        if not trials:   # val_pairs=0: no validation (best.pt is not written)
+            return None
         model.eval()
         rec, errs = registration_recall(PredatorRegistrar.from_model(model, model.cfg.first_subsampling_dl), trials)
         model.train()
@@ -247,10 +284,13 @@ def train(cfg: TrainConfig) -> dict:
         mc = model.cfg
         batch = to_torch_batch(build_pyramid(pair["source"], pair["target"], mc.num_layers,
                                              mc.first_subsampling_dl, mc.conv_radius, mc.neighbor_limits))
-        if min(len(p) for p in batch["points"][-1:]) < 4 or int(batch["lengths"][-1].min()) < 2:
-            continue
-        feats, overlap, match = model(batch)
-        losses = pair_losses(feats, overlap, match, pair["source"], pair["target"], pair["T"], cfg, rng)
+        # a pair too small for the coarsest level is skipped, but the iteration still counts
+        # (schedule, logging, saving), so a resumed run stays on the same stream and schedule
+        usable = len(batch["points"][-1]) >= 4 and int(batch["lengths"][-1].min()) >= 2
+        losses = None
+        if usable:
+            feats, overlap, match = model(batch)
+            losses = pair_losses(feats, overlap, match, pair["source"], pair["target"], pair["T"], cfg, rng)
         if losses is not None:
             loss = cfg.w_circle * losses["circle"] + cfg.w_overlap * losses["overlap"] + cfg.w_match * losses["match"]
             opt.zero_grad()
@@ -265,7 +305,7 @@ def train(cfg: TrainConfig) -> dict:
         sched.step()
         elapsed += time.perf_counter() - t0
         done = it + 1
-        if done % 50 == 0:
+        if done % max(int(cfg.log_every), 1) == 0:
             log.write(json.dumps({"iteration": done, **{k: round(v, 4) for k, v in running.items()},
                                   "lr": sched.get_last_lr()[0], "elapsed_s": round(elapsed, 1)}) + "\n")
             log.flush()
@@ -285,6 +325,112 @@ def train(cfg: TrainConfig) -> dict:
     return {"iterations": done, "best_val_recall": best, "elapsed_s": elapsed}
 
 
+# ----------------------------------------------------------------------------- single-pair overfit
+def overfit_pair(cfg: TrainConfig, dl: float) -> dict:
+    """The fixed pair of `overfit`: drawn like a training pair (default `PairRecipe`: partial,
+    noisy target in an independent random pose) from generator (seed, 0), at most
+    `overfit_points` points per cloud."""
+    from .data import PairRecipe, generic_shape, make_pair
+
+    rng = np.random.default_rng([cfg.seed, 0])
+    library = _library(cfg) if cfg.p_generic < 1 else {}
+    names = sorted(library)
+    mesh = library[names[rng.integers(len(names))]] if names else generic_shape(rng)
+    return make_pair(mesh, rng, PairRecipe(dl=dl, max_points=int(cfg.overfit_points)))
+
+
+def overfit(cfg: TrainConfig, pair: dict | None = None, model=None, verbose: bool = True) -> dict:
+    """Train on ONE pair for `cfg.iterations` steps; the recall curve of that pair.
+
+    Returns {"curve": [{"iteration", "loss", "circle", "overlap", "match", "recall"}, ...],
+    "initial_recall", "final_recall", "points": (n_source, n_target), "elapsed_s"}; `recall` is
+    `feature_match_recall` (radius `fmr_radius`) of the network's features after `iteration`
+    updates (logged every `log_every` iterations and after the last one). The same losses,
+    correspondences and optimiser as `train`, without the learning-rate schedule. A trainer
+    that cannot take this close to 1 in a few hundred iterations has a bug, not too little
+    compute. With `out=DIR` also writes DIR/overfit.jsonl and DIR/overfit.pt (our weights format)."""
+    import torch
+
+    from . import checkpoint
+    from .model import Predator, preset
+    from .neighbors import build_pyramid, to_torch_batch
+
+    torch.set_num_threads(max(int(cfg.threads), 1))
+    torch.manual_seed(cfg.seed)
+    if model is None:
+        model = (checkpoint.load_model(cfg.init, None if cfg.preset == "small" else cfg.preset)[0] if cfg.init
+                 else Predator(preset(cfg.preset)))
+    model.train()
+    mc = model.cfg
+    if pair is None:
+        pair = overfit_pair(cfg, mc.first_subsampling_dl)
+    src, tgt, T = pair["source"], pair["target"], pair["T"]
+    batch = to_torch_batch(build_pyramid(src, tgt, mc.num_layers, mc.first_subsampling_dl, mc.conv_radius,
+                                         mc.neighbor_limits))
+    n = len(src)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    every = max(int(cfg.log_every), 1)
+    log = None
+    if cfg.out:
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
+        log = open(Path(cfg.out) / "overfit.jsonl", "w")
+    curve: list[dict] = []
+
+    def record(it, feats, losses):
+        row = {"iteration": it, "recall": round(feature_match_recall(feats[:n], feats[n:], src, tgt, T,
+                                                                     cfg.overlap_radius, cfg.fmr_radius), 4)}
+        if losses is not None:
+            row.update({k: round(float(losses[k].detach()), 4) for k in ("circle", "overlap", "match")})
+            row["loss"] = round(row["circle"] + row["overlap"] + row["match"], 4)
+        curve.append(row)
+        if verbose:
+            print(json.dumps(row), flush=True)
+        if log is not None:
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+
+    t0 = time.perf_counter()
+    for it in range(int(cfg.iterations)):
+        rng = np.random.default_rng([cfg.seed, it])
+        feats, overlap, match = model(batch)
+        losses = pair_losses(feats, overlap, match, src, tgt, T, cfg, rng)
+        if losses is None:
+            raise ValueError("the overfit pair has too few correspondences; pick another seed")
+        if it % every == 0:
+            record(it, feats, losses)   # the state after `it` updates
+        loss = cfg.w_circle * losses["circle"] + cfg.w_overlap * losses["overlap"] + cfg.w_match * losses["match"]
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+    with torch.no_grad():
+        feats, overlap, match = model(batch)
+        losses = pair_losses(feats, overlap, match, src, tgt, T, cfg, np.random.default_rng([cfg.seed, cfg.iterations]))
+    record(int(cfg.iterations), feats, losses)
+    elapsed = time.perf_counter() - t0
+    if log is not None:
+        log.close()
+        checkpoint.save(Path(cfg.out) / "overfit.pt", model, {"overfit": asdict(cfg)})
+    return {"curve": curve, "initial_recall": curve[0]["recall"], "final_recall": curve[-1]["recall"],
+            "points": (len(src), len(tgt)), "elapsed_s": round(elapsed, 1)}
+
+
+def _parse_value(key: str, default, value: str):
+    if isinstance(default, bool):
+        v = value.strip().lower()
+        if v in ("1", "true", "yes", "on"):
+            return True
+        if v in ("0", "false", "no", "off"):
+            return False
+        raise SystemExit(f"argument '{key}' is true or false, got '{value}'")
+    if isinstance(default, str):
+        return value
+    try:
+        return type(default)(value)
+    except ValueError:
+        raise SystemExit(f"argument '{key}' must be a {type(default).__name__}, got '{value}'") from None
+
+
 def parse_args(argv: list[str]) -> TrainConfig:
     known = {f.name: f.type for f in fields(TrainConfig)}
     values = {}
@@ -295,13 +441,18 @@ def parse_args(argv: list[str]) -> TrainConfig:
         if key not in known:
             raise SystemExit(f"unknown argument '{key}' (keys: {', '.join(known)})")
         default = getattr(TrainConfig, key)
-        values[key] = type(default)(value) if not isinstance(default, str) else value
+        values[key] = _parse_value(key, default, value)
     return TrainConfig(**values)
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_args(sys.argv[1:] if argv is None else argv)
-    summary = train(cfg)
+    if cfg.overfit:
+        result = overfit(cfg)
+        summary = {k: v for k, v in result.items() if k != "curve"}
+        summary["recall_curve"] = [(r["iteration"], r["recall"]) for r in result["curve"]]
+    else:
+        summary = train(cfg)
     print(json.dumps(summary))
     return 0
 

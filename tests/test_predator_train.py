@@ -1,0 +1,84 @@
+"""The PREDATOR trainer learns (single-pair overfit) and resumes where it stopped."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conceptgraphs_refobj.registration.predator import train as T  # noqa: E402
+
+
+def _small(**kw) -> T.TrainConfig:
+    base = dict(scene="", p_generic=1.0, threads=1, seed=0)
+    base.update(kw)
+    return T.TrainConfig(**base)
+
+
+def test_feature_match_recall_definition():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-0.5, 0.5, (200, 3))
+    Tm = np.eye(4)
+    Tm[:3, 3] = [1.0, 2.0, 3.0]
+    tgt = src + Tm[:3, 3]
+    feats = rng.normal(size=(200, 8))
+    assert T.feature_match_recall(feats, feats, src, tgt, Tm) == 1.0      # identical features: all right
+    perm = rng.permutation(200)
+    assert T.feature_match_recall(feats, feats[perm], src, tgt, Tm) < 0.1  # shuffled: almost all wrong
+    far = tgt + 10.0                                                        # no overlap at all
+    assert T.feature_match_recall(feats, feats, src, far, Tm) == 0.0
+
+
+def test_overfit_single_pair_reaches_high_recall():
+    """A broken loss (wrong sign, wrong positives, wrong frame) stays near the initial ~1 %."""
+    cfg = _small(overfit=True, iterations=120, log_every=40, overfit_points=300, seed=0)
+    result = T.overfit(cfg, verbose=False)
+    curve = [r["recall"] for r in result["curve"]]
+    assert [r["iteration"] for r in result["curve"]] == [0, 40, 80, 120]
+    assert result["initial_recall"] < 0.2
+    assert result["final_recall"] >= 0.9, curve
+    assert result["final_recall"] - result["initial_recall"] >= 0.7, curve
+    assert result["curve"][-1]["circle"] < result["curve"][0]["circle"]
+
+
+def test_cli_overfit_flag_and_unknown_keys():
+    cfg = T.parse_args(["overfit=true", "iterations=3", "log_every=1"])
+    assert cfg.overfit is True and cfg.iterations == 3
+    assert T.parse_args(["overfit=false"]).overfit is False
+    with pytest.raises(SystemExit):
+        T.parse_args(["overfitt=true"])
+    with pytest.raises(SystemExit):
+        T.parse_args(["overfit=maybe"])
+    with pytest.raises(SystemExit):
+        T.parse_args(["iterations=many"])
+
+
+def _train_cfg(out, iterations):
+    return _small(out=str(out), iterations=iterations, save_every=2, val_every=10_000, val_pairs=0,
+                  pair_points=200, log_every=1)
+
+
+def test_resume_continues_from_saved_iteration(tmp_path, capsys):
+    straight = tmp_path / "straight"
+    T.train(_train_cfg(straight, 4))
+
+    resumed = tmp_path / "resumed"
+    first = T.train(_train_cfg(resumed, 2))
+    assert first["iterations"] == 2
+    capsys.readouterr()
+    second = T.train(_train_cfg(resumed, 4))
+    assert "resuming" in capsys.readouterr().out
+    assert second["iterations"] == 4
+
+    a = torch.load(straight / "last.pt", map_location="cpu", weights_only=False)
+    b = torch.load(resumed / "last.pt", map_location="cpu", weights_only=False)
+    assert a["iteration"] == b["iteration"] == 4
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 4
+    for key, value in a["state_dict"].items():
+        assert torch.allclose(value, b["state_dict"][key], atol=1e-5), key
+    # the resumed run logged iterations 3 and 4 only once each, after the first run's 1 and 2
+    import json
+
+    its = [json.loads(line)["iteration"] for line in (resumed / "log.jsonl").read_text().splitlines()]
+    assert its == [1, 2, 3, 4]
