@@ -1,4 +1,7 @@
 # PREDATOR (learned overlap-aware features) + correspondence RANSAC + ICP. Needs torch.
+# The shipped small model (weights: null) is WEAK: 0/20 normal-overlap and 1/20 low-overlap
+# object-to-partial pairs registered vs FPFH's 16/20 and 4/20 (bench/predator_vs_fpfh.py); it
+# makes this path runnable offline. For accuracy give official weights (registrar=predator_official).
 # voxel_size may be one value or a list: one registrar per value (the paper's 2.5 cm and 8 cm).
 # recipe auto: with weights: null (the shipped model) the settings left null below take our
 # recipe (the values in the comments); with an official checkpoint (preset set) they take the
