@@ -30,7 +30,6 @@ from .safe_pickle import safe_loads
 
 log = logging.getLogger(__name__)
 
-GEOMETRY_KEYS = ("pcd_np", "pcd_color_np", "bbox_np")
 PICKLE_PROTOCOL = 4
 # background classes: a placed model may touch them without that counting as a collision
 from ..vocab import BACKGROUND_CLASSES as SUPPORT_CLASSES  # noqa: E402

@@ -18,7 +18,6 @@ Meshes are sampled to points (seeded, area-uniform); point clouds are used as th
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,12 +78,7 @@ class Reference:
     affordances: list[str] = field(default_factory=list)
     supported: bool = True      # stands on something (checked against the map's support surfaces)
     up: np.ndarray | None = None   # the model's up axis in its own frame (None: unknown)
-    extra: dict = field(default_factory=dict)
-    content_hash: str = ""
-
-    def metadata(self) -> dict:
-        return {"ref_id": self.id, "ref_label": self.label, "description": self.description,
-                "affordances": list(self.affordances)}
+    extra: dict = field(default_factory=dict)   # refs.yaml keys this package does not read, kept for users
 
 
 @dataclass
@@ -259,7 +253,6 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
             id=rid, label=str(entry["label"]), file=file, points=pts, colors=cols,
             description=str(entry.get("description") or ""), affordances=list(aff), supported=supported, up=up,
             extra={k2: v for k2, v in entry.items() if k2 not in _KNOWN_KEYS},
-            content_hash=hashlib.sha256(file.read_bytes()).hexdigest()[:16],
         ))
         log.info("reference %s (%s): %d points from %s", rid, entry["label"], len(pts), file.name)
     return ReferenceLibrary(root.resolve(), refs)

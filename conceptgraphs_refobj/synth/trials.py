@@ -15,8 +15,6 @@ from .partial import observe_partial, sample_mesh
 
 #: shapes whose half views determine the pose (no rotational symmetry, no repetition)
 ASYMMETRIC = ("chair", "table", "sofa", "desk", "bed")
-#: shapes with symmetric or repetitive geometry: several poses explain a view equally well
-SYMMETRIC = ("cabinet", "shelf", "lamp", "stool")
 
 
 @dataclass

@@ -64,16 +64,6 @@ def _grid_subsample_official(points: np.ndarray, dl: float) -> np.ndarray:
     return (sums * (np.float32(1.0) / counts.astype(np.float32))[:, None]).astype(np.float32)
 
 
-def batch_grid_subsample(points: np.ndarray, lengths, dl: float, style: str = "ours") -> tuple[np.ndarray, np.ndarray]:
-    out, out_len, start = [], [], 0
-    for n in lengths:
-        sub = grid_subsample(points[start:start + n], dl, style)
-        out.append(sub)
-        out_len.append(len(sub))
-        start += n
-    return np.concatenate(out, axis=0), np.asarray(out_len, dtype=np.int64)
-
-
 def batch_radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths, s_lengths,
                            radius: float, max_neighbors: int, style: str = "ours") -> np.ndarray:
     """(Nq, width) indices into the stacked supports, nearest first, padded with len(supports).
