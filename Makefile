@@ -32,10 +32,10 @@ fuzz:
 
 demo: $(DEMO_DIR)/room0_like/scene-v2
 	$(PYTHON) -m conceptgraphs_refobj.map dataset=$(DEMO_DIR)/room0_like stride=4 out=$(DEMO_DIR)/map.pkl.gz
-	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/room0_like/refs dataset=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png obj_json=$(DEMO_DIR)/obj_json_refined.json hydra.run.dir=$(DEMO_DIR)/run
+	$(PYTHON) -m conceptgraphs_refobj.refine map=$(DEMO_DIR)/map.pkl.gz refs=$(DEMO_DIR)/room0_like/refs dataset=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/map_refined.pkl.gz overwrite=true render=$(DEMO_DIR)/before_after.png obj_json=$(DEMO_DIR)/obj_json_refined.json hydra.run.dir=$(DEMO_DIR)/run hydra.output_subdir=null
 	$(PYTHON) -m conceptgraphs_refobj.eval.placements refined=$(DEMO_DIR)/map_refined.pkl.gz truth=$(DEMO_DIR)/room0_like/refs/truth.yaml map=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like
-	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_before.json hydra.run.dir=$(DEMO_DIR)/run_eval > $(DEMO_DIR)/metrics_before.txt
-	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map_refined.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_after.json hydra.run.dir=$(DEMO_DIR)/run_eval
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_before.json hydra.run.dir=$(DEMO_DIR)/run_eval hydra.output_subdir=null > $(DEMO_DIR)/metrics_before.txt
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map_refined.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_after.json hydra.run.dir=$(DEMO_DIR)/run_eval hydra.output_subdir=null
 	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(DEMO_DIR)/metrics_before.json $(DEMO_DIR)/metrics_after.json
 
 # the default scene, rendered once and cached: 400 frames at half Replica resolution (100 mapped);
@@ -48,10 +48,10 @@ $(DEMO_DIR)/room0_like/scene-v2:
 # the small hand-made example: a map with partial objects, a distractor chair, and its ground truth
 demo-example:
 	$(PYTHON) -m conceptgraphs_refobj.synth.example out=$(EXAMPLE_DIR)
-	$(PYTHON) -m conceptgraphs_refobj.refine map=$(EXAMPLE_DIR)/map.pkl.gz refs=$(EXAMPLE_DIR)/refs out=$(EXAMPLE_DIR)/map_refined.pkl.gz overwrite=true render=$(EXAMPLE_DIR)/before_after.png hydra.run.dir=$(EXAMPLE_DIR)/run
+	$(PYTHON) -m conceptgraphs_refobj.refine map=$(EXAMPLE_DIR)/map.pkl.gz refs=$(EXAMPLE_DIR)/refs out=$(EXAMPLE_DIR)/map_refined.pkl.gz overwrite=true render=$(EXAMPLE_DIR)/before_after.png hydra.run.dir=$(EXAMPLE_DIR)/run hydra.output_subdir=null
 	$(PYTHON) -m conceptgraphs_refobj.eval.placements refined=$(EXAMPLE_DIR)/map_refined.pkl.gz truth=$(EXAMPLE_DIR)/truth.yaml refs=$(EXAMPLE_DIR)/refs
-	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_before.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval > $(EXAMPLE_DIR)/metrics_before.txt
-	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map_refined.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_after.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_before.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval hydra.output_subdir=null > $(EXAMPLE_DIR)/metrics_before.txt
+	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map_refined.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_after.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval hydra.output_subdir=null
 	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(EXAMPLE_DIR)/metrics_before.json $(EXAMPLE_DIR)/metrics_after.json
 
 bench:

@@ -35,6 +35,26 @@ def scene_objects_from_live(objects) -> list[SceneObject]:
     return out
 
 
+def _box_like(old, points: np.ndarray):
+    """A box around `points` of the same *type* as `old` (upstream's save_obj_json reads
+    `.extent`, which only an OrientedBoundingBox has), whatever the orientation of its edges;
+    it keeps `old`'s colour."""
+    import open3d as o3d
+
+    pts = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
+    if old is None or isinstance(old, o3d.geometry.AxisAlignedBoundingBox):
+        box = o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts)
+    else:
+        try:
+            box = o3d.geometry.OrientedBoundingBox.create_from_points(pts)
+        except RuntimeError:   # degenerate (planar) points: an OBB of their axis-aligned box
+            box = o3d.geometry.OrientedBoundingBox.create_from_axis_aligned_bounding_box(
+                o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts))
+    if old is not None and hasattr(old, "color"):
+        box.color = old.color
+    return box
+
+
 def _rest_objects(objects, report) -> list[tuple[object, dict]]:
     """(decision, new live object) for the rest of every split segment: a copy of the live
     object holding only the rest's points (read before the placement replaces them)."""
@@ -54,16 +74,7 @@ def _rest_objects(objects, report) -> list[tuple[object, dict]]:
             rest.colors = o3d.utility.Vector3dVector(np.asarray(pcd.colors)[idx])
         new = {k: copy.deepcopy(v) for k, v in src.items() if k not in ("pcd", "bbox")}
         new["pcd"] = rest
-        old = src.get("bbox")
-        pts = rest.points
-        if old is None or isinstance(old, o3d.geometry.AxisAlignedBoundingBox):
-            new["bbox"] = o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts)
-        else:
-            try:
-                new["bbox"] = o3d.geometry.OrientedBoundingBox.create_from_points(pts)
-            except RuntimeError:
-                new["bbox"] = o3d.geometry.OrientedBoundingBox.create_from_axis_aligned_bounding_box(
-                    o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts))
+        new["bbox"] = _box_like(src.get("bbox"), np.asarray(rest.points))
         if "n_points" in new:
             new["n_points"] = n_points_value(new["n_points"], len(idx))
         out.append((d, new))
@@ -81,23 +92,8 @@ def apply_in_place(objects, report) -> None:
         obj = objects[d.object_index]
         pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(np.asarray(d.points, np.float64)))
         pcd.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(d.colors, np.float64), 0, 1))
-        old = obj.get("bbox")
-        # the box keeps its *type* (upstream's save_obj_json reads `.extent`, which only an
-        # OrientedBoundingBox has), whatever the orientation of its edges
-        axis_aligned = old is None or isinstance(old, o3d.geometry.AxisAlignedBoundingBox)
-        pts = o3d.utility.Vector3dVector(np.asarray(d.points, np.float64))
-        if axis_aligned:
-            box = o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts)
-        else:
-            try:
-                box = o3d.geometry.OrientedBoundingBox.create_from_points(pts)
-            except RuntimeError:   # degenerate (planar) model: an OBB of its axis-aligned box
-                box = o3d.geometry.OrientedBoundingBox.create_from_axis_aligned_bounding_box(
-                    o3d.geometry.AxisAlignedBoundingBox.create_from_points(pts))
-        if old is not None and hasattr(old, "color"):
-            box.color = old.color
         obj["pcd"] = pcd
-        obj["bbox"] = box
+        obj["bbox"] = _box_like(obj.get("bbox"), np.asarray(d.points, np.float64))
         if "n_points" in obj:
             obj["n_points"] = n_points_value(obj["n_points"], len(d.points))
     for d, new in rests:

@@ -179,6 +179,7 @@ class PairJudge:
         self._sample_tree = None
         self.extent = scorer.model_extent(reference)
         self.split = bool(split)
+        self._graph = None          # split: (points elsewhere, components), built once per pair
         if self.split:
             ref = np.asarray(reference, dtype=np.float64)
             margin = self.tol.loose
@@ -223,7 +224,7 @@ class PairJudge:
     def _rest_graph(self) -> tuple[np.ndarray, np.ndarray]:
         """(points on the floor or on another object, connected components of the others):
         independent of the pose, so computed once per pair."""
-        if getattr(self, "_graph", None) is None:
+        if self._graph is None:
             from scipy.sparse import coo_matrix
             from scipy.sparse.csgraph import connected_components
 

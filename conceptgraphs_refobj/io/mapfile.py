@@ -367,21 +367,15 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
     so upstream's merge (which refuses unknown keys) keeps working. The map-level
     record `refobj` lists placements and rejections.
     """
-    from ..geometry import bbox_is_axis_aligned, box_corners
-
     out = mapfile.copy()
     for d in report.placements:
         obj = out.objects[d.object_index]
-        old_bbox = obj.get("bbox_np")
-        axis_aligned = old_bbox is None or bbox_is_axis_aligned(np.asarray(old_bbox))
         pts_dtype = np.asarray(obj["pcd_np"]).dtype if np.asarray(obj["pcd_np"]).dtype.kind == "f" else np.float64
         obj["pcd_np"] = np.asarray(d.points, dtype=pts_dtype)
         old_cols = obj.get("pcd_color_np")
         col_dtype = np.asarray(old_cols).dtype if old_cols is not None and np.asarray(old_cols).dtype.kind == "f" else np.float64
         obj["pcd_color_np"] = np.clip(np.asarray(d.colors, dtype=col_dtype), 0.0, 1.0)
-        obj["bbox_np"] = box_corners(np.asarray(d.points, dtype=np.float64), axis_aligned)
-        if "n_points" in obj:
-            obj["n_points"] = n_points_value(obj["n_points"], len(d.points))
+        _refit(obj, d.points)
     record = report.refobj_record()
     absorbed = {int(a["object_index"]): int(a["into"]) for a in record.get("absorbed", [])}
     if absorbed:
@@ -402,13 +396,27 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
     return out
 
 
+_GEOMETRY = ("pcd_np", "pcd_color_np", "bbox_np")
+
+
+def _refit(obj: dict, points, add_box: bool = True) -> None:
+    """`bbox_np` (the same kind of box as before: AABB stays AABB; without one before, an AABB
+    only when `add_box`) and `n_points` (its own type) for the object's new `points`."""
+    from ..geometry import bbox_is_axis_aligned, box_corners
+
+    old = obj.get("bbox_np")
+    if old is not None or add_box:
+        axis_aligned = old is None or bbox_is_axis_aligned(np.asarray(old))
+        obj["bbox_np"] = box_corners(np.asarray(points, dtype=np.float64), axis_aligned)
+    if "n_points" in obj:
+        obj["n_points"] = n_points_value(obj["n_points"], len(points))
+
+
 def _append_rests(out: "MapFile", source: "MapFile", report, record: dict) -> None:
     """The rest of every split segment becomes a new object at the end of the list: a copy of
     the input object (its detections, features and class) holding only the rest's points. Its
     `new_index` goes into the record's `splits`; `index_map` is written (identity when nothing was
     absorbed) since objects were added."""
-    from ..geometry import bbox_is_axis_aligned, box_corners
-
     rests = {d.object_index: d for d in report.placements if d.rest_index is not None and len(d.rest_index)}
     splits = record.get("splits", [])
     if not splits:
@@ -419,17 +427,15 @@ def _append_rests(out: "MapFile", source: "MapFile", report, record: dict) -> No
         if d is None:
             continue
         src = source.objects[d.object_index]
-        new = copy.deepcopy(src)
         idx = np.asarray(d.rest_index, dtype=np.int64)
+        # a copy of everything but the geometry, which is cut from the source (same key order)
+        new = {k: (v if k in _GEOMETRY else copy.deepcopy(v)) for k, v in src.items()}
         pts = np.asarray(src["pcd_np"])[idx]
         new["pcd_np"] = pts
-        if src.get("pcd_color_np") is not None and len(np.asarray(src["pcd_color_np"])) == len(np.asarray(src["pcd_np"])):
-            new["pcd_color_np"] = np.asarray(src["pcd_color_np"])[idx]
-        old_bbox = src.get("bbox_np")
-        if old_bbox is not None:
-            new["bbox_np"] = box_corners(np.asarray(pts, dtype=np.float64), bbox_is_axis_aligned(np.asarray(old_bbox)))
-        if "n_points" in new:
-            new["n_points"] = n_points_value(new["n_points"], len(pts))
+        cols = src.get("pcd_color_np")
+        if cols is not None:
+            new["pcd_color_np"] = np.asarray(cols)[idx]      # lengths agree: checked at load
+        _refit(new, pts, add_box=False)
         if "id" in new:
             new["id"] = _derived_id(src["id"], "rest")
         entry["new_index"] = len(out.data["objects"])
