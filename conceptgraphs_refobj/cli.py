@@ -1,5 +1,6 @@
 """The one `key=value` parser of the small commands that are not Hydra apps (`map`,
-`aggregate`, `synth`, `synth.example`, `eval.placements`): an unknown key, a bare word, a
+`aggregate`, `synth`, `synth.example`, `eval.placements`, `training.predator`,
+`registration.predator.features`): an unknown key, a bare word, a
 repeated key or a missing required one is a usage error (exit 2, one line), never ignored."""
 
 from __future__ import annotations
@@ -61,6 +62,17 @@ def as_bool(args: dict[str, str], key: str) -> bool:
     if v in ("false", "0", "no", "off"):
         return False
     raise UsageError(f"{key}={args[key]!r} is not true or false")
+
+
+def as_type_of(args: dict[str, str], key: str, default):
+    """`args[key]` as the type of `default` (bool, int, float; anything else stays a string)."""
+    if isinstance(default, bool):
+        return as_bool(args, key)
+    if isinstance(default, int):
+        return as_int(args, key)
+    if isinstance(default, float):
+        return as_float(args, key)
+    return args[key]
 
 
 def run_command(prog: str, usage: str, body) -> int:

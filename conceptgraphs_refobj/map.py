@@ -19,6 +19,7 @@ from .errors import RefobjError
 def build_map(dataset: str | Path, out: str | Path, progress: bool = True, features: str = "sentence",
               **overrides) -> dict:
     """`features`: "sentence" (class names embedded by the offline text embedder) or "random"."""
+    from .cli import as_type_of
     from .io.mapfile import MapFile, save_map
     from .io.replica import load_replica_sequence
     from .mapping.mapper import Mapper, MapperConfig
@@ -27,8 +28,8 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, featu
     unknown = set(overrides) - set(known)
     if unknown:
         raise RefobjError(f"unknown mapper option(s) {sorted(unknown)}; known: {sorted(known)}")
-    cfg = MapperConfig(**{k: _typed(k, v, getattr(MapperConfig(), k)) for k, v in overrides.items()})
-    segmenter = None
+    cfg = MapperConfig(**{k: (as_type_of(overrides, k, getattr(MapperConfig(), k)) if isinstance(v, str) else v)
+                          for k, v in overrides.items()})
     if (Path(dataset) / "trajectory.log").exists():  # Redwood/Open3D layout: no semantic mesh
         from .io.redwood import load_redwood_sequence
         from .mapping.mapper import DepthEdgeSegmenter
@@ -36,7 +37,10 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, featu
         seq = load_redwood_sequence(dataset)
         segmenter = DepthEdgeSegmenter(max_depth=cfg.max_depth)
     else:
+        from .synth.detector import SimulatedDetector
+
         seq = load_replica_sequence(dataset)
+        segmenter = SimulatedDetector(seq, cfg)
     if features not in ("sentence", "random"):
         raise RefobjError(f"features must be 'sentence' or 'random', got '{features}'")
     embedder = None
@@ -52,21 +56,6 @@ def build_map(dataset: str | Path, out: str | Path, progress: bool = True, featu
     data["cfg"]["feature_space"] = embedder.space if embedder is not None else "random-per-class"
     save_map(MapFile(data, "ali-dev"), out)
     return data
-
-
-def _typed(key: str, value, default):
-    """A command-line string as the type of the mapper option's default."""
-    from .cli import as_bool, as_float, as_int
-
-    if not isinstance(value, str):
-        return value
-    if isinstance(default, bool):
-        return as_bool({key: value}, key)
-    if isinstance(default, int):
-        return as_int({key: value}, key)
-    if isinstance(default, float):
-        return as_float({key: value}, key)
-    return value
 
 
 USAGE = "python -m conceptgraphs_refobj.map dataset=DIR out=MAP.pkl.gz [stride=10] [voxel_size=0.02] [mapper options]"

@@ -25,8 +25,7 @@ from scipy.spatial import cKDTree
 
 from .context import SceneContext
 from .geometry import digest_memo, rotation_angle_deg, transform_points, voxel_downsample
-from .io.mapfile import SceneObject
-from .io.references import Reference, ReferenceLibrary
+from .domain import Reference, ReferenceLibrary, SceneObject
 from .match import Matcher, MatchResult
 from .registration.base import Scorer
 from .strategy import Outcome, Strategy

@@ -314,8 +314,8 @@ def test_fuzz_stage_on_degenerate_geometry(tmp_path, embedder, n, kind, seed):
     """Degenerate segments (one point repeated, a line, a plane, kilometre or micrometre scale)
     never crash the stage: they are skipped, refused, or placed."""
     from conceptgraphs_refobj.config import build_stage
-    from conceptgraphs_refobj.io.mapfile import SceneObject
-    from conceptgraphs_refobj.io.references import Reference
+    from conceptgraphs_refobj.domain import SceneObject
+    from conceptgraphs_refobj.domain import Reference
     from test_config import compose_app
 
     rng = np.random.default_rng(seed)

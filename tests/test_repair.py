@@ -10,7 +10,7 @@ import pytest
 
 from conceptgraphs_refobj.geometry import transform_points
 from conceptgraphs_refobj.io.mapfile import load_map
-from conceptgraphs_refobj.io.references import Reference
+from conceptgraphs_refobj.domain import Reference
 from conceptgraphs_refobj.synth.trials import make_trial
 from conftest import make_object, write_map
 from test_config import compose_app
@@ -152,7 +152,7 @@ def test_edges_of_an_unknown_layout_stop_the_removal(tmp_path, split_map):
 
 def test_the_stage_reports_absorbed_fragments_in_memory(embedder):
     from conceptgraphs_refobj.config import build_stage
-    from conceptgraphs_refobj.io.mapfile import SceneObject
+    from conceptgraphs_refobj.domain import SceneObject
 
     t, upper, legs = _split_chair(1)
     stage = build_stage(compose_app(["progress=false", "matcher.feature=none"]), embedder=embedder)
@@ -244,7 +244,7 @@ def test_a_pose_shifted_off_the_object_leaves_its_other_half_attached():
     """The separability rule: a model placed on half of a larger segment, whose other half
     continues it (not floor, not another object), is refused."""
     from conceptgraphs_refobj.context import SceneContext
-    from conceptgraphs_refobj.io.mapfile import SceneObject
+    from conceptgraphs_refobj.domain import SceneObject
     from conceptgraphs_refobj.registration.base import Scorer
     from conceptgraphs_refobj.verify import Verifier
 

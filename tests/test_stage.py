@@ -7,8 +7,8 @@ import pytest
 
 from conceptgraphs_refobj.config import build_stage
 from conceptgraphs_refobj.geometry import transform_points, voxel_downsample
-from conceptgraphs_refobj.io.mapfile import SceneObject
-from conceptgraphs_refobj.io.references import Reference
+from conceptgraphs_refobj.domain import SceneObject
+from conceptgraphs_refobj.domain import Reference
 from conceptgraphs_refobj.synth.trials import make_trial
 from test_config import compose_app
 

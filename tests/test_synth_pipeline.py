@@ -15,7 +15,8 @@ from conceptgraphs_refobj.io.gt import load_gt
 from conceptgraphs_refobj.io.references import load_library
 from conceptgraphs_refobj.io.replica import load_replica_sequence
 from conceptgraphs_refobj.map import build_map
-from conceptgraphs_refobj.synth.render import Camera, Renderer
+from conceptgraphs_refobj.domain import Camera
+from conceptgraphs_refobj.synth.render import Renderer
 from conceptgraphs_refobj.synth.replica import extract_references, write_sequence
 from conceptgraphs_refobj.synth.scene import build_scene, semantic_mesh
 
@@ -81,7 +82,7 @@ def test_references_and_their_truth(tiny_scene):
     assert sum(t["ref_id"] == "chair_a" for t in truth) == 2
     by_id = {r.id: r for r in lib}
     for t in truth:
-        inst = sc.instances[t["object_id"]]
+        inst = sc.instances[t["instance_id"]]
         T = np.asarray(t["T_map_ref"])
         placed = by_id[t["ref_id"]].points @ T[:3, :3].T + T[:3, 3]
         surface = o3d.t.geometry.RaycastingScene()
@@ -129,19 +130,26 @@ def test_map_command_bad_dataset(tmp_path):
 
 def test_simulated_detector_error_modes(tiny_scene):
     from conceptgraphs_refobj.mapping.mapper import Mapper, MapperConfig
+    from conceptgraphs_refobj.synth.detector import SimulatedDetector
 
     _, out = tiny_scene
     seq = load_replica_sequence(out)
     quiet = dict(miss_probability=0.0, bleed_probability=0.0, split_probability=0.0, merge_probability=0.0,
                  wrong_class_rate=0.0)
-    clean = Mapper(seq, MapperConfig(**quiet))
-    _, inst, _ = clean.renderer.render(seq.camera, seq.poses[5])
-    n = len(clean.masks(inst))
+
+    def masks(**errors):
+        return SimulatedDetector(seq, MapperConfig(**{**quiet, **errors})).masks(inst, np.random.default_rng(0))
+
+    detector = SimulatedDetector(seq, MapperConfig(**quiet))
+    _, inst, _ = detector.renderer.render(seq.camera, seq.poses[5])
+    n = len(masks())
     assert n > 3
-    assert len(Mapper(seq, MapperConfig(**{**quiet, "split_probability": 1.0})).masks(inst)) == 2 * n
-    assert len(Mapper(seq, MapperConfig(**{**quiet, "merge_probability": 1.0})).masks(inst)) < n
-    assert len(Mapper(seq, MapperConfig(**{**quiet, "miss_probability": 1.0})).masks(inst)) == 0
-    wrong = Mapper(seq, MapperConfig(**{**quiet, "wrong_class_rate": 1.0}))
+    assert len(masks(split_probability=1.0)) == 2 * n
+    assert len(masks(merge_probability=1.0)) < n
+    assert len(masks(miss_probability=1.0)) == 0
+    clean = Mapper(seq, MapperConfig(**quiet), segmenter=detector)
+    wrong_cfg = MapperConfig(**{**quiet, "wrong_class_rate": 1.0})
+    wrong = Mapper(seq, wrong_cfg, segmenter=SimulatedDetector(seq, wrong_cfg))
     right = clean.detections(5)
     names_wrong = [d.class_name for d in wrong.detections(5)]
     assert len(names_wrong) == len(right) and names_wrong != [d.class_name for d in right]

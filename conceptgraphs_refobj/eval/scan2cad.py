@@ -17,14 +17,12 @@ import numpy as np
 
 def score_case(data: Path, rec: dict, refined: Path) -> dict:
     """Per-reference rows against truth.json, counts, and the metrics before and after."""
-    from omegaconf import OmegaConf
-
-    from ..config import load_stage_library
-    from ..evaluate import evaluate_map
+    from ..io.references import Sampling, load_library
+    from .maps import evaluate_map
     from .poses import centre_error, sym_rotation_error, symmetry_rotations
 
     truth = json.loads((data / "truth.json").read_text())
-    lib = {r.id: r for r in load_stage_library(OmegaConf.create({"seed": 0}), data / "refs")}
+    lib = {r.id: r for r in load_library(data / "refs", seed=0, sampling=Sampling())}
     by_object = {t["object_index"]: rid for rid, t in truth.items()}
     rows = []
     for rid, t in truth.items():

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..synth.render import Camera
+from ..domain import Camera
 from .replica import ReplicaSequence
 
 

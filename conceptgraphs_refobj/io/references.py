@@ -19,12 +19,13 @@ Meshes are sampled to points (seeded, area-uniform); point clouds are used as th
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from ..domain import Reference, ReferenceLibrary
 from ..errors import InputError
 
 log = logging.getLogger(__name__)
@@ -63,34 +64,6 @@ class _NoAliasLoader(yaml.SafeLoader):
             raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not allowed in refs.yaml",
                                               event.start_mark)
         return super().compose_node(parent, index)
-
-
-@dataclass
-class Reference:
-    """One known object: its identity, metadata and geometry (points in model frame)."""
-
-    id: str
-    label: str
-    file: Path
-    points: np.ndarray
-    colors: np.ndarray | None = None
-    description: str = ""
-    affordances: list[str] = field(default_factory=list)
-    supported: bool = True      # stands on something (checked against the map's support surfaces)
-    up: np.ndarray | None = None   # the model's up axis in its own frame (None: unknown)
-    extra: dict = field(default_factory=dict)   # refs.yaml keys this package does not read, kept for users
-
-
-@dataclass
-class ReferenceLibrary:
-    root: Path
-    references: list[Reference]
-
-    def __len__(self) -> int:
-        return len(self.references)
-
-    def __iter__(self):
-        return iter(self.references)
 
 
 @dataclass(frozen=True)

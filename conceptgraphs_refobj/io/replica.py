@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..synth.render import Camera
+from ..domain import Camera
 
 
 @dataclass

@@ -1,9 +1,9 @@
 """Incremental object mapping in the manner of ConceptGraphs (its steps, our code).
 
 Per processed frame (every `stride`-th):
-  1. 2D instance masks from a *simulated detector*: the scene's semantic mesh rendered at the
-     frame's pose, degraded like a real segmenter (masks eroded or bleeding, small ones dropped,
-     some missed, some split in two or fused with a neighbour, some given a wrong class name);
+  1. 2D instance masks from the injected segmenter: `synth.detector.SimulatedDetector` (the
+     scene's semantic mesh rendered at the frame's pose, degraded like a real segmenter; some
+     detections then given a wrong class name here) or the class-agnostic `DepthEdgeSegmenter`;
   2. back-projection of each mask's depth pixels with the pose -> a detection point cloud,
      voxel-downsampled and DBSCAN-denoised;
   3. association with the map objects: spatial overlap (fraction of detection points within
@@ -19,7 +19,6 @@ vector per class without an embedder; the refine stage matches such maps on clas
 
 from __future__ import annotations
 
-import json
 import uuid
 from dataclasses import dataclass, field
 
@@ -104,11 +103,13 @@ class DepthEdgeSegmenter:
     """
 
     vocabulary = ["object"]
+    mislabels = False
+    description = "depth edges (class-agnostic)"
 
     def __init__(self, jump: float = 0.03, min_pixels: int = 400, max_depth: float = 4.0):
         self.jump, self.min_pixels, self.max_depth = jump, min_pixels, max_depth
 
-    def __call__(self, depth: np.ndarray, color=None) -> list[tuple[str, np.ndarray]]:
+    def __call__(self, depth: np.ndarray, color=None, pose=None, rng=None) -> list[tuple[str, np.ndarray]]:
         import cv2
 
         valid = (depth > 0) & (depth < self.max_depth)
@@ -140,90 +141,30 @@ def _largest_cluster(points, colors, eps, min_points):
 
 
 class Mapper:
-    """`segmenter=None`: the simulated detector over the sequence's semantic mesh. Otherwise a
-    callable `segmenter(depth, color) -> [(class_name, mask), ...]` (e.g. `DepthEdgeSegmenter`)."""
+    """`segmenter(depth, color, pose=, rng=) -> [(class_name, mask), ...]`, injected:
+    `synth.detector.SimulatedDetector` or `DepthEdgeSegmenter`. Its `vocabulary` names the
+    classes it can return; `mislabels` asks the mapper to apply `wrong_class_rate`; `rng` is the
+    mapper's own seeded generator, so one seed gives one map."""
 
     def __init__(self, seq: ReplicaSequence, cfg: MapperConfig | None = None, segmenter=None, embedder=None):
+        if segmenter is None:
+            raise TypeError("Mapper needs a segmenter: synth.detector.SimulatedDetector(seq, cfg) for a "
+                            "synthetic scene, DepthEdgeSegmenter() for real frames")
         self.seq = seq
         self.cfg = cfg or MapperConfig()
         self.rng = np.random.default_rng(self.cfg.seed)
         self.objects: list[MapObject] = []
         self.frames_done = 0
         self.segmenter = segmenter
-        if segmenter is not None:
-            self.names = {}
-            self.class_ft = _class_features(getattr(segmenter, "vocabulary", ["object"]), embedder)
-            return
-        from ..io.gt import read_ply_with_face_ids
-        from ..synth.render import Renderer
-
-        if not seq.semantic_mesh.exists():
-            raise FileNotFoundError(f"{seq.semantic_mesh}: the oracle segmenter needs the semantic mesh")
-        verts, faces, ids = read_ply_with_face_ids(seq.semantic_mesh)
-        tri = np.array([f[:3] for f in faces]) if all(len(f) == 3 for f in faces) else \
-            np.array([[f[0], f[k], f[k + 1]] for f in faces for k in range(1, len(f) - 1)])
-        tri_ids = ids if len(tri) == len(ids) else np.repeat(ids, [len(f) - 2 for f in faces])
-        self.renderer = Renderer(verts, tri, tri_ids)
-        info = json.loads((seq.root / "habitat" / "info_semantic.json").read_text())
-        classes = {c["id"]: c["name"] for c in info.get("classes", [])}
-        self.names = {int(o["id"]): o.get("class_name") or classes.get(o.get("class_id"), "object")
-                      for o in info.get("objects", [])}
-        self.class_ft = _class_features(self.names.values(), embedder)
+        self.class_ft = _class_features(getattr(segmenter, "vocabulary", ["object"]), embedder)
 
     # -- perception ------------------------------------------------------------------------
-    def masks(self, inst: np.ndarray) -> list[tuple[int, np.ndarray]]:
-        """(object id, mask) pairs of the simulated detector, with its configured errors."""
-        import cv2
-
-        cfg, rng = self.cfg, self.rng
-        scale = (inst.shape[0] * inst.shape[1]) / (1200 * 680)
-        min_px = max(int(cfg.min_mask_pixels * scale), 10)
-        k = 2 * cfg.erode_pixels + 1
-        kernel = np.ones((k, k), np.uint8) if cfg.erode_pixels else None
-        ids = [int(o) for o in np.unique(inst) if o >= 0]
-        raw = {o: (inst == o).astype(np.uint8) for o in ids}
-        out: list[tuple[int, np.ndarray]] = []
-        used: set[int] = set()
-        for oid in ids:
-            if oid in used:
-                continue
-            mask = raw[oid]
-            if rng.uniform() < cfg.merge_probability:  # under-segmentation with a touching object
-                grown = cv2.dilate(mask, np.ones((5, 5), np.uint8))
-                touching = [o for o in ids if o != oid and o not in used and (raw[o] & grown).any()]
-                if touching:
-                    other = touching[int(rng.integers(len(touching)))]
-                    used.add(other)
-                    mask = mask | raw[other]
-                    if raw[other].sum() > raw[oid].sum():
-                        oid = other                    # the mask is labelled by its larger part
-            if kernel is not None:
-                mask = cv2.dilate(mask, kernel) if rng.uniform() < cfg.bleed_probability else cv2.erode(mask, kernel)
-            if mask.sum() < min_px or rng.uniform() < cfg.miss_probability:
-                continue
-            if rng.uniform() < cfg.split_probability:  # over-segmentation along the mask's long axis
-                vv, uu = np.nonzero(mask)
-                c = np.c_[uu - uu.mean(), vv - vv.mean()]
-                axis = np.linalg.svd(c, full_matrices=False)[2][0]
-                side = (c @ axis) > 0
-                for part in (side, ~side):
-                    m = np.zeros_like(mask)
-                    m[vv[part], uu[part]] = 1
-                    out.append((oid, m))
-            else:
-                out.append((oid, mask))
-        return out
-
     def detections(self, i: int) -> list[MapObject]:
         cfg, cam = self.cfg, self.seq.camera
         pose = self.seq.poses[i]
         depth = self.seq.depth(i)
         color = self.seq.color(i).astype(np.float64) / 255.0
-        if self.segmenter is not None:
-            labelled = self.segmenter(depth, color)
-        else:
-            _, inst, _ = self.renderer.render(cam, pose)
-            labelled = [(self.names.get(int(oid), "object"), m) for oid, m in self.masks(inst)]
+        labelled = self.segmenter(depth, color, pose=pose, rng=self.rng)
         vv, uu = np.mgrid[0:cam.height:cfg.pixel_step, 0:cam.width:cfg.pixel_step]
         vocabulary = sorted(self.class_ft)
         out = []
@@ -240,7 +181,7 @@ class Mapper:
             pts, cols = _largest_cluster(pts, cols, cfg.dbscan_eps, cfg.dbscan_min_points)
             if len(pts) < 5:
                 continue
-            if self.segmenter is None and self.rng.uniform() < cfg.wrong_class_rate:
+            if getattr(self.segmenter, "mislabels", False) and self.rng.uniform() < cfg.wrong_class_rate:
                 name = vocabulary[int(self.rng.integers(len(vocabulary)))]
             base = self.class_ft[name]
             ft = base + self.rng.normal(scale=cfg.feature_noise / np.sqrt(len(base)), size=len(base))
@@ -350,6 +291,6 @@ class Mapper:
             })
         cfg = {k: getattr(self.cfg, k) for k in self.cfg.__dataclass_fields__}
         cfg.update({"downsample_voxel_size": self.cfg.voxel_size, "dataset_root": str(self.seq.root.name),
-                    "segmenter": "oracle (semantic mesh render, degraded)"})
+                    "segmenter": getattr(self.segmenter, "description", type(self.segmenter).__name__)})
         return {"objects": objs, "cfg": cfg, "class_names": names,
                 "class_colors": {str(k): rng.uniform(0, 1, 3).tolist() for k in range(len(names))}, "edges": None}

@@ -8,29 +8,9 @@ NICE-SLAM's and ConceptGraphs' Replica dataset configs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Camera:
-    width: int = 1200
-    height: int = 680
-    fx: float = 600.0
-    fy: float = 600.0
-    cx: float = 599.5
-    cy: float = 339.5
-    depth_scale: float = 6553.5
-
-    def scaled(self, factor: float) -> "Camera":
-        """The same field of view at `factor` times the resolution (for fast tests)."""
-        w, h = int(round(self.width * factor)), int(round(self.height * factor))
-        return Camera(w, h, self.fx * factor, self.fy * factor, (w - 1) / 2, (h - 1) / 2, self.depth_scale)
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+from ..domain import Camera  # noqa: F401  (re-exported: the renderer's camera)
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

@@ -68,8 +68,7 @@ def distractor_scene(kind: str, seed: int, observed_variant: dict, offset=(2.5, 
     """The reference's own instance and a look-alike (`observed_variant` of the same kind), both
     seen partially, side by side in one map: (scene objects, the reference as a library entry,
     index of the look-alike). The exact reference is given, so the look-alike must stay free."""
-    from ..io.mapfile import SceneObject
-    from ..io.references import Reference
+    from ..domain import Reference, SceneObject
 
     own = make_trial(kind, seed)
     other = make_trial(kind, seed, observed_variant=observed_variant)

@@ -1,8 +1,8 @@
 """Train or fine-tune PREDATOR on a reference library and the built-in furniture shapes.
 
-    python -m conceptgraphs_refobj.registration.predator.train out=DIR [refs=LIB_DIR] [scene=room0_like]
+    python -m conceptgraphs_refobj.training.predator out=DIR [refs=LIB_DIR] [scene=room0_like]
         [preset=small] [iterations=3000] [minutes=45] [seed=0] [init=CKPT] [val_every=500] [threads=1]
-    python -m conceptgraphs_refobj.registration.predator.train overfit=true [iterations=300] [log_every=20]
+    python -m conceptgraphs_refobj.training.predator overfit=true [iterations=300] [log_every=20]
         [overfit_points=600] [seed=0] [out=DIR]
 
 `overfit=true` trains on ONE fixed pair and logs the losses and the feature-match recall
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ...geometry import transform_points
+from ..geometry import transform_points
 
 
 @dataclass
@@ -174,7 +174,7 @@ def pair_losses(feats, overlap, match, source, target, T, cfg: TrainConfig, rng)
 # ----------------------------------------------------------------------------- validation
 def validation_trials(n: int, seed: int = 0):
     """Held-out (reference, observed, truth) trials of the default scene's chair/table/sofa models."""
-    from ...synth.trials import make_trial
+    from ..synth.trials import make_trial
 
     models = [("chair", None), ("chair", {"arms": True, "back_h": 0.3, "seat_h": 0.48, "seat": 0.5}),
               ("table", None), ("sofa", None)]
@@ -187,7 +187,7 @@ def validation_trials(n: int, seed: int = 0):
 
 
 def registration_recall(registrar, trials, rot_deg: float = 5.0, trans_m: float = 0.05) -> tuple[float, list]:
-    from ...synth.trials import pose_error
+    from ..synth.trials import pose_error
 
     errs = []
     for i, t in enumerate(trials):
@@ -199,7 +199,7 @@ def registration_recall(registrar, trials, rot_deg: float = 5.0, trans_m: float 
 
 # ----------------------------------------------------------------------------- training
 def _library(cfg: TrainConfig) -> dict:
-    from .data import load_reference_meshes, scene_references
+    from .pairs import load_reference_meshes, scene_references
 
     lib = {}
     if cfg.scene:
@@ -210,17 +210,27 @@ def _library(cfg: TrainConfig) -> dict:
 
 
 def train(cfg: TrainConfig) -> dict:
+    """Train (or resume) as the module docstring says; gradients on even when the caller turned
+    them off globally (ConceptGraphs' scripts call torch.set_grad_enabled(False) at import)."""
+    import torch
+
+    with torch.enable_grad():
+        return _train(cfg)
+
+
+def _train(cfg: TrainConfig) -> dict:
     import torch
     from tqdm import tqdm
 
-    from . import checkpoint
-    from .data import PairRecipe, generic_shape, make_pair
-    from .model import Predator, preset
-    from .neighbors import build_pyramid, to_torch_batch
-    from .registrar import PredatorRegistrar
+    from ..cli import UsageError
+    from ..registration.predator import checkpoint
+    from ..registration.predator.model import Predator, preset
+    from ..registration.predator.neighbors import build_pyramid, to_torch_batch
+    from ..registration.predator.registrar import PredatorRegistrar
+    from .pairs import PairRecipe, generic_shape, make_pair
 
     if not cfg.out:
-        raise SystemExit("missing required argument out=DIR")
+        raise UsageError("missing out=DIR (where the checkpoints and the log go)")
     torch.set_num_threads(max(int(cfg.threads), 1))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -330,7 +340,7 @@ def overfit_pair(cfg: TrainConfig, dl: float) -> dict:
     """The fixed pair of `overfit`: drawn like a training pair (default `PairRecipe`: partial,
     noisy target in an independent random pose) from generator (seed, 0), at most
     `overfit_points` points per cloud."""
-    from .data import PairRecipe, generic_shape, make_pair
+    from .pairs import PairRecipe, generic_shape, make_pair
 
     rng = np.random.default_rng([cfg.seed, 0])
     library = _library(cfg) if cfg.p_generic < 1 else {}
@@ -340,6 +350,14 @@ def overfit_pair(cfg: TrainConfig, dl: float) -> dict:
 
 
 def overfit(cfg: TrainConfig, pair: dict | None = None, model=None, verbose: bool = True) -> dict:
+    """The single-pair overfit (module docstring), gradients on whatever the caller's global mode."""
+    import torch
+
+    with torch.enable_grad():
+        return _overfit(cfg, pair, model, verbose)
+
+
+def _overfit(cfg: TrainConfig, pair: dict | None = None, model=None, verbose: bool = True) -> dict:
     """Train on ONE pair for `cfg.iterations` steps; the recall curve of that pair.
 
     Returns {"curve": [{"iteration", "loss", "circle", "overlap", "match", "recall"}, ...],
@@ -351,9 +369,9 @@ def overfit(cfg: TrainConfig, pair: dict | None = None, model=None, verbose: boo
     compute. With `out=DIR` also writes DIR/overfit.jsonl and DIR/overfit.pt (our weights format)."""
     import torch
 
-    from . import checkpoint
-    from .model import Predator, preset
-    from .neighbors import build_pyramid, to_torch_batch
+    from ..registration.predator import checkpoint
+    from ..registration.predator.model import Predator, preset
+    from ..registration.predator.neighbors import build_pyramid, to_torch_batch
 
     torch.set_num_threads(max(int(cfg.threads), 1))
     torch.manual_seed(cfg.seed)
@@ -415,46 +433,34 @@ def overfit(cfg: TrainConfig, pair: dict | None = None, model=None, verbose: boo
             "points": (len(src), len(tgt)), "elapsed_s": round(elapsed, 1)}
 
 
-def _parse_value(key: str, default, value: str):
-    if isinstance(default, bool):
-        v = value.strip().lower()
-        if v in ("1", "true", "yes", "on"):
-            return True
-        if v in ("0", "false", "no", "off"):
-            return False
-        raise SystemExit(f"argument '{key}' is true or false, got '{value}'")
-    if isinstance(default, str):
-        return value
-    try:
-        return type(default)(value)
-    except ValueError:
-        raise SystemExit(f"argument '{key}' must be a {type(default).__name__}, got '{value}'") from None
+USAGE = ("python -m conceptgraphs_refobj.training.predator out=DIR [refs=LIB_DIR] [iterations=N] ... | "
+         "overfit=true [iterations=N]")
 
 
 def parse_args(argv: list[str]) -> TrainConfig:
-    known = {f.name: f.type for f in fields(TrainConfig)}
-    values = {}
-    for arg in argv:
-        if "=" not in arg:
-            raise SystemExit(f"arguments are key=value, got '{arg}' (keys: {', '.join(known)})")
-        key, value = arg.split("=", 1)
-        if key not in known:
-            raise SystemExit(f"unknown argument '{key}' (keys: {', '.join(known)})")
-        default = getattr(TrainConfig, key)
-        values[key] = _parse_value(key, default, value)
-    return TrainConfig(**values)
+    """`key=value` words -> TrainConfig, through the shared parser (unknown keys refused)."""
+    from ..cli import as_type_of, parse_kv
+
+    defaults = TrainConfig()
+    args = parse_kv(argv, {f.name: None for f in fields(TrainConfig)})
+    return TrainConfig(**{k: as_type_of(args, k, getattr(defaults, k)) for k in args})
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = parse_args(sys.argv[1:] if argv is None else argv)
-    if cfg.overfit:
-        result = overfit(cfg)
-        summary = {k: v for k, v in result.items() if k != "curve"}
-        summary["recall_curve"] = [(r["iteration"], r["recall"]) for r in result["curve"]]
-    else:
-        summary = train(cfg)
-    print(json.dumps(summary))
-    return 0
+    from ..cli import run_command
+
+    def body():
+        cfg = parse_args(sys.argv[1:] if argv is None else argv)
+        if cfg.overfit:
+            result = overfit(cfg)
+            summary = {k: v for k, v in result.items() if k != "curve"}
+            summary["recall_curve"] = [(r["iteration"], r["recall"]) for r in result["curve"]]
+        else:
+            summary = train(cfg)
+        print(json.dumps(summary))
+        return 0
+
+    return run_command("training.predator", USAGE, body)
 
 
 if __name__ == "__main__":

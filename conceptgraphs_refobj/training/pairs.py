@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from ...geometry import random_rotation, rigid, transform_points, voxel_downsample
-from ...synth import shapes
-from .neighbors import grid_subsample
+from ..geometry import random_rotation, rigid, transform_points, voxel_downsample
+from ..synth import shapes
+from ..registration.predator.neighbors import grid_subsample
 
 GENERIC_KINDS = ("chair", "table", "sofa", "cabinet", "shelf", "stool", "lamp", "bed", "desk")
 
@@ -24,7 +24,7 @@ GENERIC_KINDS = ("chair", "table", "sofa", "cabinet", "shelf", "stool", "lamp", 
 def scene_references(scene: str = "room0_like", seed: int = 0, classes=("chair", "table", "sofa")) -> dict:
     """{model name: mesh centred on its box centre} for the distinct models of `classes`
     in a synthetic scene (the same models `synth.replica.extract_references` writes)."""
-    from ...synth.scene import build_scene
+    from ..synth.scene import build_scene
 
     out = {}
     for inst in build_scene(scene, seed=seed).instances:
@@ -45,7 +45,7 @@ def load_reference_meshes(refs_dir) -> dict:
 
     import yaml
 
-    from ...errors import InputError
+    from ..errors import InputError
 
     refs_dir = Path(refs_dir)
     manifest = refs_dir / "refs.yaml"
