@@ -2,6 +2,12 @@
 
 `cfg` below is the *stage node*: the app's root in `python -m
 conceptgraphs_refobj.refine`, `cfg.refine` in a host app (`+refine=on`).
+
+This is where configured paths become real ones: every relative path (weights, `cache_dir`,
+a reference library) is taken relative to where the user ran the command, also under Hydra,
+whose run directory may be the working directory by then (`resolve_path`). The objects built
+here never look at Hydra: a registrar gets its weights as a path and its on-disk store as an
+object (`registration.cache.DiskCache`).
 """
 
 from __future__ import annotations
@@ -42,6 +48,25 @@ def build_embedder(node: DictConfig):
     return instantiate(_required(node, "embedder"))
 
 
+def resolve_path(value) -> "Path":
+    """A configured path as an absolute one: relative to where the user ran the command."""
+    from pathlib import Path
+
+    from hydra.utils import to_absolute_path
+
+    p = Path(str(value)).expanduser()
+    return p if p.is_absolute() else Path(to_absolute_path(str(p)))
+
+
+def build_store(cache_dir):
+    """The on-disk store of reference preprocessing for `cache_dir` (None: no store)."""
+    if not cache_dir:
+        return None
+    from .registration.cache import DiskCache
+
+    return DiskCache(resolve_path(cache_dir))
+
+
 def build_registrars(node: DictConfig) -> list:
     """One registrar per configured voxel size (`voxel_size` may be a number or a list).
 
@@ -63,9 +88,18 @@ def build_registrars(node: DictConfig) -> list:
 
 
 def _build_family(reg_cfg: DictConfig, cache_dir) -> list:
+    """`cache_dir` (the registrar's own, else the stage's) becomes the registrar's `store`;
+    a relative `weights` path is resolved against where the command was run."""
     from hydra.utils import instantiate
+    from omegaconf import open_dict
 
-    extra = {"cache_dir": cache_dir} if "cache_dir" in reg_cfg and reg_cfg.get("cache_dir") is None and cache_dir else {}
+    reg_cfg = reg_cfg.copy()
+    with open_dict(reg_cfg):
+        own = reg_cfg.pop("cache_dir", None)
+        if reg_cfg.get("weights"):
+            reg_cfg.weights = str(resolve_path(reg_cfg.weights))
+    store = build_store(own or cache_dir)
+    extra = {"store": store} if store is not None else {}
     voxels = reg_cfg.get("voxel_size")
     if isinstance(voxels, (ListConfig, list, tuple)):
         values = [float(v) for v in voxels]
@@ -91,8 +125,7 @@ def build_scorer(node: DictConfig):
     from .registration.base import Scorer
 
     kw = OmegaConf.to_container(node.get("scorer", {}), resolve=True)
-    kw.setdefault("cache_dir", node.get("cache_dir"))
-    return Scorer(**kw)
+    return Scorer(store=build_store(node.get("cache_dir")), **kw)
 
 
 def build_verifier(node: DictConfig, strategy):
@@ -160,13 +193,10 @@ def load_stage_library(node: DictConfig, refs_dir):
 
 def cli_path(cfg: DictConfig, key: str, usage: str):
     """`cfg[key]` as an absolute path (relative to where the user ran the command)."""
-    from pathlib import Path
-
-    from hydra.utils import to_absolute_path
     from omegaconf.errors import MissingMandatoryValue
 
     try:
         value = cfg[key]
     except MissingMandatoryValue:
         raise ConfigError(f"missing required argument {key}=... (usage: {usage})") from None
-    return Path(to_absolute_path(str(value)))
+    return resolve_path(value)

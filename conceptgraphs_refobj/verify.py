@@ -174,7 +174,7 @@ class PairJudge:
         self.own_index = own_index
         self.exempt = exempt
         self.supported = supported
-        self.tol: Tolerances = scorer.threshold(observed, reference)
+        self.tol: Tolerances = scorer.threshold(reference, observed)
         self.sample = scorer.model_sample(reference)        # <= coverage_points model points
         self._sample_tree = None
         self.extent = scorer.model_extent(reference)
@@ -248,9 +248,9 @@ class PairJudge:
             mask = self.claimed_mask(T)
             claimed_share = float(mask.mean())
             sub = self.observed[mask] if mask.sum() >= 10 else self.observed
-            score = score or self.scorer.score(sub, self.reference, T, threshold=self.tol)
+            score = score or self.scorer.score(self.reference, sub, T, threshold=self.tol)
             attached = self.attached_share(mask)
-        score = score or self.scorer.score(self.observed, self.reference, T, threshold=self.tol)
+        score = score or self.scorer.score(self.reference, self.observed, T, threshold=self.tol)
         ctx = self.context
         if ctx is None:
             return Evidence(score, claimed=claimed_share, attached=attached)

@@ -49,9 +49,9 @@ def test_as_points_rejects_nan_and_bad_shapes():
 def test_scorer_direction_is_observed_to_model():
     model = np.random.default_rng(0).uniform(size=(4000, 3))
     observed = model[model[:, 0] < 0.5][:1000]              # a half view: fully explained by the model
-    s = Scorer(min_distance=0.05).score(observed, model, np.eye(4))
+    s = Scorer(min_distance=0.05).score(model, observed, np.eye(4))
     assert s.fitness == pytest.approx(1.0)
     assert 0.3 < s.coverage < 0.7                            # only half of the model is supported
     moved = np.eye(4)
     moved[0, 3] = 5.0
-    assert Scorer(min_distance=0.05).score(observed, model, moved).fitness == 0.0
+    assert Scorer(min_distance=0.05).score(model, observed, moved).fitness == 0.0

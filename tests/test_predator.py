@@ -16,7 +16,7 @@ torch = pytest.importorskip("torch")
 from conceptgraphs_refobj.geometry import transform_points  # noqa: E402
 from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar  # noqa: E402
 from conceptgraphs_refobj.registration.predator import checkpoint  # noqa: E402
-from conceptgraphs_refobj.registration.predator.data import PairRecipe, make_pair, scene_references  # noqa: E402
+from conceptgraphs_refobj.training.pairs import PairRecipe, make_pair, scene_references  # noqa: E402
 from conceptgraphs_refobj.registration.predator.model import (  # noqa: E402
     NearestUpsample, Predator, ResnetBottleneckBlock, SimpleBlock, Unary, count_parameters, preset)
 from conceptgraphs_refobj.registration.predator.neighbors import (  # noqa: E402
@@ -279,22 +279,38 @@ def test_refine_cli_runs_with_predator(example_copy, tmp_path):
 
 
 def test_registrar_runs_on_an_official_layout_checkpoint(tmp_path):
+    """An official-layout checkpoint drives the registrar exactly as the network it was saved
+    from: a key mapped wrongly or left out changes the features, hence the matches and the pose."""
     torch.manual_seed(2)
     model = Predator(preset("indoor"))
     path = tmp_path / "official.pth"
     torch.save({"state_dict": {checkpoint.ours_to_official(k): v for k, v in model.state_dict().items()}}, path)
     trial = make_trial("chair", 3, keep_fraction=0.6)
-    reg = PredatorRegistrar(voxel_size=0.025, weights=str(path), preset="indoor", max_points=800)
-    res = reg.register(trial.reference, trial.observed, seed=0)
-    assert res.registrar == "predator" and res.transformation.shape == (4, 4)
-    assert np.allclose(res.transformation[:3, :3] @ res.transformation[:3, :3].T, np.eye(3), atol=1e-6)
-    _, cfg = reg.model()
+    from_file = PredatorRegistrar(voxel_size=0.025, weights=str(path), preset="indoor", max_points=800)
+    in_memory = PredatorRegistrar(voxel_size=0.025, network=model, recipe="official", max_points=800)
+    a = from_file.register(trial.reference, trial.observed, seed=0)
+    b = in_memory.register(trial.reference, trial.observed, seed=0)
+    assert a.registrar == "predator" and a.info["correspondences"] >= 3
+    assert a.info["correspondences"] == b.info["correspondences"]
+    assert np.array_equal(a.transformation, b.transformation)
+    _, cfg = from_file.model()
     assert cfg.first_feats_dim == 128
+    # a checkpoint that differs in one tensor gives other features: the comparison can fail
+    state = {checkpoint.ours_to_official(k): v.clone() for k, v in model.state_dict().items()}
+    key = next(k for k in state if k.endswith("proj_gnn.weight"))
+    state[key] = state[key] + 0.5 * torch.randn_like(state[key])
+    torch.save({"state_dict": state}, tmp_path / "other.pth")
+    other = PredatorRegistrar(voxel_size=0.025, weights=str(tmp_path / "other.pth"), preset="indoor", max_points=800)
+    entry, pkey = other._reference_entry(trial.reference)
+    feats_other = other.infer(entry[pkey], other._prepare(trial.observed, 0))[0]
+    entry, pkey = in_memory._reference_entry(trial.reference)
+    feats_model = in_memory.infer(entry[pkey], in_memory._prepare(trial.observed, 0))[0]
+    assert not np.allclose(feats_other, feats_model, atol=1e-4)
 
 
 def test_training_reads_a_reference_library_and_makes_overlapping_pairs(example_dir):
     from conceptgraphs_refobj.geometry import transform_points
-    from conceptgraphs_refobj.registration.predator.data import load_reference_meshes
+    from conceptgraphs_refobj.training.pairs import load_reference_meshes
     from scipy.spatial import cKDTree
 
     meshes = load_reference_meshes(example_dir / "refs")
@@ -310,15 +326,21 @@ def test_training_reads_a_reference_library_and_makes_overlapping_pairs(example_
 
 
 def test_combined_is_never_worse_than_fpfh_alone_at_high_overlap():
-    """FPFH and PREDATOR attempts under the default strategy vs FPFH alone, held-out high-overlap views."""
+    """FPFH and PREDATOR attempts under the default rules vs FPFH alone, held-out high-overlap
+    views, one attempt per registrar and voxel. The combined run makes every attempt (no early
+    stop), so PREDATOR's hypotheses are always among the candidates: the test fails if one of
+    them ever displaces a right FPFH pose."""
     from hydra import compose, initialize_config_module
 
     from conceptgraphs_refobj.config import build_registrars, build_scorer, build_strategy, build_verifier
 
+    every = ["strategy.consensus_stop=false", "strategy.stop_quality=null", "strategy.screen=false"]
     with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        cfgs = {name: compose(config_name="refine_app", overrides=[f"registrar={name}", "map=a", "refs=b", "out=c"])
+        cfgs = {name: compose(config_name="refine_app", overrides=[f"registrar={name}", "map=a", "refs=b", "out=c",
+                                                                    "strategy.retries=1",
+                                                                    *(every if name == "combined" else [])])
                 for name in ("fpfh", "combined")}
-    ok = {}
+    ok, predator_attempts = {}, []
     for name, cfg in cfgs.items():
         regs, strat, scorer = build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
         verifier = build_verifier(cfg, strat)
@@ -329,4 +351,8 @@ def test_combined_is_never_worse_than_fpfh_alone_at_high_overlap():
                             verifier.judge(scorer, trial.reference, trial.observed), 0, (0, k))
             rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
             ok[name].append(out.accepted and rot < 5 and trans < 0.05)
-    assert sum(ok["combined"]) >= sum(ok["fpfh"]) >= 3, ok
+            if name == "combined":
+                predator_attempts.append(sum(a.result.registrar == "predator" for a in out.attempts))
+    assert all(n >= 2 for n in predator_attempts), predator_attempts
+    assert sum(ok["fpfh"]) >= 3, ok
+    assert all(c or not f for c, f in zip(ok["combined"], ok["fpfh"])), ok

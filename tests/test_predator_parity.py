@@ -26,7 +26,7 @@ from conceptgraphs_refobj.registration.predator.checkpoint import load_model  # 
 from conceptgraphs_refobj.registration.predator.neighbors import (  # noqa: E402
     build_pyramid, calibrate_limits, grid_subsample)
 from conceptgraphs_refobj.registration.predator.registrar import (  # noqa: E402
-    OURS_RECIPE, RECIPE_KEYS, PredatorRegistrar, official_recipe)
+    OFFICIAL_RECIPE, OURS_RECIPE, RECIPE_KEYS, PredatorRegistrar)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "predator_parity"
@@ -154,7 +154,7 @@ def test_official_recipe_registrar_sees_what_the_official_demo_sees(network, clo
 
 
 def test_recipes_resolve_from_the_presets():
-    rec = official_recipe()
+    rec = OFFICIAL_RECIPE
     assert set(rec) == set(RECIPE_KEYS)
     assert (rec["max_points"], rec["mutual"], rec["n_points"], rec["ransac_max_iteration"],
             rec["ransac_confidence"], rec["ransac_distance_factor"] * 0.025) == (30000, False, 1000, 50000, 0.999, 0.05)

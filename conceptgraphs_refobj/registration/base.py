@@ -1,8 +1,8 @@
 """The registrar interface, its result type and the one scorer every registrar is judged by.
 
-Frames: a registrar aligns a *source* cloud (the reference model, in its own
-frame) to a *target* cloud (the observed map object, in the map frame) and
-returns ``T_target_source`` (= ``T_map_ref``): ``p_map = T[:3,:3] @ p_ref + T[:3,3]``.
+Frames: a registrar aligns the *reference* cloud (the model, in its own frame) to the
+*observed* cloud (the map object, in the map frame) and returns ``T_map_ref``:
+``p_map = T[:3,:3] @ p_ref + T[:3,3]``. Every function here takes the reference first.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from ..geometry import point_spacing, points_digest
 class RegistrationResult:
     """Outcome of one registration attempt (mirrors Open3D's RegistrationResult).
 
-    transformation: T_target_source, 4x4.
+    transformation: T_map_ref, 4x4.
     fitness: in [0, 1], higher is better; as reported by the registrar itself
         (the stage re-scores every result with `Scorer` before deciding).
     inlier_rmse: metres, over inlier correspondences; lower is better.
@@ -38,12 +38,13 @@ class RegistrationResult:
 
 @runtime_checkable
 class Registrar(Protocol):
-    """Pure registration: no file I/O, no global state; `seed` fixes every random step."""
+    """Pure registration: no file I/O of its own (an injected `store` may persist reference
+    preprocessing), no global state; `seed` fixes every random step. Reference first."""
 
     name: str
     voxel_size: float
 
-    def register(self, source: np.ndarray, target: np.ndarray, *, init: np.ndarray | None = None,
+    def register(self, reference: np.ndarray, observed: np.ndarray, *, init: np.ndarray | None = None,
                  seed: int = 0) -> RegistrationResult: ...
 
     def with_voxel_size(self, voxel_size: float) -> "Registrar": ...
@@ -109,13 +110,13 @@ class Scorer:
     """
 
     def __init__(self, distance_factor: float = 2.0, min_distance: float = 0.015,
-                 max_distance: float = 0.1, coverage_points: int = 8000, cache_dir: str | None = None,
+                 max_distance: float = 0.1, coverage_points: int = 8000, store=None,
                  loose_fraction: float = 0.05, loose_max: float = 0.15):
         if not 0 < min_distance <= max_distance:
             raise ValueError("scorer needs 0 < min_distance <= max_distance")
         if loose_fraction < 0 or loose_max <= 0:
             raise ValueError("scorer needs loose_fraction >= 0 and loose_max > 0")
-        self.cache_dir = cache_dir
+        self.store = store           # where the reference's normals persist (injected; None: memory only)
         self.distance_factor = float(distance_factor)
         self.min_distance = float(min_distance)
         self.max_distance = float(max_distance)
@@ -134,15 +135,13 @@ class Scorer:
     def _model(self, reference: np.ndarray) -> "_Model":
         key = points_digest(reference)
         if key not in self._model_cache:
-            from .cache import DiskCache, cached
-
-            disk = DiskCache(self.cache_dir) if self.cache_dir else None
+            from .cache import cached
 
             def compute():
                 spacing = point_spacing(reference)
                 return {"spacing": np.array(spacing), "normals": estimate_normals(reference, spacing)}
 
-            arrays = cached(disk, reference, "scorer", {"normals_radius": "4 spacing", "max_nn": 30}, compute,
+            arrays = cached(self.store, reference, "scorer", {"normals_radius": "4 spacing", "max_nn": 30}, compute,
                             required=("spacing", "normals"))
             spacing, normals = float(arrays["spacing"]), arrays["normals"]
             rng = np.random.default_rng(0)
@@ -166,7 +165,7 @@ class Scorer:
         """The reference's largest principal extent, metres."""
         return self._model(reference).extent
 
-    def threshold(self, observed: np.ndarray, reference: np.ndarray) -> Tolerances:
+    def threshold(self, reference: np.ndarray, observed: np.ndarray) -> Tolerances:
         """The distances this pair is scored at: fitness and coverage from the point spacings,
         the loose tolerance from the reference's size (`loose_fraction` of its largest extent,
         between the fitness distance and `loose_max`)."""
@@ -176,12 +175,12 @@ class Scorer:
         loose = float(np.clip(self.loose_fraction * model.extent, fit, max(fit, self.loose_max)))
         return Tolerances(fit, self._clip(self.distance_factor * max(s_ref, s_obs)), loose)
 
-    def score(self, observed: np.ndarray, reference: np.ndarray, T_map_ref: np.ndarray,
+    def score(self, reference: np.ndarray, observed: np.ndarray, T_map_ref: np.ndarray,
               threshold: Tolerances | None = None) -> Score:
         """Computed in the reference's frame (the observation is moved, not the model), so the
         model's KD-tree and normals are built once per reference. Coverage is estimated on a
         fixed random subset of `coverage_points` model points."""
-        tol = self.threshold(observed, reference) if threshold is None else Tolerances(*threshold)
+        tol = self.threshold(reference, observed) if threshold is None else Tolerances(*threshold)
         d_fit, d_cov, loose = tol
         model = self._model(reference)
         s_ref = model.spacing

@@ -34,10 +34,14 @@ def cache_key(points: np.ndarray, kind: str, params: dict) -> str:
 
 
 class DiskCache:
+    """The store registrars and the scorer are handed (`config.build_store`): `.npz` entries
+    under `root`. A registrar never builds one itself."""
+
     def __init__(self, root: str | Path):
         self.root = Path(root).expanduser()
-        self.hits = 0
-        self.misses = 0
+
+    def __repr__(self) -> str:
+        return f"DiskCache({str(self.root)!r})"
 
     def path(self, key: str, kind: str) -> Path:
         return self.root / f"{kind}-{key}.npz"
@@ -45,7 +49,6 @@ class DiskCache:
     def get(self, key: str, kind: str, required: tuple[str, ...] = ()) -> dict | None:
         p = self.path(key, kind)
         if not p.exists():
-            self.misses += 1
             return None
         try:
             with np.load(p, allow_pickle=False) as z:
@@ -55,9 +58,7 @@ class DiskCache:
                 raise KeyError(f"arrays {missing} missing")
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
             log.warning("cache entry %s unreadable (%s): recomputing", p, exc)
-            self.misses += 1
             return None
-        self.hits += 1
         return out
 
     def put(self, key: str, kind: str, arrays: dict) -> None:

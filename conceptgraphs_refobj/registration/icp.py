@@ -1,4 +1,4 @@
-"""Coarse-to-fine point-to-plane ICP (Open3D), observed -> reference direction."""
+"""Coarse-to-fine point-to-plane ICP (Open3D): the observation is moved onto the reference."""
 
 from __future__ import annotations
 
@@ -29,43 +29,44 @@ def icp_schedule(voxel_size: float, fine_voxel: float) -> list[tuple[float, floa
     return stages
 
 
-def fixed_cloud(points: np.ndarray, voxel: float, normals_radius: float, disk=None) -> o3d.geometry.PointCloud:
-    """The reference side of an ICP stage (downsampled, with normals), memoised on disk when given."""
+def reference_cloud(points: np.ndarray, voxel: float, normals_radius: float, store=None) -> o3d.geometry.PointCloud:
+    """The reference side of an ICP stage (downsampled, with normals), memoised in `store` when given."""
     from .cache import cached
 
     def compute():
         pcd = make_cloud(points, voxel, normals_radius=normals_radius)
         return {"points": np.asarray(pcd.points), "normals": np.asarray(pcd.normals)}
 
-    arrays = cached(disk, points, "icp", {"voxel": round(voxel, 6), "normals_radius": round(normals_radius, 6),
+    arrays = cached(store, points, "icp", {"voxel": round(voxel, 6), "normals_radius": round(normals_radius, 6),
                                           "max_nn": 30}, compute, required=("points", "normals"))
     pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(arrays["points"]))
     pcd.normals = o3d.utility.Vector3dVector(arrays["normals"])
     return pcd
 
 
-def refine_icp(moving: np.ndarray, fixed: np.ndarray, init: np.ndarray, voxel_size: float,
-               fine_voxel: float, max_iteration: int = 30, fixed_cache: dict | None = None,
-               stages: list[tuple[float, float]] | None = None, disk=None):
-    """Align `moving` (observed) onto `fixed` (reference); returns (T_fixed_moving, o3d result).
+def refine_icp(reference: np.ndarray, observed: np.ndarray, init: np.ndarray, voxel_size: float,
+               fine_voxel: float, max_iteration: int = 30, reference_cache: dict | None = None,
+               stages: list[tuple[float, float]] | None = None, store=None):
+    """Align `observed` onto `reference` from `init` (T_ref_obs); returns (T_ref_obs, o3d result).
 
-    `stages`: explicit (voxel, max distance) pairs instead of the coarse-to-fine schedule;
-    voxel 0 means the full-resolution cloud."""
+    `reference_cache`: a dict keeping the reference's downsampled clouds between calls;
+    `store`: where they persist (`cache.DiskCache`). `stages`: explicit (voxel, max distance)
+    pairs instead of the coarse-to-fine schedule; voxel 0 means the full-resolution cloud."""
     T = np.asarray(init, dtype=np.float64).copy()
     result = None
     for vox, dist in (stages if stages is not None else icp_schedule(voxel_size, fine_voxel)):
         key = ("icp", round(vox, 6))
-        if fixed_cache is not None and key in fixed_cache:
-            fixed_pcd = fixed_cache[key]
+        if reference_cache is not None and key in reference_cache:
+            ref_pcd = reference_cache[key]
         else:
-            fixed_pcd = fixed_cloud(fixed, vox, 2.5 * max(vox, dist / 2.0), disk=disk)
-            if fixed_cache is not None:
-                fixed_cache[key] = fixed_pcd
-        moving_pcd = make_cloud(moving, vox)
-        if len(moving_pcd.points) < 3 or len(fixed_pcd.points) < 3:
+            ref_pcd = reference_cloud(reference, vox, 2.5 * max(vox, dist / 2.0), store=store)
+            if reference_cache is not None:
+                reference_cache[key] = ref_pcd
+        obs_pcd = make_cloud(observed, vox)
+        if len(obs_pcd.points) < 3 or len(ref_pcd.points) < 3:
             continue
         result = reg.registration_icp(
-            source=moving_pcd, target=fixed_pcd, max_correspondence_distance=dist, init=T,
+            source=obs_pcd, target=ref_pcd, max_correspondence_distance=dist, init=T,
             estimation_method=reg.TransformationEstimationPointToPlane(),
             criteria=reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                                 max_iteration=max_iteration),

@@ -1,7 +1,8 @@
 # PREDATOR with an OFFICIAL checkpoint (prs-eth/OverlapPredator), the official demo's recipe:
 #   python -m conceptgraphs_refobj.refine ... registrar=predator_official registrar.weights=PATH.pth
 # `registrar=predator registrar.weights=PATH registrar.preset=indoor` uses the same recipe: the
-# registrar reads the recipe keys below from this file whenever `preset` is set (recipe: auto).
+# registrar applies the same recipe whenever `preset` is set (recipe: auto): its OFFICIAL_RECIPE holds
+# the values below (tests/test_predator_parity.py keeps the two equal).
 # Recipe (official conventions, see registration/predator/neighbors.py):
 #  * preprocessing: grid cells anchored at floor(min / dl) * dl, barycentres and distances in
 #    float32, neighbour lists padded only to the largest neighbourhood found (at most the limit);

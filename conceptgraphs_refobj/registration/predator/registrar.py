@@ -1,7 +1,6 @@
-"""PREDATOR registrar: learned overlap-aware features + correspondence RANSAC + ICP.
-
-Like `FPFHRegistrar`, the *observed* cloud is aligned onto the *reference*
-internally and the result inverted, so `register` returns T_target_source.
+"""PREDATOR registrar: learned overlap-aware features + correspondence RANSAC + ICP, on the
+shared skeleton (`registration/skeleton.py`: RANSAC check, ICP tail, failure results,
+reference-first arguments); only the correspondences are PREDATOR's.
 
 Scale: the network was trained at `first_subsampling_dl` (2.5 cm for the shipped
 model). At another `voxel_size` both clouds are scaled by first_dl / voxel_size
@@ -11,7 +10,8 @@ it was trained for; RANSAC and ICP run in metres.
 Recipes (`recipe`): ``ours`` is what the shipped model was trained and tuned with (grid cells
 anchored at the cloud's minimum, fixed neighbour limits, at most 3000 points per cloud, mutual
 matches); ``official`` is the official PREDATOR demo's recipe for official checkpoints
-(conf/registrar/predator_official.yaml: the official preprocessing conventions, neighbour
+(`OFFICIAL_RECIPE`, which conf/registrar/predator_official.yaml spells out, a test keeping the
+two equal: the official preprocessing conventions, neighbour
 limits calibrated on the pair unless given, the official loader's cap of 30,000 points, no
 level-0 subsampling of a cloud already at the voxel, 1000 points per cloud sampled by overlap x
 saliency, non-mutual feature matching, RANSAC at 5 cm / 50,000 iterations / confidence 0.999).
@@ -21,15 +21,11 @@ saliency, non-mutual feature matching, RANSAC at 5 cm / 50,000 iterations / conf
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
 
-from ...geometry import points_digest
-from ..base import RegistrationResult
-from ..icp import refine_icp
-from ..ransac import ransac as run_ransac
+from ..skeleton import CorrespondenceRegistrar, Correspondences
 from .features import SUBSAMPLE_MODES, pair_batch, prepare_cloud
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "small_refobj.pt"
@@ -42,40 +38,22 @@ OURS_RECIPE = {"n_points": 1000, "max_points": 3000, "mutual": True, "subsample"
                "edge_length_threshold": 0.9}
 
 
-def official_recipe() -> dict:
-    """The recipe keys of conf/registrar/predator_official.yaml (the one place they are set)."""
-    from importlib.resources import files
-
-    import yaml
-
-    text = (files("conceptgraphs_refobj.conf") / "registrar" / "predator_official.yaml").read_text()
-    data = yaml.safe_load(text) or {}
-    missing = [k for k in RECIPE_KEYS if k not in data]
-    if missing:
-        raise KeyError(f"predator_official.yaml lacks {missing}")
-    return {k: data[k] for k in RECIPE_KEYS}
+#: the official PREDATOR demo's recipe (Huang et al. 2021, the official repository's indoor demo
+#: and loader); conf/registrar/predator_official.yaml spells the same values out
+OFFICIAL_RECIPE = {"n_points": 1000, "max_points": 30000, "mutual": False, "subsample": "auto",
+                   "neighbor_limits": None, "ransac_distance_factor": 2.0, "ransac_max_iteration": 50000,
+                   "ransac_confidence": 0.999, "edge_length_threshold": 0.9}
 
 
-def _resolve(path) -> Path:
-    """A relative weights path is relative to where the user ran the command, also under Hydra
-    (whose run directory may be the working directory by then)."""
-    p = Path(path).expanduser()
-    if not p.is_absolute():
-        from hydra.core.hydra_config import HydraConfig
-        from hydra.utils import to_absolute_path
-
-        if HydraConfig.initialized():
-            p = Path(to_absolute_path(str(p)))
-    return p
-
-
-class PredatorRegistrar:
+class PredatorRegistrar(CorrespondenceRegistrar):
     """PREDATOR at one voxel size.
 
     weights: path of a checkpoint (ours, or official with `preset`); None = the shipped small model.
     threads: torch intra-op threads during the forward pass (restored afterwards); None = torch's
         setting. One thread is much faster than two on a shared, loaded CPU and gives the same result.
     network: an in-memory `Predator` instead of `weights` (not a config option).
+    weights: a path as given (relative to the working directory; `config.build_registrars`
+        resolves a configured one against where the user ran the command).
     recipe: auto | ours | official (module docstring); None settings below come from it.
     n_points: points sampled per cloud by overlap x matchability before matching.
     max_points: cap on the points per cloud the network sees (a seeded random subset).
@@ -94,11 +72,7 @@ class PredatorRegistrar:
                  ransac_confidence: float | None = None, edge_length_threshold: float | None = None,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30, min_points: int = 20,
                  device: str = "cpu", threads: int | None = 1, network=None, recipe: str = "auto",
-                 subsample=None, neighbor_limits=None):
-        if isinstance(voxel_size, (list, tuple)):
-            raise TypeError("PredatorRegistrar takes one voxel_size; build one registrar per voxel size")
-        if voxel_size <= 0:
-            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+                 subsample=None, neighbor_limits=None, store=None):
         if recipe not in RECIPES:
             raise ValueError(f"recipe must be one of {', '.join(RECIPES)}, got '{recipe}'")
         if recipe == "auto":
@@ -108,7 +82,7 @@ class PredatorRegistrar:
                  "neighbor_limits": neighbor_limits, "ransac_distance_factor": ransac_distance_factor,
                  "ransac_max_iteration": ransac_max_iteration, "ransac_confidence": ransac_confidence,
                  "edge_length_threshold": edge_length_threshold}
-        base = official_recipe() if recipe == "official" else OURS_RECIPE
+        base = OFFICIAL_RECIPE if recipe == "official" else OURS_RECIPE
         v = {k: (base[k] if given[k] is None else given[k]) for k in RECIPE_KEYS}
         n_points, max_points, mutual, subsample, neighbor_limits = (v["n_points"], v["max_points"], v["mutual"],
                                                                     v["subsample"], v["neighbor_limits"])
@@ -118,10 +92,9 @@ class PredatorRegistrar:
             raise ValueError(f"subsample must be true, false or auto, got {subsample!r}")
         self.subsample = subsample
         self.neighbor_limits = None if neighbor_limits is None else tuple(int(x) for x in neighbor_limits)
-        if not 0 < ransac_confidence < 1:
-            raise ValueError("ransac_confidence must be in (0, 1): 1.0 disables RANSAC's early stop")
-        self.voxel_size = float(voxel_size)
-        self.weights = _resolve(weights) if weights else SHIPPED_WEIGHTS
+        self._init_shared(voxel_size, ransac_distance_factor, ransac_max_iteration, ransac_confidence,
+                          edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store)
+        self.weights = Path(weights).expanduser() if weights else SHIPPED_WEIGHTS
         if network is None and not self.weights.is_file():
             from .checkpoint import CheckpointError
 
@@ -130,30 +103,15 @@ class PredatorRegistrar:
         self.n_points = int(n_points)
         self.max_points = int(max_points)
         self.mutual = bool(mutual)
-        self.ransac_distance_factor = float(ransac_distance_factor)
-        self.ransac_max_iteration = int(ransac_max_iteration)
-        self.ransac_confidence = float(ransac_confidence)
-        self.edge_length_threshold = float(edge_length_threshold)
-        self.icp_fine_voxel = min(float(icp_fine_voxel), self.voxel_size)
-        self.icp_max_iteration = int(icp_max_iteration)
-        self.min_points = int(min_points)
         self.device = device
         self.threads = None if threads is None else int(threads)
         self._shared = {"model": None if network is None else network.eval(),
                         "cfg": None if network is None else network.cfg}
-        self._cache: dict[str, dict] = {}
 
     @classmethod
     def from_model(cls, model, voxel_size: float = 0.025, **kwargs) -> "PredatorRegistrar":
         """A registrar around an in-memory network (validation during training)."""
         return cls(voxel_size, network=model, **kwargs)
-
-    def with_voxel_size(self, voxel_size: float) -> "PredatorRegistrar":
-        clone = object.__new__(PredatorRegistrar)
-        clone.__dict__.update(self.__dict__)
-        clone.voxel_size = float(voxel_size)
-        clone.icp_fine_voxel = min(self.icp_fine_voxel, float(voxel_size))
-        return clone  # model and caches are shared: cache entries are keyed by voxel size
 
     def __repr__(self) -> str:
         return f"PredatorRegistrar(voxel_size={self.voxel_size}, weights={self.weights.name}, recipe={self.recipe})"
@@ -181,8 +139,7 @@ class PredatorRegistrar:
                 "metric": np.asarray(prep["points"], np.float64) / scale, "coarse": len(prep["pyramid"]["points"][-1])}
 
     def _reference_entry(self, points: np.ndarray) -> tuple[dict, tuple]:
-        key = points_digest(points)
-        entry = self._cache.setdefault(key, {})
+        entry = self._entry(points)
         pkey = ("predator", round(self.voxel_size, 6), self.max_points, self.style, self.subsample)
         if pkey not in entry:
             entry[pkey] = self._prepare(points, seed=0)
@@ -219,40 +176,18 @@ class PredatorRegistrar:
                 pairs = pairs[mutual]
         return np.stack([io[pairs[:, 0]], ir[pairs[:, 1]]], axis=1)
 
-    # -- registration --------------------------------------------------------------
-    def register(self, source: np.ndarray, target: np.ndarray, *, init: np.ndarray | None = None,
-                 seed: int = 0) -> RegistrationResult:
-        """Align `source` (reference) to `target` (observed); returns T_target_source."""
-        t0 = time.perf_counter()
-        v = self.voxel_size
-        entry, pkey = self._reference_entry(source)
-        info: dict = {}
-        if init is None:
-            ref = entry[pkey]
-            obs = self._prepare(target, seed)
-            if min(len(ref["metric"]), len(obs["metric"])) < self.min_points or min(ref["coarse"], obs["coarse"]) < 2:
-                return RegistrationResult(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0,
-                                          self.name, v, {"reason": f"fewer than {self.min_points} points at voxel {v:g} m"})
-            ref_f, ref_s, obs_f, obs_s = self.infer(ref, obs)
-            corr = self.correspondences(ref_f, ref_s, obs_f, obs_s, seed)
-            if len(corr) < 3:
-                return RegistrationResult(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0,
-                                          self.name, v, {"reason": f"{len(corr)} feature correspondences (< 3)"})
-            # a few mutual matches have few distinct triplets: drawing each ~5 times is enough
-            n = len(corr)
-            iterations = int(min(self.ransac_max_iteration, max(1000, 5 * n * (n - 1) * (n - 2) // 6)))
-            dist = self.ransac_distance_factor * v
-            ransac = run_ransac(obs["metric"], ref["metric"], corr, dist, seed, max_iteration=iterations,
-                                confidence=self.ransac_confidence, edge_similarity=self.edge_length_threshold)
-            T_ref_obs = np.asarray(ransac.transformation)
-            info = {"ransac_fitness": float(ransac.fitness), "correspondences": int(len(corr))}
-        else:
-            T_ref_obs = np.linalg.inv(np.asarray(init, dtype=np.float64))
-            info = {"ransac_fitness": float("nan")}
-        T_ref_obs, icp = refine_icp(target, source, T_ref_obs, v, self.icp_fine_voxel,
-                                    self.icp_max_iteration, fixed_cache=entry)
-        fitness = float(icp.fitness) if icp is not None else 0.0
-        rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
-        T_target_source = np.round(np.linalg.inv(T_ref_obs), 10)
-        return RegistrationResult(T_target_source, fitness, rmse, icp is not None and fitness > 0,
-                                  time.perf_counter() - t0, self.name, v, info)
+    # -- the skeleton's hook ----------------------------------------------------------
+    def _correspondences(self, reference, observed, seed):
+        entry, pkey = self._reference_entry(reference)
+        ref = entry[pkey]
+        obs = self._prepare(observed, seed)
+        if min(len(ref["metric"]), len(obs["metric"])) < self.min_points or min(ref["coarse"], obs["coarse"]) < 2:
+            return self.too_few_points()
+        ref_f, ref_s, obs_f, obs_s = self.infer(ref, obs)
+        corr = self.correspondences(ref_f, ref_s, obs_f, obs_s, seed)
+        if len(corr) < 3:
+            return f"{len(corr)} feature correspondences (< 3)"
+        # a few mutual matches have few distinct triplets: drawing each ~5 times is enough
+        n = len(corr)
+        iterations = int(min(self.ransac_max_iteration, max(1000, 5 * n * (n - 1) * (n - 2) // 6)))
+        return Correspondences(obs["metric"], ref["metric"], corr, iterations, {"correspondences": int(n)})

@@ -1,0 +1,129 @@
+"""The one registrar skeleton: what FPFH and PREDATOR share.
+
+A registrar here only *finds correspondences* between the reference and the observation
+(`_correspondences`); the skeleton does the rest the same way for every one of them:
+validation of the shared settings, the RANSAC check of the correspondences (`ransac.py`),
+the failure results, and the tail: coarse-to-fine ICP of the observation onto the reference,
+inversion to `T_map_ref`, rounding.
+
+Direction: internally the *observed* cloud is aligned onto the *reference* (every observed
+point has a true counterpart on a complete model, while most of the model has none in a
+partial observation); the result is inverted, so `register(reference, observed)` returns
+`T_map_ref` like every registrar. Arguments are always reference first.
+
+Storage: a registrar never opens a file. Its reference preprocessing may be kept in a
+`store` (`cache.DiskCache`, or anything with `get`/`put`) that the caller injects
+(`config.build_registrars` makes one from `cache_dir`); without one it is kept in memory only.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import points_digest
+from .base import RegistrationResult
+from .icp import refine_icp
+from .ransac import ransac as run_ransac
+
+
+@dataclass
+class Correspondences:
+    """What a registrar's matching step hands to RANSAC."""
+
+    observed: np.ndarray       # (N, 3) observed points the pairs index
+    reference: object          # (M, 3) reference points, or a prepared `ransac.Target`
+    pairs: np.ndarray          # (K, 2) [observed index, reference index]
+    max_iteration: int         # RANSAC iterations for this set
+    info: dict = field(default_factory=dict)
+
+
+class CorrespondenceRegistrar:
+    """Base of the registrars: `_correspondences(reference, observed, seed)` returns a
+    `Correspondences`, or a string saying why there are none (a failed result)."""
+
+    name = ""
+
+    def _init_shared(self, voxel_size, ransac_distance_factor, ransac_max_iteration, ransac_confidence,
+                     edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store) -> None:
+        if isinstance(voxel_size, (list, tuple)):
+            raise TypeError(f"{type(self).__name__} takes one voxel_size; build one registrar per voxel size")
+        if voxel_size <= 0:
+            raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        if not 0 < ransac_confidence < 1:
+            raise ValueError("ransac_confidence must be in (0, 1): 1.0 disables RANSAC's early stop")
+        self.voxel_size = float(voxel_size)
+        self.ransac_distance_factor = float(ransac_distance_factor)
+        self.ransac_max_iteration = int(ransac_max_iteration)
+        self.ransac_confidence = float(ransac_confidence)
+        self.edge_length_threshold = float(edge_length_threshold)
+        self.icp_fine_voxel = min(float(icp_fine_voxel), self.voxel_size)
+        self.icp_max_iteration = int(icp_max_iteration)
+        self.min_points = int(min_points)
+        self.store = store
+        self._cache: dict[str, dict] = {}
+
+    def with_voxel_size(self, voxel_size: float):
+        """The same registrar at another voxel; in-memory caches are shared (keyed by voxel)."""
+        clone = object.__new__(type(self))
+        clone.__dict__.update(self.__dict__)
+        clone.voxel_size = float(voxel_size)
+        clone.icp_fine_voxel = min(self.icp_fine_voxel, float(voxel_size))
+        return clone
+
+    def __getstate__(self):
+        """Pickled (for worker processes) without the in-memory caches."""
+        return {**self.__dict__, "_cache": {}}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(voxel_size={self.voxel_size})"
+
+    # -- hooks ----------------------------------------------------------------------
+    def _correspondences(self, reference: np.ndarray, observed: np.ndarray, seed: int) -> Correspondences | str:
+        raise NotImplementedError
+
+    def _entry(self, reference: np.ndarray) -> dict | None:
+        """This reference's in-memory cache entry (None: nothing is cached)."""
+        return self._cache.setdefault(points_digest(reference), {})
+
+    def _icp(self, reference: np.ndarray, observed: np.ndarray, T_ref_obs: np.ndarray):
+        """Coarse-to-fine ICP of the observation onto the reference: (T_ref_obs, o3d result)."""
+        return refine_icp(reference, observed, T_ref_obs, self.voxel_size, self.icp_fine_voxel,
+                          self.icp_max_iteration, reference_cache=self._entry(reference), store=self.store)
+
+    # -- the shared flow --------------------------------------------------------------
+    def failure(self, reason: str, t0: float) -> RegistrationResult:
+        return RegistrationResult(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0,
+                                  self.name, self.voxel_size, {"reason": reason})
+
+    def too_few_points(self) -> str:
+        return f"fewer than {self.min_points} points at voxel {self.voxel_size:g} m"
+
+    def register(self, reference: np.ndarray, observed: np.ndarray, *, init: np.ndarray | None = None,
+                 seed: int = 0) -> RegistrationResult:
+        """Align `reference` to `observed`; `.transformation` is T_map_ref. With `init`
+        (a T_map_ref guess) only the ICP tail runs."""
+        t0 = time.perf_counter()
+        if init is None:
+            found = self._correspondences(reference, observed, seed)
+            if isinstance(found, str):
+                return self.failure(found, t0)
+            ransac = run_ransac(found.observed, found.reference, found.pairs,
+                                self.ransac_distance_factor * self.voxel_size, seed,
+                                max_iteration=found.max_iteration, confidence=self.ransac_confidence,
+                                edge_similarity=self.edge_length_threshold)
+            T_ref_obs = np.asarray(ransac.transformation)
+            info = {"ransac_fitness": float(ransac.fitness), **found.info}
+        else:
+            T_ref_obs = np.linalg.inv(np.asarray(init, dtype=np.float64))
+            info = {"ransac_fitness": float("nan")}
+        T_ref_obs, icp = self._icp(reference, observed, T_ref_obs)
+        fitness = float(icp.fitness) if icp is not None else 0.0
+        rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
+        # Open3D's OpenMP reductions differ run to run in the last bit (~1e-16); rounding
+        # to 1e-10 makes reruns of one config bit-identical without any loss that matters.
+        T_map_ref = np.round(np.linalg.inv(T_ref_obs), 10)
+        return RegistrationResult(T_map_ref, fitness, rmse, icp is not None and fitness > 0,
+                                  time.perf_counter() - t0, self.name, self.voxel_size, info)
