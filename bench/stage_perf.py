@@ -69,9 +69,10 @@ def child(work: Path, overrides: list[str]) -> dict:
     import open3d as o3d
     from hydra import compose, initialize_config_module
 
-    from conceptgraphs_refobj.config import build_stage, load_stage_library
-    from conceptgraphs_refobj.evaluate import evaluate_map
-    from conceptgraphs_refobj.io.mapfile import apply_report, load_map, save_map
+    from conceptgraphs_refobj.config import load_stage_library
+    from conceptgraphs_refobj.eval.maps import evaluate_map
+    from conceptgraphs_refobj.io.mapfile import load_map, save_map
+    from conceptgraphs_refobj.session import RefineSession
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
@@ -80,16 +81,16 @@ def child(work: Path, overrides: list[str]) -> dict:
     t0 = time.perf_counter()
     library = load_stage_library(cfg, work / "refs")
     t_lib = time.perf_counter() - t0
-    stage = build_stage(cfg)
-    stage.embedder.embed_texts(["warm-up"])              # model load is not the stage's cost
+    session = RefineSession.from_config(cfg, library=library)
+    session.stage.embedder.embed_texts(["warm-up"])      # model load is not the stage's cost
     objects = mapfile.scene_objects()
     t0 = time.perf_counter()
-    report = stage.run(objects, library, map_voxel=mapfile.voxel_size(0.02))
+    refined, report = session.refine_map(mapfile)
     t_stage = time.perf_counter() - t0
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024.0  # workers are children
     with tempfile.TemporaryDirectory() as tmp:
-        out = save_map(apply_report(mapfile, report), Path(tmp) / "refined.pkl.gz")
+        out = save_map(refined, Path(tmp) / "refined.pkl.gz")
         after = evaluate_map(out, work / "gt.npz")
     pairs = len([d for d in report.decisions if d.attempts])
     return {"stage_s": t_stage, "library_s": t_lib, "pairs": pairs, "attempts": report.n_attempts,
@@ -106,7 +107,7 @@ def run_child(work: Path, overrides: list[str]) -> dict:
 
 
 def baseline(work: Path) -> dict:
-    from conceptgraphs_refobj.evaluate import evaluate_map
+    from conceptgraphs_refobj.eval.maps import evaluate_map
 
     m = evaluate_map(work / "map.pkl.gz", work / "gt.npz")
     return {"giou": m["giou"], "miou": m["miou"]}

@@ -1,11 +1,12 @@
 """`python -m conceptgraphs_refobj.experiment [-m] scene=... stride=... method=...`: one cell of the grid.
 
-Each job runs four cached stages; a stage reruns only when its inputs or settings change:
+Each job runs five cached stages; a stage reruns only when its inputs or settings change:
 
     scene    <work>/scenes/<scene>-seed<s>-f<frames>-x<scale>/    (synthetic scenes: rendered once)
     map      <work>/maps/<scene>_s<stride>_<key>.pkl.gz            (the embedded mapper)
     refine   <work>/refined/<scene>_s<stride>_<method>_<key>.pkl.gz (+ .json: the stage's record)
-    metrics  <work>/metrics/<refined name>_v<eval voxel>.json
+    metrics  <work>/metrics/<refined name>_v<eval voxel>_<key>.json
+    checks   <work>/checks/<refined name>_<key>.json    (every placement against the scene's truth)
 
 Keys are hashes of everything the stage depends on (the upstream stage's key and this
 stage's resolved settings), so two methods with the same settings share outputs and a
@@ -93,8 +94,8 @@ def map_stage(cfg: DictConfig, work: Path, scene: Path, scene_key: str) -> tuple
 def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs: Path,
                  scene: Path | None = None) -> tuple[Path, str, dict]:
     """`scene`: the rendered sequence; its frames give the free-space check (adaptive rules)."""
-    from .config import build_stage, load_stage_library
-    from .io.mapfile import apply_report, load_map, save_map
+    from .io.mapfile import load_map, save_map
+    from .session import RefineSession
 
     node = cfg.refine
     if not node.get("enabled", True):
@@ -108,20 +109,14 @@ def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs
     if out.exists() and meta.exists():
         return out, key, json.loads(meta.read_text())
     mapfile = load_map(map_path)
-    library = load_stage_library(node, refs)
+    session = RefineSession.from_config(node, refs)
     t0 = time.perf_counter()
-    views = None
-    if scene is not None and node.get("strategy", {}).get("acceptance", "adaptive") == "adaptive":
-        from .context import Views
-        from .io.sequence import load_sequence
-
-        views = Views.from_sequence(load_sequence(scene))
-    report = build_stage(node).run(mapfile.scene_objects(), library, map_voxel=mapfile.voxel_size(0.02), views=views)
+    refined, report = session.refine_map(mapfile, views=session.views(scene))
     info = {"refine_s": time.perf_counter() - t0, "placed": len(report.placements), "attempts": report.n_attempts,
             "pairs": len(report.decisions), "rule": report.rule,
             "placements": [{k: p[k] for k in ("object_index", "ref_id", "fitness", "registrar", "voxel_size")}
                            for p in report.refobj_record()["placements"]]}
-    save_map(apply_report(mapfile, report), out)
+    save_map(refined, out)
     _write_json(meta, info)
     return out, key, info
 
@@ -149,12 +144,14 @@ def _wrong_placements(pred: Path, map_path: Path, refs: Path, gt: Path) -> list[
 
 
 def _folder_digest(path: Path) -> str:
-    """Cheap fingerprint of a sequence or GT folder: every file's name, size and mtime."""
+    """Cheap fingerprint of a sequence or GT folder: every file's name, size and mtime (not the
+    pipeline outputs under `exps/`, nor the reference library under `refs/`, which has its own
+    content digest and does not change the map)."""
     if path.is_file():
         st = path.stat()
         return digest(path.name, st.st_size, st.st_mtime_ns)
     rows = [(str(p.relative_to(path)), p.stat().st_size, p.stat().st_mtime_ns)
-            for p in sorted(path.rglob("*")) if p.is_file() and "exps" not in p.relative_to(path).parts]
+            for p in sorted(path.rglob("*")) if p.is_file() and not {"exps", "refs"} & set(p.relative_to(path).parts)]
     return digest(rows)
 
 
@@ -169,7 +166,7 @@ def _library_digest(refs: Path) -> str:
 
 
 def metrics_stage(cfg: DictConfig, work: Path, pred: Path, gt: Path) -> dict:
-    from .evaluate import evaluate_map
+    from .eval.maps import evaluate_map
 
     stem = pred.name[:-len(".pkl.gz")] if pred.name.endswith(".pkl.gz") else pred.stem
     key = digest("metrics", str(pred), str(gt), _folder_digest(gt), float(cfg.eval_voxel))
@@ -179,6 +176,18 @@ def metrics_stage(cfg: DictConfig, work: Path, pred: Path, gt: Path) -> dict:
     m = evaluate_map(pred, gt, voxel_size=float(cfg.eval_voxel))
     _write_json(out, m)
     return m
+
+
+def checks_stage(work: Path, pred: Path, map_path: Path, refs: Path, gt: Path) -> list[str]:
+    """`_wrong_placements`, cached like the metrics (keyed by the prediction, the truth and the library)."""
+    stem = pred.name[:-len(".pkl.gz")] if pred.name.endswith(".pkl.gz") else pred.stem
+    key = digest("checks", str(pred), pred.stat().st_mtime_ns, str(map_path), _folder_digest(gt), _library_digest(refs))
+    out = work / "checks" / f"{stem}_{key}.json"
+    if out.exists():
+        return json.loads(out.read_text())["wrong"]
+    wrong = _wrong_placements(pred, map_path, refs, gt)
+    _write_json(out, {"wrong": wrong})
+    return wrong
 
 
 def run_job(cfg: DictConfig) -> dict:
@@ -194,7 +203,7 @@ def run_job(cfg: DictConfig) -> dict:
     map_path, map_key, map_info = map_stage(cfg, work, scene, scene_key)
     pred, pred_key, ref_info = refine_stage(cfg, work, map_path, map_key, refs, scene)
     m = metrics_stage(cfg, work, pred, gt)
-    wrong = _wrong_placements(pred, map_path, refs, gt) if ref_info.get("placed") else []
+    wrong = checks_stage(work, pred, map_path, refs, gt) if ref_info.get("placed") else []
     row = {"scene": Path(str(cfg.scene)).name, "stride": int(cfg.stride), "method": str(cfg.method_name),
            "miou": m["miou"], "giou": m["giou"], "unmatched": m["unmatched"], "orphans": m["orphans"],
            "n_gt": m.get("n_gt"), "n_pred": m.get("n_pred"), "placed": ref_info.get("placed", 0),

@@ -102,11 +102,13 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     """Map the sequence, refine (when configured), consolidate captions, save; see the module doc."""
     import open3d as o3d
 
-    from .config import build_stage, load_stage_library, stage_node
-    from .io.mapfile import MapFile, apply_report, save_map
+    from .config import stage_node
+    from .io.mapfile import MapFile, save_map
     from .io.objjson import write_obj_json
     from .io.replica import load_replica_sequence
     from .mapping.mapper import Mapper, MapperConfig
+    from .session import RefineSession
+    from .synth.detector import SimulatedDetector
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     progress = bool(cfg.get("progress", True)) if progress is None else progress
@@ -129,7 +131,7 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
 
         embedder = SentenceEmbedder()
     t0 = time.perf_counter()
-    mapper = Mapper(seq, mcfg, embedder=embedder)
+    mapper = Mapper(seq, mcfg, segmenter=SimulatedDetector(seq, mcfg), embedder=embedder)
     mapper.run(progress=progress)
     data = mapper.to_map()
     data["cfg"].update(_saved_cfg(cfg))
@@ -141,18 +143,12 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
         t1 = time.perf_counter()
         shared = embedder if embedder is not None and str(node.embedder.get("_target_", "")).endswith(
             "SentenceEmbedder") else None                     # one text model in memory, not two
-        stage = build_stage(node, embedder=shared)
-        library = load_stage_library(node, _refs_dir(node, root))
-        views = None
-        if stage.verifier.mode == "adaptive":     # the frames just mapped tell which space is empty
-            from .context import Views
-
-            views = Views.from_sequence(seq)
-        report = stage.run(mapfile.scene_objects(), library, map_voxel=float(cfg.downsample_voxel_size),
-                           views=views)
+        session = RefineSession.from_config(node, _refs_dir(node, root), embedder=shared)
         before = mapfile
-        mapfile = apply_report(mapfile, report)
-        run.report, run.library = report, library
+        # the frames just mapped tell which space is empty (adaptive rules)
+        mapfile, report = session.refine_map(mapfile, views=session.views(seq),
+                                             map_voxel=float(cfg.downsample_voxel_size))
+        run.report, run.library = report, session.library
         run.timings["refine_s"] = time.perf_counter() - t1
         run.events.append("refine")
         _visualise(node, before, mapfile, report, exp_dir, run)

@@ -61,9 +61,10 @@ def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
 
-    from .config import build_stage, load_stage_library
-    from .io.mapfile import apply_report, load_map, save_map
+    from .config import load_stage_library
+    from .io.mapfile import load_map, save_map
     from .report import print_summary
+    from .session import RefineSession
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     map_path, refs_path, out_path = _path(cfg, "map"), _path(cfg, "refs"), _path(cfg, "out")
@@ -80,17 +81,9 @@ def run(cfg: DictConfig) -> dict:
         log.info("refine.enabled=false: writing the map unchanged")
         save_map(mapfile, out_path)
         return {}
-    stage = build_stage(cfg)
-    voxel = mapfile.voxel_size(float(cfg.get("fallback_voxel_size", 0.01)))
-    views = None
-    if cfg.get("dataset"):
-        from .context import Views
-        from .io.sequence import load_sequence
-
-        views = Views.from_sequence(load_sequence(_path(cfg, "dataset")))
-        log.info("free-space check against %d frames of %s", len(views), cfg.dataset)
-    report = stage.run(mapfile.scene_objects(), library, map_voxel=voxel, views=views)
-    refined = apply_report(mapfile, report)
+    session = RefineSession.from_config(cfg, library=library)
+    views = session.views(_path(cfg, "dataset") if cfg.get("dataset") else None)
+    refined, report = session.refine_map(mapfile, views=views)
     save_map(refined, out_path)
     print_summary(report, library)
     print(f"wrote {out_path}")

@@ -80,6 +80,7 @@ class StageHook:
 
     def record_into_obj_json(self, path: Path) -> None:
         from .io.atomic import atomic_write
+        from .io.objjson import reference_entry
 
         if self.report is None or not path.exists():
             return
@@ -89,10 +90,7 @@ class StageHook:
             if key not in entries:
                 log.warning("%s has no entry %s for refined object %d", path, key, d.object_index)
                 continue
-            rec = d.record()
-            entries[key]["reference"] = {"id": rec["ref_id"], "label": rec["ref_label"],
-                                         "description": rec["description"], "affordances": rec["affordances"],
-                                         "T_map_ref": rec["T_map_ref"], "fitness": rec["fitness"]}
+            entries[key]["reference"] = reference_entry(d.record())
         with atomic_write(path, "w") as fh:
             json.dump(entries, fh, indent=2)
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..domain import SceneObject  # noqa: F401  (built here, defined with the other domain types)
 from ..errors import InputError, UnsafeMapError
 from .atomic import atomic_write
 from .safe_pickle import safe_loads
@@ -33,22 +34,6 @@ log = logging.getLogger(__name__)
 PICKLE_PROTOCOL = 4
 # background classes: a placed model may touch them without that counting as a collision
 from ..vocab import BACKGROUND_CLASSES as SUPPORT_CLASSES  # noqa: E402
-
-
-@dataclass
-class SceneObject:
-    """Read-only view of one map object, as the stage needs it."""
-
-    index: int
-    object_id: str
-    class_name: str
-    captions: list[str]
-    points: np.ndarray
-    colors: np.ndarray | None
-    clip_ft: np.ndarray | None
-    is_background: bool = False
-    usable: bool = True
-    skip_reason: str = ""
 
 
 @dataclass
@@ -364,18 +349,14 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
 
     Per refined object: `pcd_np`, `pcd_color_np`, `bbox_np` (same box kind as
     before: AABB stays AABB) and, when present, `n_points` change; no key is added,
-    so upstream's merge (which refuses unknown keys) keeps working. The map-level
+    so upstream's merge (which refuses unknown keys) keeps working. Absorbed fragments are
+    removed (edges remapped), split rests appended (`edits.py` gives the order). The map-level
     record `refobj` lists placements and rejections.
     """
+    from ..edits import append_rests, write_placements
+
     out = mapfile.copy()
-    for d in report.placements:
-        obj = out.objects[d.object_index]
-        pts_dtype = np.asarray(obj["pcd_np"]).dtype if np.asarray(obj["pcd_np"]).dtype.kind == "f" else np.float64
-        obj["pcd_np"] = np.asarray(d.points, dtype=pts_dtype)
-        old_cols = obj.get("pcd_color_np")
-        col_dtype = np.asarray(old_cols).dtype if old_cols is not None and np.asarray(old_cols).dtype.kind == "f" else np.float64
-        obj["pcd_color_np"] = np.clip(np.asarray(d.colors, dtype=col_dtype), 0.0, 1.0)
-        _refit(obj, d.points)
+    rests = write_placements(out.objects, report, _FILE_EDITOR)
     record = report.refobj_record()
     absorbed = {int(a["object_index"]): int(a["into"]) for a in record.get("absorbed", [])}
     if absorbed:
@@ -387,7 +368,7 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
             absorbed = {}
         else:
             _remove_absorbed(out, absorbed, record)
-    _append_rests(out, mapfile, report, record)
+    _record_rests(record, append_rests(out.data["objects"], rests), out, len(mapfile.objects))
     edges = out.data.get("edges")
     if report.placements and edges is not None and _edges_layout(edges) == "mapping":
         # ali-dev's edge mapping carries its own copy of the objects: it must show the refined ones
@@ -412,50 +393,53 @@ def _refit(obj: dict, points, add_box: bool = True) -> None:
         obj["n_points"] = n_points_value(obj["n_points"], len(points))
 
 
-def _append_rests(out: "MapFile", source: "MapFile", report, record: dict) -> None:
-    """The rest of every split segment becomes a new object at the end of the list: a copy of
-    the input object (its detections, features and class) holding only the rest's points. Its
-    `new_index` goes into the record's `splits`; `index_map` is written (identity when nothing was
-    absorbed) since objects were added."""
-    rests = {d.object_index: d for d in report.placements if d.rest_index is not None and len(d.rest_index)}
+class _FileEditor:
+    """How a serialised object's geometry is written (`edits.Editor`)."""
+
+    @staticmethod
+    def place(obj: dict, points, colors) -> None:
+        pts_dtype = np.asarray(obj["pcd_np"]).dtype if np.asarray(obj["pcd_np"]).dtype.kind == "f" else np.float64
+        obj["pcd_np"] = np.asarray(points, dtype=pts_dtype)
+        old_cols = obj.get("pcd_color_np")
+        col_dtype = np.asarray(old_cols).dtype if old_cols is not None and np.asarray(old_cols).dtype.kind == "f" else np.float64
+        obj["pcd_color_np"] = np.clip(np.asarray(colors, dtype=col_dtype), 0.0, 1.0)
+        _refit(obj, points)
+
+    @staticmethod
+    def cut(src: dict, index: np.ndarray) -> dict:
+        """A copy of everything but the geometry, which is cut from the source (same key order)."""
+        from ..edits import derived_id
+
+        new = {k: (v if k in _GEOMETRY else copy.deepcopy(v)) for k, v in src.items()}
+        pts = np.asarray(src["pcd_np"])[index]
+        new["pcd_np"] = pts
+        cols = src.get("pcd_color_np")
+        if cols is not None:
+            new["pcd_color_np"] = np.asarray(cols)[index]      # lengths agree: checked at load
+        _refit(new, pts, add_box=False)
+        if "id" in new:
+            new["id"] = derived_id(src["id"], "rest")
+        return new
+
+
+_FILE_EDITOR = _FileEditor()
+
+
+def _record_rests(record: dict, new_index: dict[int, int], out: "MapFile", n_source: int) -> None:
+    """Every split entry gets its rest's `new_index` (None: no rest) and id; `index_map` is
+    written (identity when nothing was absorbed) since objects were added."""
     splits = record.get("splits", [])
     if not splits:
         return
     for entry in splits:
-        d = rests.get(int(entry["object_index"]))
-        entry["new_index"] = None
-        if d is None:
-            continue
-        src = source.objects[d.object_index]
-        idx = np.asarray(d.rest_index, dtype=np.int64)
-        # a copy of everything but the geometry, which is cut from the source (same key order)
-        new = {k: (v if k in _GEOMETRY else copy.deepcopy(v)) for k, v in src.items()}
-        pts = np.asarray(src["pcd_np"])[idx]
-        new["pcd_np"] = pts
-        cols = src.get("pcd_color_np")
-        if cols is not None:
-            new["pcd_color_np"] = np.asarray(cols)[idx]      # lengths agree: checked at load
-        _refit(new, pts, add_box=False)
-        if "id" in new:
-            new["id"] = _derived_id(src["id"], "rest")
-        entry["new_index"] = len(out.data["objects"])
-        entry["new_object_id"] = str(new.get("id", entry["new_index"]))
-        out.data["objects"].append(new)
+        k = new_index.get(int(entry["object_index"]))
+        entry["new_index"] = k
+        if k is not None:
+            entry["new_object_id"] = str(out.data["objects"][k].get("id", k))
     if "index_map" not in record:
-        record["index_map"] = list(range(len(source.objects)))
+        record["index_map"] = list(range(n_source))
         for p in record["placements"]:
             p["output_index"] = p["object_index"]
-
-
-def _derived_id(old, tag: str):
-    """A new object's id, derived deterministically from its source's (same type)."""
-    import uuid
-
-    if isinstance(old, uuid.UUID):
-        return uuid.uuid5(old, f"refobj-{tag}")
-    if isinstance(old, (int, np.integer)) and not isinstance(old, bool):
-        return old                        # integer counters are the host's to assign; kept
-    return f"{old}-{tag}"
 
 
 def placed_labels(record: dict, output: bool) -> dict[int, str]:

@@ -52,6 +52,13 @@ def _object_id(obj: dict, index: int):
     return index
 
 
+def reference_entry(placement: dict) -> dict:
+    """The `reference` entry of a refined object, from its placement record (`refobj.placements`)."""
+    return {"id": placement["ref_id"], "label": placement["ref_label"],
+            "description": placement.get("description", ""), "affordances": placement.get("affordances", []),
+            "T_map_ref": placement["T_map_ref"], "fitness": placement["fitness"]}
+
+
 def scene_graph_entries(objects: list[dict], refobj: dict | None = None) -> dict:
     placed = {int(p.get("output_index", p["object_index"])): p for p in (refobj or {}).get("placements", [])}
     out = {}
@@ -65,9 +72,7 @@ def scene_graph_entries(objects: list[dict], refobj: dict | None = None) -> dict
                  "bbox_extent": ext, "bbox_center": centre, "bbox_volume": vol}
         p = placed.get(i)
         if p is not None:
-            entry["reference"] = {"id": p["ref_id"], "label": p["ref_label"], "description": p.get("description", ""),
-                                  "affordances": p.get("affordances", []), "T_map_ref": p["T_map_ref"],
-                                  "fitness": p["fitness"]}
+            entry["reference"] = reference_entry(p)
         out[f"object_{i + 1}"] = entry
     return out
 
