@@ -3,10 +3,11 @@
     python -m conceptgraphs_refobj.eval.placements refined=REFINED.pkl.gz truth=truth.yaml \
         [map=INPUT.pkl.gz gt=GT]
 
-`truth.yaml` lists `placements` with `ref_id`, `T_map_ref` and either `object_index` (a map
-object: the embedded example) or `object_id` (a ground-truth instance: the rendered scenes;
-then `map` and `gt` tell which map object observed which instance, by majority of its
-points). Errors are symmetry-aware (`eval.poses.shape_symmetries`); a placement is **wrong**
+`truth.yaml` lists `placements` with `instance_id` (a ground-truth instance), `ref_id` and
+`T_map_ref` (`synth.direct.TRUTH_KEYS`), plus `object_index` when the map's objects are the
+scene's (the example and the workloads). Without `object_index` (the rendered scenes) `map`
+and `gt` tell which map object observed which instance, by majority of its points; truth files
+written before the schema was one name the instance `object_id`, which is read too. Errors are symmetry-aware (`eval.poses.shape_symmetries`); a placement is **wrong**
 beyond 5 degrees or 5 cm, or when it puts a reference on an object that is not an instance of
 it. Exit status 0; the table says how many placements are wrong.
 """
@@ -53,10 +54,11 @@ def check(record: dict, truth: list[dict], refs: dict, instances: dict[int, int]
             by_object.setdefault(int(t["object_index"]), []).append(t)
         elif instances is not None:
             for oi, inst in instances.items():
-                if inst == int(t["object_id"]):
+                if inst == int(t["instance_id"] if "instance_id" in t else t["object_id"]):
                     by_object.setdefault(oi, []).append(t)
         else:
-            raise ValueError("truth lists object_id entries: give the input map and the ground truth")
+            raise ValueError("truth lists instance_id entries without object_index: give the input map and the "
+                             "ground truth")
     syms: dict[str, list] = {}
     rows = []
     for p in record.get("placements", []):

@@ -19,17 +19,14 @@ map whose features come from another encoder.
 from __future__ import annotations
 
 import sys
-import uuid
 from pathlib import Path
 
 import numpy as np
 import trimesh
-import yaml
 
-from ..geometry import random_rotation, rigid, transform_points, voxel_downsample
-from ..io.atomic import atomic_write
-from ..io.mapfile import MapFile, save_map
+from ..geometry import rigid, transform_points, voxel_downsample
 from . import shapes
+from .direct import DirectMap
 from .partial import observe_partial, sample_mesh
 
 VOXEL = 0.02
@@ -61,40 +58,15 @@ REFS = {
 }
 
 
-def _uuid(rng) -> uuid.UUID:
-    return uuid.UUID(int=int(rng.integers(0, 2**63)) << 64 | int(rng.integers(0, 2**63)), version=4)
-
-
 def _clutter(kind: str) -> trimesh.Trimesh:
-    size = (0.22, 0.16, 0.05) if kind == "book" else (0.4, 0.3, 0.3)
-    m = trimesh.creation.box(extents=size)
-    m.apply_translation((0, 0, size[2] / 2))
-    m.visual.face_colors = np.tile([180, 60, 60, 255] if kind == "book" else [160, 130, 90, 255], (len(m.faces), 1))
-    return m
-
-
-def _serial(i, cls, cls_id, pts, cols, clip, rng, background=False) -> dict:
-    from ..geometry import box_corners
-
-    return {
-        "id": _uuid(rng), "class_name": cls, "class_id": [cls_id], "num_detections": int(rng.integers(3, 30)),
-        "n_points": int(len(pts)), "num_obj_in_class": 1, "curr_obj_num": i, "new_counter": 0,
-        "image_idx": [int(rng.integers(0, 200))], "mask_idx": [0], "color_path": [f"results/frame{i:06d}.jpg"],
-        "mask": [], "xyxy": [], "conf": [float(rng.uniform(0.3, 0.9))], "captions": [f"a {cls}"],
-        "inst_color": rng.uniform(0, 1, 3), "is_background": background,
-        "pcd_np": pts.astype(np.float64), "pcd_color_np": cols.astype(np.float64),
-        "bbox_np": box_corners(pts, axis_aligned=True), "clip_ft": clip.astype(np.float32),
-    }
+    if kind == "book":
+        return shapes.clutter("book", (0.22, 0.16, 0.05), (180, 60, 60))
+    return shapes.clutter("box", (0.4, 0.3, 0.3), (160, 130, 90))
 
 
 def build_example(out: str | Path, seed: int = 0) -> Path:
-    out = Path(out)
     rng = np.random.default_rng(seed)
-    (out / "refs" / "models").mkdir(parents=True, exist_ok=True)
-    class_names = sorted({c for c, *_ in LAYOUT} | {"floor"})
-    class_ids = {c: k for k, c in enumerate(class_names)}
-    clip_by_class = {c: (v := rng.normal(size=1024)) / np.linalg.norm(v) for c in class_names}
-    objects, truth, gt_pts, gt_inst, gt_lab = [], [], [], [], []
+    built = DirectMap({c for c, *_ in LAYOUT} | {"floor"}, rng, VOXEL)
     ref_models = {}
     for i, (cls, kind, variant, ref_id, x, y, yaw) in enumerate(LAYOUT):
         mesh = shapes.build(kind, **variant) if kind else _clutter(cls)
@@ -107,49 +79,12 @@ def build_example(out: str | Path, seed: int = 0) -> Path:
         view = transform_points(T_MAP_ROOM, CAMERA[None])[0] - centre
         obs, obs_cols = observe_partial(world, cols, rng, keep_fraction=0.5, noise=0.005, voxel=VOXEL,
                                         direction=view)
-        objects.append(_serial(i, cls, class_ids[cls], obs, obs_cols, clip_by_class[cls], rng))
-        gp, _ = voxel_downsample(world, 0.01)
-        gt_pts.append(gp)
-        gt_inst.append(np.full(len(gp), i))
-        gt_lab += [cls] * len(gp)
-        if ref_id:
-            truth.append({"object_index": i, "ref_id": ref_id, "T_map_model": T.tolist()})
+        built.add(cls, obs, obs_cols, gt_points=voxel_downsample(world, 0.01)[0], ref_id=ref_id, T_map_model=T)
     fx, fy = np.meshgrid(np.arange(-2.6, 2.6, VOXEL), np.arange(-1.8, 1.8, VOXEL))
     floor = transform_points(T_MAP_ROOM, np.c_[fx.ravel(), fy.ravel(), rng.normal(0, 0.003, fx.size)])
-    objects.append(_serial(len(objects), "floor", class_ids["floor"], floor, np.full((len(floor), 3), 0.6),
-                           clip_by_class["floor"], rng, background=True))
-    # references: centred and randomly rotated, as the paper prepares them
-    manifest = []
-    for ref_id, spec in REFS.items():
-        mesh = ref_models[ref_id].copy()
-        R = random_rotation(rng)
-        c = mesh.bounding_box.centroid
-        T_ref_model = rigid(R, -R @ c)
-        mesh.apply_transform(T_ref_model)
-        rel = f"models/{ref_id}{spec['ext']}"
-        mesh.export(out / "refs" / rel)
-        manifest.append({"id": ref_id, "label": spec["label"], "file": rel,
-                         "description": spec["description"], "affordances": spec["affordances"],
-                         "up": [round(float(v), 6) for v in R[:, 2]]})
-        for t in truth:
-            if t["ref_id"] == ref_id:
-                t["T_map_ref"] = (np.asarray(t["T_map_model"]) @ np.linalg.inv(T_ref_model)).tolist()
-    with atomic_write(out / "refs" / "refs.yaml", "w") as fh:
-        yaml.safe_dump({"references": manifest}, fh, sort_keys=False)
-    with atomic_write(out / "truth.yaml", "w") as fh:
-        yaml.safe_dump({"placements": truth}, fh, sort_keys=False)
-    data = {
-        "objects": objects,
-        "cfg": {"downsample_voxel_size": VOXEL, "dbscan_eps": 0.1, "dataset": "synthetic example", "seed": seed},
-        "class_names": class_names,
-        "class_colors": {str(k): rng.uniform(0, 1, 3).tolist() for k in range(len(class_names))},
-        "edges": None,
-    }
-    save_map(MapFile(data, "ali-dev"), out / "map.pkl.gz")
-    with atomic_write(out / "gt.npz", "wb") as fh:
-        np.savez_compressed(fh, points=np.concatenate(gt_pts), instance=np.concatenate(gt_inst),
-                            labels=np.array(gt_lab))
-    return out
+    built.add("floor", floor, np.full((len(floor), 3), 0.6), background=True)
+    return built.write(out, [(rid, ref_models[rid], spec) for rid, spec in REFS.items()],
+                       {"dbscan_eps": 0.1, "dataset": "synthetic example", "seed": seed})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..domain import Camera
 from ..geometry import random_rotation, rigid
 from ..io.atomic import atomic_write
-from .render import Camera, Renderer
+from .direct import write_truth
+from .render import Renderer
 from .scene import Scene, build_scene, semantic_mesh, write_replica_scene_files
 
 
@@ -72,11 +74,10 @@ def extract_references(scene: Scene, out: Path, classes=(), seed: int = 0, ids=(
         A = np.asarray(first.mesh.vertices)
         B = np.asarray(inst.mesh.vertices)
         T_inst_first = _rigid_from_points(A, B)
-        truth.append({"object_id": inst.id, "ref_id": inst.model, "T_map_ref": (T_inst_first @ T_room_first).tolist()})
+        truth.append({"instance_id": inst.id, "ref_id": inst.model, "T_map_ref": (T_inst_first @ T_room_first).tolist()})
     with atomic_write(out / "refs.yaml", "w") as fh:
         yaml.safe_dump({"references": manifest}, fh, sort_keys=False)
-    with atomic_write(out / "truth.yaml", "w") as fh:
-        yaml.safe_dump({"placements": truth}, fh, sort_keys=False)
+    write_truth(out / "truth.yaml", truth)
     return truth
 
 

@@ -73,22 +73,13 @@ def _place(mesh: trimesh.Trimesh, x: float, y: float, yaw_deg: float, z: float =
 
 def _clutter(kind: str, rng) -> trimesh.Trimesh:
     if kind == "book":
-        return _colored_box((0.22, 0.16, 0.04), (0, 0, 0.02), (170, 50, 50))
+        return shapes.clutter("book", (0.22, 0.16, 0.04), (170, 50, 50))
     if kind == "cup":
-        m = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=12)
-        m.apply_translation((0, 0, 0.05))
-        m.visual.face_colors = np.tile([240, 240, 240, 255], (len(m.faces), 1))
-        return m
+        return shapes.clutter("cup", (0.04, 0.1), (240, 240, 240), sections=12)
     if kind == "plant":
-        pot = trimesh.creation.cylinder(radius=0.12, height=0.25, sections=12)
-        pot.apply_translation((0, 0, 0.125))
-        pot.visual.face_colors = np.tile([150, 80, 40, 255], (len(pot.faces), 1))
-        leaves = trimesh.creation.icosphere(subdivisions=1, radius=0.25)
-        leaves.apply_translation((0, 0, 0.5))
-        leaves.visual.face_colors = np.tile([40, 140, 50, 255], (len(leaves.faces), 1))
-        return trimesh.util.concatenate([pot, leaves])
+        return shapes.clutter("plant", (0.12, 0.25), (150, 80, 40), sections=12)
     s = rng.uniform(0.25, 0.45)
-    return _colored_box((s, s * 0.8, s * 0.7), (0, 0, s * 0.35), (180, 150, 100))
+    return shapes.clutter("box", (s, s * 0.8, s * 0.7), (180, 150, 100))
 
 
 def build_scene(name: str = "room0_like", seed: int = 0) -> Scene:

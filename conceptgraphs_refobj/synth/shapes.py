@@ -125,6 +125,33 @@ def desk(width=1.4, depth=0.7, height=0.74, color: Color = (160, 120, 80)):
     return _join(parts)
 
 
+def clutter(kind: str, size, color: Color, sections: int = 16) -> trimesh.Trimesh:
+    """A small object standing on z = 0: the clutter of every synthetic scene and map.
+
+    'box' / 'book': a box of extents `size`; 'cup': a cylinder, `size` = (radius, height),
+    `sections` around; 'ball': a sphere of radius `size` (an icosphere, 2 subdivisions);
+    'plant': a pot, `size` = (radius, height), `color` its colour, under green leaves (a ball
+    of the pot's height, `sections` around the pot). Callers draw the sizes and colours."""
+    if kind == "plant":
+        radius, height = size
+        pot = clutter("cup", (radius, height), color, sections)
+        leaves = trimesh.creation.icosphere(subdivisions=1, radius=height)
+        leaves.apply_translation((0, 0, 2 * height))
+        leaves.visual.face_colors = np.tile([40, 140, 50, 255], (len(leaves.faces), 1))
+        return trimesh.util.concatenate([pot, leaves])
+    if kind == "cup":
+        m = trimesh.creation.cylinder(radius=size[0], height=size[1], sections=sections)
+    elif kind == "ball":
+        m = trimesh.creation.icosphere(subdivisions=2, radius=size)
+    elif kind in ("box", "book"):
+        m = trimesh.creation.box(extents=size)
+    else:
+        raise KeyError(f"unknown clutter '{kind}'; known: ball, book, box, cup, plant")
+    m.apply_translation((0, 0, -m.bounds[0][2]))
+    m.visual.face_colors = np.tile([*color, 255], (len(m.faces), 1))
+    return m
+
+
 BUILDERS = {
     "chair": chair, "table": table, "sofa": sofa, "cabinet": cabinet, "shelf": shelf,
     "stool": stool, "lamp": lamp, "bed": bed, "desk": desk,
