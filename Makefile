@@ -15,8 +15,10 @@ install:
 	# compat mode puts the checkout on sys.path, so Hydra can find our hydra_plugins namespace package
 	$(PIP) install --config-settings editable_mode=compat -e '.[test,text]'
 
+# the whole suite, one worker process per core (a test file stays on one worker, so its
+# module fixtures are built once)
 test:
-	$(PYTHON) -m pytest -q
+	$(PYTHON) -m pytest -q -n auto --dist loadfile
 
 # the inner loop (about a minute): input handling, matching, repair, metrics, the stage's rules
 QUICK_TESTS = tests/test_cli.py tests/test_mapfile.py tests/test_hostile_input.py tests/test_fuzz.py \

@@ -40,6 +40,29 @@ def example_copy(example_dir, tmp_path) -> Path:
     return dst
 
 
+@pytest.fixture(scope="session")
+def refined_example(example_dir, tmp_path_factory):
+    """The refine job run once, in-process, on a copy of the example with the default config
+    (plus `obj_json=`): the tests that only read its outputs share this one run."""
+    import hashlib
+    from types import SimpleNamespace
+
+    from hydra import compose, initialize_config_module
+
+    from conceptgraphs_refobj.refine import run
+
+    ex = tmp_path_factory.mktemp("refined") / "ex"
+    shutil.copytree(example_dir, ex)
+    out, obj_json = ex / "out.pkl.gz", ex / "obj.json"
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        cfg = compose(config_name="refine_app", overrides=[f"map={ex / 'map.pkl.gz'}", f"refs={ex / 'refs'}",
+                                                             f"out={out}", "progress=false", f"obj_json={obj_json}"])
+    record = run(cfg)
+    sha = hashlib.sha256((ex / "map.pkl.gz").read_bytes()).hexdigest()
+    return SimpleNamespace(dir=ex, record=record, out=out, obj_json=obj_json, input_sha=sha,
+                           source_sha=hashlib.sha256((example_dir / "map.pkl.gz").read_bytes()).hexdigest())
+
+
 def write_map(path: Path, data: dict) -> Path:
     with gzip.open(path, "wb") as fh:
         pickle.dump(data, fh, protocol=4)

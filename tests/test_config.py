@@ -116,3 +116,33 @@ def test_verify_settings_are_checked():
         build_stage(compose_app(["+verify.fitness_threshold=0.8"]))
     with pytest.raises(ConfigError, match="acceptance"):
         build_stage(compose_app(["strategy.acceptance=lenient"]))
+
+
+def test_predator_official_yaml_spells_the_registrars_official_recipe():
+    pytest.importorskip("torch")
+    from conceptgraphs_refobj.registration.predator.registrar import OFFICIAL_RECIPE, RECIPE_KEYS
+
+    cfg = compose_app(["registrar=predator_official"])
+    assert {k: cfg.registrar[k] for k in RECIPE_KEYS} == {k: OFFICIAL_RECIPE[k] for k in RECIPE_KEYS}
+
+
+def test_configured_paths_are_resolved_in_config_and_stores_injected(tmp_path, monkeypatch):
+    """Relative weights and cache_dir are taken from where the command runs; the registrars and
+    the scorer share one DiskCache object per folder and never see the path themselves."""
+    pytest.importorskip("torch")
+    import shutil
+
+    from conceptgraphs_refobj.config import build_scorer
+    from conceptgraphs_refobj.registration.cache import DiskCache
+    from conceptgraphs_refobj.registration.predator.registrar import SHIPPED_WEIGHTS
+
+    shutil.copy(SHIPPED_WEIGHTS, tmp_path / "w.pt")
+    monkeypatch.chdir(tmp_path)
+    cfg = compose_app(["registrar=combined", "registrar.predator.weights=w.pt", "cache_dir=feats"])
+    regs = build_registrars(cfg)
+    fpfh, pred = regs[0], regs[-1]
+    assert isinstance(pred, PredatorRegistrar) and pred.weights == tmp_path / "w.pt"
+    for r in (fpfh, pred, build_scorer(cfg)):
+        assert isinstance(r.store, DiskCache) and r.store.root == tmp_path / "feats"
+        assert not hasattr(r, "cache_dir")
+    assert build_registrars(compose_app())[0].store is None          # no cache_dir: memory only

@@ -14,13 +14,12 @@ import pytest
 from conceptgraphs_refobj.errors import InputError
 from conceptgraphs_refobj.evaluate import evaluate_map
 from conceptgraphs_refobj.io.gt import load_gt
-from test_refine_job import job
 
 
-def test_refinement_raises_the_papers_metrics(example_copy):
-    _, refined = job(example_copy)
-    base = evaluate_map(example_copy / "map.pkl.gz", example_copy / "gt.npz")
-    ref = evaluate_map(refined, example_copy / "gt.npz")
+def test_refinement_raises_the_papers_metrics(refined_example):
+    ex = refined_example.dir
+    base = evaluate_map(ex / "map.pkl.gz", ex / "gt.npz")
+    ref = evaluate_map(refined_example.out, ex / "gt.npz")
     assert {"miou", "giou", "unmatched", "orphans", "per_object"} <= set(ref)
     assert ref["giou"] > base["giou"] + 0.1 and ref["miou"] > base["miou"] + 0.1
     rows = {r["gt_instance"]: r for r in ref["per_object"]}

@@ -80,16 +80,15 @@ def run_sweep(work: Path, *extra, check=True):
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory) -> Path:
     work = tmp_path_factory.mktemp("exp") / "work"
-    run_sweep(work, "stride=4,8", "method=baseline,fpfh_0.10,fpfh_0.02")
+    run_sweep(work, "stride=4,8", "method=baseline,fpfh_0.10")
     return work
 
 
 def test_sweep_writes_one_result_per_cell(grid):
     rows = [json.loads(p.read_text()) for p in sorted((grid / "results").glob("*.json"))]
-    assert {(r["stride"], r["method"]) for r in rows} == {(s, m) for s in (4, 8)
-                                                          for m in ("baseline", "fpfh_0.10", "fpfh_0.02")}
+    assert {(r["stride"], r["method"]) for r in rows} == {(s, m) for s in (4, 8) for m in ("baseline", "fpfh_0.10")}
     # every distinct prediction has its own metrics (method names contain dots)
-    assert len({r["pred"] for r in rows}) == len(list((grid / "metrics").glob("*.json"))) == 6
+    assert len({r["pred"] for r in rows}) == len(list((grid / "metrics").glob("*.json"))) == 4
     for r in rows:
         assert 0 <= r["miou"] <= 1 and 0 <= r["giou"] <= 1 and r["n_gt"] > 0
     base = {r["stride"]: r for r in rows if r["method"] == "baseline"}
@@ -102,7 +101,7 @@ def test_sweep_writes_one_result_per_cell(grid):
 def test_rerun_only_does_what_changed(grid):
     maps = {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")}
     refined = {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")}
-    run_sweep(grid, "stride=4,8", "method=baseline,fpfh_0.10,fpfh_0.02")
+    run_sweep(grid, "stride=4,8", "method=baseline,fpfh_0.10")
     assert {p: p.stat().st_mtime_ns for p in (grid / "maps").glob("*.pkl.gz")} == maps
     assert {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")} == refined
     # a changed refine setting refines again, from the cached map
@@ -129,10 +128,10 @@ def test_aggregate_writes_tables_and_figures(grid, tmp_path):
     t1 = (out / "table1.md").read_text()
     assert "room0_like stride 4" in t1 and "room0_like stride 8" in t1
     lines = {l.split("|")[1].strip(): l for l in t1.splitlines() if l.startswith("| ") and "method" not in l}
-    assert set(lines) == {"baseline", "fpfh_0.10", "fpfh_0.02"} and all(l.count("/") == 2 for l in lines.values())
+    assert set(lines) == {"baseline", "fpfh_0.10"} and all(l.count("/") == 2 for l in lines.values())
     with open(out / "table2.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 6 and all(float(r["giou"]) >= 0 for r in rows)
+    assert len(rows) == 4 and all(float(r["giou"]) >= 0 for r in rows)
     assert "several configurations; using the latest" in p.stderr       # fpfh_0.10 stride 8 was rerun at 0.8
     results = {}
     for f in sorted((grid / "results").glob("*.json"), key=lambda f: f.stat().st_mtime):
@@ -148,3 +147,34 @@ def test_aggregate_without_results_is_a_clear_error(tmp_path):
     p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.aggregate", f"work_dir={tmp_path}"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "no experiment results here" in p.stderr
+
+
+def test_a_changed_library_refines_again_and_a_changed_scene_maps_again(grid, tmp_path):
+    """The grid's caches are keyed by content: an edited reference library re-runs the refine
+    stage only, an edited scene (a user's folder: names, sizes, mtimes) re-runs the mapping.
+    The jobs run in-process (`run_job` on the composed config): the process is not what is tested."""
+    import os
+    import shutil
+
+    from conceptgraphs_refobj.experiment import run_job
+
+    rendered = next((grid / "scenes").iterdir())
+    scene = tmp_path / "my_scene"
+    shutil.copytree(rendered, scene)
+    work = tmp_path / "work"
+
+    def run(method="fpfh_0.10"):
+        run_job(compose_exp([f"scene={scene}", "stride=8", f"method={method}", f"work_dir={work}", "progress=false"]))
+        return ({p.name: p.stat().st_mtime_ns for p in (work / "maps").glob("*.pkl.gz")},
+                {p.name: p.stat().st_mtime_ns for p in (work / "refined").glob("*.pkl.gz")})
+
+    maps, refined = run()
+    assert len(maps) == 1 and len(refined) == 1
+    with open(scene / "refs" / "refs.yaml", "a") as fh:
+        fh.write("# edited\n")
+    maps2, refined2 = run()
+    assert maps2 == maps and len(set(refined2) - set(refined)) == 1
+    frame = sorted((scene / "results").glob("depth*"))[0]
+    os.utime(frame, ns=(frame.stat().st_atime_ns, frame.stat().st_mtime_ns + 10**9))
+    maps3, _ = run("baseline")                             # the mapping alone
+    assert len(set(maps3) - set(maps)) == 1

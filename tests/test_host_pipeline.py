@@ -3,8 +3,8 @@
 Embedded pipeline (no upstream installed): phases in the host's order, the stage exactly once
 between fusion and captioning, outputs named as upstream names them and carrying the
 refinement, and `refine=off` byte-identical to a run without the stage. Upstream path: the
-hooks on a stand-in module that calls what upstream's `main()` calls (upstream itself needs
-Python 3.10 and cannot run here).
+hooks on a stand-in module that calls what upstream's `main()` calls (the real upstream module
+is driven by tests/test_upstream_real.py where its snapshots exist).
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def test_missing_dataset_is_a_clear_error(tmp_path):
 def test_card_command_runs_embedded_when_upstream_is_absent(scene_root):
     env = dict(os.environ, CONCEPTGRAPHS_REFOBJ_HOST="auto")
     p = subprocess.run([sys.executable, "-m", "conceptgraphs.slam.rerun_realtime_mapping", "+refine=on",
-                        f"dataset_root={scene_root}", *SMALL, "exp_suffix=cli", "refine.progress=false",
+                        f"dataset_root={scene_root}", *SMALL, "stride=24", "exp_suffix=cli", "refine.progress=false",
                         "refine.render_png=true", f"hydra.run.dir={scene_root}/hydra"],
                        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -194,19 +194,10 @@ def test_upstream_hooks_without_refine_change_nothing(standin, example_dir, tmp_
         np.testing.assert_array_equal(a["pcd_np"], b["pcd_np"])
 
 
-def test_card_command_picks_upstream_when_importable(example_dir, tmp_path):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(STANDIN), os.environ.get("PYTHONPATH", "")]))
-    p = subprocess.run([sys.executable, "-m", "conceptgraphs.slam.rerun_realtime_mapping", "+refine=on",
-                        f"input_map={example_dir / 'map.pkl.gz'}", f"exp_out_path={tmp_path}",
-                        f"refine.refs={example_dir / 'refs'}", "refine.progress=false",
-                        f"hydra.run.dir={tmp_path}/hydra"],
-                       capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
-    assert p.returncode == 0, p.stderr[-3000:]
-    saved = _load(tmp_path / "pcd_r_mapping.pkl.gz")
-    assert len(saved["refobj"]["placements"]) == 4
-
-
-def test_multirun_sweep_over_refine_parameters_against_the_host_config(example_dir, tmp_path):
+def test_card_command_picks_upstream_and_sweeps_refine_parameters(example_dir, tmp_path):
+    """With upstream importable (the stand-in on the path) the card's command runs upstream's
+    main() with the stage hooked in (its outputs, `pcd_r_mapping.pkl.gz`, carry the record), and
+    a Hydra multirun sweeps a refine parameter against the host's own config."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(STANDIN), os.environ.get("PYTHONPATH", "")]))
     p = subprocess.run([sys.executable, "-m", "conceptgraphs.slam.rerun_realtime_mapping", "-m", "+refine=on",
                         "refine.strategy.min_coverage=0.15,0.99", f"input_map={example_dir / 'map.pkl.gz'}",

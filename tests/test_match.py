@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conceptgraphs_refobj.errors import EmbeddingSpaceError
-from conceptgraphs_refobj.io.mapfile import SceneObject
-from conceptgraphs_refobj.io.references import Reference
+from conceptgraphs_refobj.domain import SceneObject
+from conceptgraphs_refobj.domain import Reference
 from conceptgraphs_refobj.match import Matcher
 from conceptgraphs_refobj.synth import shapes
 from conceptgraphs_refobj.synth.partial import sample_mesh
@@ -117,4 +117,48 @@ def test_auto_falls_back_to_geometry_when_the_map_has_no_text_or_features(embedd
     res = Matcher(feature="auto").match(objs, refs, embedder)
     assert res.rule == "none" and len(res.candidates) == 2
     objs[0].class_name = "chair"                            # one class name: text again
+    assert Matcher(feature="auto").match(objs, refs, embedder).rule == "text"
+
+
+class _ImageTextSpace:
+    """The text embedder declared multimodal in the map's feature space: map features made in
+    the embedder's own space, as the embedded mapper makes them from class names. No CLIP
+    weights exist offline; the matcher's CLIP rule (features, not names) is what is tested."""
+
+    multimodal = True
+    prompt = "{}"
+
+    def __init__(self, text, space):
+        self.text, self.space = text, space
+        self.dim = text.dim
+
+    def embed_texts(self, texts):
+        return self.text.embed_texts(texts)
+
+    def embed_labels(self, labels):
+        return self.text.embed_texts(labels)
+
+
+def test_clip_rule_matches_on_features_not_names(embedder):
+    matcher = Matcher(feature="clip")
+    space = _ImageTextSpace(embedder, matcher.map_feature_space)
+    refs = [_ref("c", "chair", "chair"), _ref("s", "couch", "sofa")]
+    rng = np.random.default_rng(0)
+
+    def feature(name):
+        v = embedder.embed_texts([name])[0] + rng.normal(scale=0.01, size=embedder.dim)
+        return (v / np.linalg.norm(v)).astype(np.float32)
+
+    objs = [_obj(0, "", "chair"), _obj(1, "table", "sofa"), _obj(2, "chair", "table"), _obj(3, "chair", "chair")]
+    for o, seen in zip(objs, ("chair", "sofa", "table", None)):
+        o.clip_ft = None if seen is None else feature(seen)
+    res = matcher.match(objs, refs, space)
+    assert res.rule == "clip"
+    pairs = {(c.ref_index, c.object_index) for c in res.candidates}
+    # the unnamed chair and the sofa mislabelled "table" are found by their features; the table
+    # named "chair" is not (its features say table); the chair without features is not a candidate
+    assert pairs == {(0, 0), (1, 1)}, pairs
+    assert res.similarity[0, 0] > res.similarity[0, 2] + matcher.clip_window
+    # `auto` takes the same rule when the embedder shares the map's space, text otherwise
+    assert Matcher(feature="auto").match(objs, refs, space).rule == "clip"
     assert Matcher(feature="auto").match(objs, refs, embedder).rule == "text"

@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conceptgraphs_refobj.registration.predator import train as T  # noqa: E402
+from conceptgraphs_refobj.training import predator as T  # noqa: E402
 
 
 def _small(**kw) -> T.TrainConfig:
@@ -32,26 +32,40 @@ def test_feature_match_recall_definition():
 
 def test_overfit_single_pair_reaches_high_recall():
     """A broken loss (wrong sign, wrong positives, wrong frame) stays near the initial ~1 %."""
-    cfg = _small(overfit=True, iterations=120, log_every=40, overfit_points=300, seed=0)
+    cfg = _small(overfit=True, iterations=40, log_every=20, overfit_points=300, seed=0)
     result = T.overfit(cfg, verbose=False)
     curve = [r["recall"] for r in result["curve"]]
-    assert [r["iteration"] for r in result["curve"]] == [0, 40, 80, 120]
+    assert [r["iteration"] for r in result["curve"]] == [0, 20, 40]
     assert result["initial_recall"] < 0.2
     assert result["final_recall"] >= 0.9, curve
     assert result["final_recall"] - result["initial_recall"] >= 0.7, curve
     assert result["curve"][-1]["circle"] < result["curve"][0]["circle"]
 
 
+def test_training_works_when_the_caller_turned_gradients_off():
+    """ConceptGraphs' scripts call torch.set_grad_enabled(False) at import; the trainer still learns."""
+    previous = torch.is_grad_enabled()
+    torch.set_grad_enabled(False)
+    try:
+        result = T.overfit(_small(overfit=True, iterations=2, log_every=1, overfit_points=300, seed=0), verbose=False)
+    finally:
+        torch.set_grad_enabled(previous)
+    assert len(result["curve"]) >= 2 and np.isfinite(result["curve"][-1]["loss"])
+
+
 def test_cli_overfit_flag_and_unknown_keys():
     cfg = T.parse_args(["overfit=true", "iterations=3", "log_every=1"])
     assert cfg.overfit is True and cfg.iterations == 3
     assert T.parse_args(["overfit=false"]).overfit is False
-    with pytest.raises(SystemExit):
+    from conceptgraphs_refobj.cli import UsageError
+
+    with pytest.raises(UsageError, match="did you mean 'overfit'"):
         T.parse_args(["overfitt=true"])
-    with pytest.raises(SystemExit):
+    with pytest.raises(UsageError, match="not true or false"):
         T.parse_args(["overfit=maybe"])
-    with pytest.raises(SystemExit):
+    with pytest.raises(UsageError, match="not an integer"):
         T.parse_args(["iterations=many"])
+    assert T.main(["iterations=many"]) == 2
 
 
 def _train_cfg(out, iterations):

@@ -34,11 +34,10 @@ def job(ex: Path, out_name="out.pkl.gz", extra=()):
     return run(cfg), ex / out_name
 
 
-def test_places_the_references_where_they_belong(example_copy):
-    before = sha(example_copy / "map.pkl.gz")
-    record, out = job(example_copy)
-    assert sha(example_copy / "map.pkl.gz") == before, "the input map was modified"
-    truth = {t["object_index"]: t for t in yaml.safe_load((example_copy / "truth.yaml").read_text())["placements"]}
+def test_places_the_references_where_they_belong(refined_example):
+    record, out, ex = refined_example.record, refined_example.out, refined_example.dir
+    assert refined_example.input_sha == refined_example.source_sha, "the input map was modified"
+    truth = {t["object_index"]: t for t in yaml.safe_load((ex / "truth.yaml").read_text())["placements"]}
     placed = {p["object_index"]: p for p in record["placements"]}
     assert set(placed) == set(truth), f"placed {sorted(placed)}, expected {sorted(truth)}"
     for idx, p in placed.items():
@@ -54,9 +53,9 @@ def test_places_the_references_where_they_belong(example_copy):
     assert RECORD_FIELDS | {"reason"} <= set(rejected[2])
 
 
-def test_output_map_layout_and_untouched_objects(example_copy):
-    _, out = job(example_copy)
-    src, dst = load_map(example_copy / "map.pkl.gz"), load_map(out)
+def test_output_map_layout_and_untouched_objects(refined_example):
+    out = refined_example.out
+    src, dst = load_map(refined_example.dir / "map.pkl.gz"), load_map(out)
     assert dst.layout == src.layout == "ali-dev"
     assert set(dst.data) == set(src.data) | {"refobj"}
     placed = {p["object_index"] for p in dst.data["refobj"]["placements"]}
@@ -74,10 +73,11 @@ def test_output_map_layout_and_untouched_objects(example_copy):
     assert dst.data["edges"] == src.data["edges"]
 
 
-def test_same_config_same_map(example_copy):
-    _, a = job(example_copy, "a.pkl.gz")
-    _, b = job(example_copy, "b.pkl.gz")
-    assert sha(a) == sha(b)
+def test_same_config_same_map(refined_example, example_copy):
+    """A second run of the same config, in another folder and later in the same process, writes
+    the same bytes (the shared run also wrote an obj_json, which does not touch the map)."""
+    _, again = job(example_copy, "again.pkl.gz")
+    assert sha(again) == sha(refined_example.out)
 
 
 def test_main_layout_survives_the_job(tmp_path, example_dir, main_map_data):
@@ -122,14 +122,20 @@ def cli(*args, cwd=None):
                           capture_output=True, text=True, env=env, timeout=600)
 
 
-def test_cli_relative_paths_run_dir_and_table(example_copy, tmp_path):
-    run_dir = tmp_path / "run"
-    p = cli("map=map.pkl.gz", "refs=refs", "out=refined.pkl.gz", f"hydra.run.dir={run_dir}", cwd=example_copy)
+def test_cli_relative_paths_multirun_sweep_and_table(example_copy, tmp_path):
+    """One subprocess, the CLI contract: paths relative to where the command runs (also `out`),
+    a Hydra multirun over the voxel (one job folder each, with its .hydra config), the table."""
+    sweep = tmp_path / "sweep"
+    p = cli("-m", "map=map.pkl.gz", "refs=refs", "out=refined_${registrar.voxel_size}.pkl.gz",
+            "registrar.voxel_size=0.03,0.05", "strategy.voxel_mode=fixed", f"hydra.sweep.dir={sweep}",
+            "progress=false", cwd=example_copy)
     assert p.returncode == 0, p.stderr
     assert "Reference refinement" in p.stdout and "placed on obj 0, obj 1" in p.stdout
     assert "chair_oak" in p.stdout and "fitness" in p.stdout
-    assert (example_copy / "refined.pkl.gz").exists()
-    assert (run_dir / ".hydra" / "config.yaml").exists()
+    outs = sorted(example_copy.glob("refined_*.pkl.gz"))
+    assert [o.name for o in outs] == ["refined_0.03.pkl.gz", "refined_0.05.pkl.gz"]
+    assert {p["voxel_size"] for o in outs for p in load_map(o).data["refobj"]["placements"]} == {0.03, 0.05}
+    assert len(list(sweep.glob("*/.hydra/config.yaml"))) == 2
 
 
 @pytest.mark.parametrize("case", ["missing_ref_file", "out_is_map", "malicious", "missing_arg"])
@@ -160,27 +166,15 @@ def test_cli_bad_input_exits_nonzero_naming_the_file(example_copy, tmp_path, cas
     assert sha(example_copy / "map.pkl.gz") == before
 
 
-def test_cli_multirun_sweep(example_copy, tmp_path):
-    sweep = tmp_path / "sweep"
-    p = cli("-m", f"map={example_copy / 'map.pkl.gz'}", f"refs={example_copy / 'refs'}",
-            "out=${hydra:runtime.output_dir}/refined.pkl.gz", "registrar.voxel_size=0.03,0.05", "strategy.voxel_mode=fixed",
-            f"hydra.sweep.dir={sweep}", "progress=false")
-    assert p.returncode == 0, p.stderr
-    outs = sorted(sweep.glob("*/refined.pkl.gz"))
-    assert len(outs) == 2
-    voxels = {p["voxel_size"] for o in outs for p in load_map(o).data["refobj"]["placements"]}
-    assert voxels == {0.03, 0.05}
-
-
-def test_truth_report_of_the_example(example_copy):
+def test_truth_report_of_the_example(refined_example):
     """Every placement on the example is checked against its true pose: all right, none wrong,
     and the wrong-placement check itself fails on a turned pose."""
     from conceptgraphs_refobj.eval.placements import check
     from conceptgraphs_refobj.io.references import load_library
 
-    record, _ = job(example_copy)
-    truth = yaml.safe_load((example_copy / "truth.yaml").read_text())["placements"]
-    refs = {r.id: r.points for r in load_library(example_copy / "refs", seed=0)}
+    record, ex = refined_example.record, refined_example.dir
+    truth = yaml.safe_load((ex / "truth.yaml").read_text())["placements"]
+    refs = {r.id: r.points for r in load_library(ex / "refs", seed=0)}
     rows = check(record, truth, refs)
     assert len(rows) == 4 and not any(r["wrong"] for r in rows)
     assert all(r["rot_deg"] < 2 and r["trans_m"] < 0.02 for r in rows)
@@ -197,11 +191,11 @@ def test_truth_report_of_the_example(example_copy):
     assert row["wrong"] and "no instance" in row["note"]
 
 
-def test_obj_json_carries_reference_metadata(example_copy):
+def test_obj_json_carries_reference_metadata(refined_example):
     import json
 
-    _, out = job(example_copy, extra=[f"obj_json={example_copy / 'obj.json'}"])
-    graph = json.loads((example_copy / "obj.json").read_text())
+    out = refined_example.out
+    graph = json.loads(refined_example.obj_json.read_text())
     assert len(graph) == len(load_map(out).objects)
     chair = graph["object_1"]
     assert {"id", "object_tag", "object_caption", "bbox_extent", "bbox_center", "bbox_volume"} <= set(chair)

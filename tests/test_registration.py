@@ -19,7 +19,7 @@ from conceptgraphs_refobj.synth.partial import observe_partial, sample_mesh
 from conceptgraphs_refobj.synth.trials import ASYMMETRIC, distractor_scene, make_trial, pose_error, surface_error
 from test_config import compose_app
 
-SEEDS = range(8)
+SEEDS = range(5)      # bench/pose_accuracy.py runs 8 and more
 
 
 @pytest.fixture(scope="module")

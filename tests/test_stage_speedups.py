@@ -31,22 +31,34 @@ def signature(report) -> list:
              None if d.T_map_ref is None else np.asarray(d.T_map_ref).round(12).tobytes()) for d in report.decisions]
 
 
-def test_cached_and_uncached_runs_give_identical_maps(example_dir, embedder, tmp_path):
-    cache = tmp_path / "features"
-    plain = run(example_dir, ["registrar.cache=false"], embedder)
+@pytest.fixture(scope="module")
+def disk_cached(example_dir, embedder, tmp_path_factory):
+    """One cold and one warm run with a disk cache, shared by the cache tests."""
+    cache = tmp_path_factory.mktemp("features") / "features"
     cold = run(example_dir, [f"cache_dir={cache}"], embedder)
     n_files = len(list(cache.iterdir()))
     warm = run(example_dir, [f"cache_dir={cache}"], embedder)
+    return cache, cold, warm, n_files
+
+
+def test_cached_and_uncached_runs_give_identical_maps(example_dir, embedder, disk_cached):
+    cache, cold, warm, n_files = disk_cached
+    plain = run(example_dir, ["registrar.cache=false"], embedder)
     assert n_files > 0 and len(list(cache.iterdir())) == n_files          # the warm run only read
     assert len(plain.placements) == 4
     assert signature(plain) == signature(cold) == signature(warm)
     for a, b in zip(cold.placements, warm.placements):
         np.testing.assert_array_equal(a.points, b.points)
+    for a, b in zip(plain.placements, warm.placements):
+        np.testing.assert_array_equal(a.points, b.points)
 
 
-def test_cache_is_invalidated_by_a_parameter_or_a_reference_file_change(example_copy, embedder, tmp_path):
+def test_cache_is_invalidated_by_a_parameter_or_a_reference_file_change(example_copy, embedder, disk_cached,
+                                                                       tmp_path):
+    import shutil
+
     cache = tmp_path / "features"
-    run(example_copy, [f"cache_dir={cache}"], embedder)
+    shutil.copytree(disk_cached[0], cache)             # the example's entries (example_copy: the same files)
     first = {p.name for p in cache.iterdir()}
     run(example_copy, [f"cache_dir={cache}", "registrar.feature_radius_factor=5.5"], embedder)
     second = {p.name for p in cache.iterdir()}
@@ -62,14 +74,6 @@ def test_cache_is_invalidated_by_a_parameter_or_a_reference_file_change(example_
     third = {p.name for p in cache.iterdir()}
     kinds = {n.split("-")[0] for n in third - second}
     assert {"fpfh", "icp", "scorer"} <= kinds
-
-
-def test_one_and_two_workers_give_identical_maps(example_dir, embedder):
-    one = run(example_dir, ["workers=1"], embedder)
-    two = run(example_dir, ["workers=2"], embedder)
-    assert len(one.placements) == 4 and signature(one) == signature(two)
-    for a, b in zip(one.placements, two.placements):
-        np.testing.assert_array_equal(a.points, b.points)
 
 
 def test_relative_voxels_follow_the_reference_extent():
@@ -117,9 +121,12 @@ def test_benchmark_workload_has_its_references_and_truth(tmp_path):
         assert np.median(d) < 0.02
 
 
-def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, tmp_path):
+def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, disk_cached, tmp_path):
+    import shutil
+
+    source, first, _, _ = disk_cached
     cache = tmp_path / "features"
-    first = run(example_dir, [f"cache_dir={cache}"], embedder)
+    shutil.copytree(source, cache)
     entries = sorted(cache.iterdir())
     entries[0].write_bytes(b"PK\x03\x04 half a file")            # a truncated copy
     entries[1].write_bytes(b"")
@@ -128,17 +135,16 @@ def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, tmp_path):
     assert entries[0].stat().st_size > 100 and entries[1].stat().st_size > 100   # replaced
 
 
-def test_worker_count_gives_byte_identical_map_files(example_dir, tmp_path):
-    """The saved map, not just its content: the same bytes for one and two workers."""
+def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
+    """The saved map, not just its content: two worker processes write the bytes one wrote
+    (`refined_example` is the default, one-worker job on the same map)."""
     import hashlib
 
     from conceptgraphs_refobj.refine import run as job
     from test_config import compose_app
 
-    digests = []
-    for w in (1, 2):
-        out = tmp_path / f"w{w}.pkl.gz"
-        job(compose_app([f"map={example_dir / 'map.pkl.gz'}", f"refs={example_dir / 'refs'}", f"out={out}",
-                         "progress=false", f"workers={w}"]))
-        digests.append(hashlib.sha256(out.read_bytes()).hexdigest())
-    assert digests[0] == digests[1]
+    ex = refined_example.dir
+    out = tmp_path / "w2.pkl.gz"
+    job(compose_app([f"map={ex / 'map.pkl.gz'}", f"refs={ex / 'refs'}", f"out={out}", "progress=false", "workers=2"]))
+    assert hashlib.sha256(out.read_bytes()).hexdigest() == hashlib.sha256(refined_example.out.read_bytes()).hexdigest()
+    assert len(load_map(out).data["refobj"]["placements"]) == 4

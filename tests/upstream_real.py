@@ -231,6 +231,9 @@ def upstream_session(branch: str, extra_modules: tuple = ()):
                 setattr(sys.modules[parent], child, sys.modules[name])
     sys.path.insert(0, str(folder))
     up = Upstream(branch, BRANCHES[branch][1], folder, stubs=added_stubs)
+    import torch
+
+    grad_before = torch.is_grad_enabled()      # upstream's scripts call torch.set_grad_enabled(False) at import
     try:
         # upstream's logging_metrics calls logging.basicConfig(filename='mapping_process.log') at
         # import: import from a scratch folder and drop the handler it adds to the root logger
@@ -257,6 +260,7 @@ def upstream_session(branch: str, extra_modules: tuple = ()):
             shutil.rmtree(scratch, ignore_errors=True)
         yield up
     finally:
+        torch.set_grad_enabled(grad_before)
         with contextlib.suppress(ValueError):
             sys.path.remove(str(folder))
         _purge_upstream()

@@ -1,7 +1,8 @@
 """A stand-in for upstream's `conceptgraph/slam/rerun_realtime_mapping.py`, for tests only.
 
-Upstream cannot run on Python 3.11 (see DESIGN §2), so this module reproduces the part our
-hooks rely on: `main()` holds a live object list in its local `objects` (open3d `pcd` and
+The real module needs upstream's source tree beside the checkout (tests/test_upstream_real.py
+drives it where the unmodified snapshots exist, with its detector and CLIP imports stubbed); a
+clean CI machine has neither, so this module reproduces the part our hooks rely on: `main()` holds a live object list in its local `objects` (open3d `pcd` and
 `bbox`), calls `consolidate_captions(client, captions)` per object after the frame loop, then
 `save_pointcloud(exp_suffix=..., exp_out_path=..., cfg=..., objects=..., ...)` and
 `save_obj_json(exp_suffix, exp_out_path, objects)`, names looked up in this module's globals.
