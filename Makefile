@@ -21,7 +21,7 @@ test:
 	$(PYTHON) -m pytest -q -n auto --dist loadfile
 
 # the inner loop (about a minute): input handling, matching, repair, metrics, the stage's rules
-QUICK_TESTS = tests/test_cli.py tests/test_mapfile.py tests/test_hostile_input.py tests/test_fuzz.py \
+QUICK_TESTS = tests/test_layers.py tests/test_cli.py tests/test_mapfile.py tests/test_hostile_input.py tests/test_fuzz.py \
 	tests/test_metrics.py tests/test_geometry.py tests/test_references.py tests/test_match.py \
 	tests/test_repair.py tests/test_crash_safety.py tests/test_stage.py
 test-quick:
@@ -38,7 +38,7 @@ demo: $(DEMO_DIR)/room0_like/scene-v2
 	$(PYTHON) -m conceptgraphs_refobj.eval.placements refined=$(DEMO_DIR)/map_refined.pkl.gz truth=$(DEMO_DIR)/room0_like/refs/truth.yaml map=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_before.json hydra.run.dir=$(DEMO_DIR)/run_eval hydra.output_subdir=null > $(DEMO_DIR)/metrics_before.txt
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(DEMO_DIR)/map_refined.pkl.gz gt=$(DEMO_DIR)/room0_like out=$(DEMO_DIR)/metrics_after.json hydra.run.dir=$(DEMO_DIR)/run_eval hydra.output_subdir=null
-	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(DEMO_DIR)/metrics_before.json $(DEMO_DIR)/metrics_after.json
+	$(PYTHON) -m conceptgraphs_refobj.eval.compare before=$(DEMO_DIR)/metrics_before.json after=$(DEMO_DIR)/metrics_after.json
 
 # the default scene, rendered once and cached: 400 frames at half Replica resolution (100 mapped);
 # the stamp names the scene's version, so a cache rendered by an older version is rendered again
@@ -54,7 +54,7 @@ demo-example:
 	$(PYTHON) -m conceptgraphs_refobj.eval.placements refined=$(EXAMPLE_DIR)/map_refined.pkl.gz truth=$(EXAMPLE_DIR)/truth.yaml refs=$(EXAMPLE_DIR)/refs
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_before.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval hydra.output_subdir=null > $(EXAMPLE_DIR)/metrics_before.txt
 	$(PYTHON) -m conceptgraphs_refobj.evaluate pred=$(EXAMPLE_DIR)/map_refined.pkl.gz gt=$(EXAMPLE_DIR)/gt.npz out=$(EXAMPLE_DIR)/metrics_after.json hydra.run.dir=$(EXAMPLE_DIR)/run_eval hydra.output_subdir=null
-	$(PYTHON) -m conceptgraphs_refobj.eval.compare $(EXAMPLE_DIR)/metrics_before.json $(EXAMPLE_DIR)/metrics_after.json
+	$(PYTHON) -m conceptgraphs_refobj.eval.compare before=$(EXAMPLE_DIR)/metrics_before.json after=$(EXAMPLE_DIR)/metrics_after.json
 
 bench:
 	$(PYTHON) bench/real_scan.py

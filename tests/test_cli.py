@@ -32,6 +32,12 @@ def test_parse_kv_refuses_unknown_repeated_bare_and_missing():
     ("conceptgraphs_refobj.synth.replica", ["frame=10"], "unknown key 'frame' (did you mean 'frames'?)"),
     ("conceptgraphs_refobj.synth.example", ["sed=1"], "unknown key 'sed'"),
     ("conceptgraphs_refobj.eval.placements", ["refined=a", "truth=b", "extra=1"], "unknown key 'extra'"),
+    ("conceptgraphs_refobj.eval.compare", ["before=a.json"], "missing after="),
+    ("conceptgraphs_refobj.eval.compare", ["before=a.json", "after=b.json", "aftr=c"], "unknown key 'aftr'"),
+    ("conceptgraphs_refobj.training.predator", ["iteration=5"], "unknown key 'iteration' (did you mean 'iterations'?)"),
+    ("conceptgraphs_refobj.training.predator", ["overfit=maybe"], "overfit='maybe' is not true or false"),
+    ("conceptgraphs_refobj.registration.predator.features", ["weights=w", "source=s", "target=t", "out=o", "limts=1"],
+     "unknown key 'limts'"),
 ])
 def test_commands_refuse_mistyped_keys(module, argv, match, capsys):
     import importlib
@@ -40,3 +46,14 @@ def test_commands_refuse_mistyped_keys(module, argv, match, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert match in err and "usage:" in err and "Traceback" not in err
+
+
+def test_compare_names_a_missing_or_foreign_metrics_file(tmp_path, capsys):
+    from conceptgraphs_refobj.eval.compare import main
+
+    assert main([f"before={tmp_path / 'a.json'}", f"after={tmp_path / 'b.json'}"]) == 2
+    assert "a.json: no such file" in capsys.readouterr().err
+    (tmp_path / "a.json").write_text('{"miou": 0.5}')
+    (tmp_path / "b.json").write_text("not json")
+    assert main([f"before={tmp_path / 'a.json'}", f"after={tmp_path / 'b.json'}"]) == 2
+    assert "a.json: lacks giou" in capsys.readouterr().err

@@ -192,6 +192,7 @@ def test_features_command_refuses_bad_input(case, tmp_path, capsys):
         argv.append("subsample=maybe")
         named = "subsample"
     assert features_cli.main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and named in err, err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert named in err[0] and err[0].startswith("features: error:"), err      # one line, or one plus the usage
+    assert len(err) == 1 or (len(err) == 2 and err[1].startswith("usage:")), err
     assert not (tmp_path / "o.npz").exists()

@@ -178,28 +178,35 @@ def load_cloud(path) -> np.ndarray:
     return arr
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        args = parse_args(argv)
-        source, target = load_cloud(args["source"]), load_cloud(args["target"])
-        from .checkpoint import load_model
+USAGE = ("python -m conceptgraphs_refobj.registration.predator.features weights=W source=SRC.npy "
+         "target=TGT.npy out=OUT.npz [preset=indoor] [limits=41,38,36,35] [subsample=auto|true|false]")
 
-        model, cfg = load_model(Path(args["weights"]), args["preset"], args["device"])
-        out = pair_features(model, cfg, source, target, args["limits"], args["subsample"], args["style"],
-                            args["device"], args["threads"])
+
+def main(argv: list[str] | None = None) -> int:
+    from ...cli import run_command
+
+    def body():
+        try:
+            args = parse_args(sys.argv[1:] if argv is None else argv)
+            source, target = load_cloud(args["source"]), load_cloud(args["target"])
+            from .checkpoint import load_model
+
+            model, cfg = load_model(Path(args["weights"]), args["preset"], args["device"])
+            out = pair_features(model, cfg, source, target, args["limits"], args["subsample"], args["style"],
+                                args["device"], args["threads"])
+        except ValueError as exc:          # the network's own checks (sizes, limits)
+            raise RefobjError(str(exc)) from None
         from ...io.atomic import atomic_write
 
         path = Path(args["out"])
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_write(path, "wb") as fh:
             np.savez(fh, **out)
-    except (RefobjError, ValueError) as exc:
-        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-    sizes = "; ".join(f"L{l} {int(a)}+{int(b)}" for l, (a, b) in enumerate(out["lengths"]))
-    print(f"wrote {path}: {len(out['feats'])} rows; levels {sizes}; limits {out['limits'].tolist()}")
-    return 0
+        sizes = "; ".join(f"L{l} {int(a)}+{int(b)}" for l, (a, b) in enumerate(out["lengths"]))
+        print(f"wrote {path}: {len(out['feats'])} rows; levels {sizes}; limits {out['limits'].tolist()}")
+        return 0
+
+    return run_command("features", USAGE, body)
 
 
 if __name__ == "__main__":
