@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import os
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,3 +152,19 @@ def test_saved_maps_load_under_numpy_1_module_names(tmp_path, alidev_map_data, m
         assert b"numpy._core" not in raw
         # and the plain numpy-2 reader still reads it
         assert len(pickle.loads(raw)["objects"]) == len(data["objects"])
+
+
+def test_compare_maps_tool_finds_a_changed_point_and_ignores_wall_clock(tmp_path, alidev_map_data):
+    """bench/compare_maps.py, the check behind "behaviour unchanged" in docs/RESULTS.md."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("compare_maps", Path(__file__).parents[1] / "bench" / "compare_maps.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    a = write_map(tmp_path / "a.pkl.gz", alidev_map_data)
+    alidev_map_data["cfg"]["mapping_time_s"] = 12.5                  # wall clock only: the same map
+    b = write_map(tmp_path / "b.pkl.gz", alidev_map_data)
+    assert tool.main([str(a), str(b)]) == 0
+    alidev_map_data["objects"][1]["pcd_np"][5, 2] += 1e-9
+    c = write_map(tmp_path / "c.pkl.gz", alidev_map_data)
+    assert tool.main([str(a), str(c)]) == 1

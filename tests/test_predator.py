@@ -264,18 +264,22 @@ def test_registrar_predator_composes_through_hydra():
     assert regs[0].weights == SHIPPED_WEIGHTS
 
 
-def test_refine_cli_runs_with_predator(example_copy, tmp_path):
-    env = dict(os.environ, PYTHONWARNINGS="ignore",
-               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+def test_refine_job_runs_with_predator(example_copy, tmp_path, capsys):
+    """The refine job with `registrar=predator` (in-process: the app's composition and run, not
+    the process boundary, are what is tested here)."""
+    from conceptgraphs_refobj.io.mapfile import load_map
+    from conceptgraphs_refobj.refine import run
+    from test_config import compose_app
+
     out = tmp_path / "refined.pkl.gz"
-    p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", f"map={example_copy / 'map.pkl.gz'}",
-                        f"refs={example_copy / 'refs'}", f"out={out}", "registrar=predator", "progress=false",
-                        "registrar.voxel_size=0.025", "strategy.retries=1",
-                        f"hydra.run.dir={tmp_path / 'run'}"],
-                       capture_output=True, text=True, env=env, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert "Reference refinement" in p.stdout and out.exists()
-    assert "predator" in p.stdout
+    record = run(compose_app([f"map={example_copy / 'map.pkl.gz'}", f"refs={example_copy / 'refs'}", f"out={out}",
+                              "registrar=predator", "progress=false", "registrar.voxel_size=0.025",
+                              "strategy.retries=1"]))
+    printed = capsys.readouterr().out
+    assert "Reference refinement" in printed and "predator" in printed and out.exists()
+    attempts = [p["registrar"] for p in record["placements"] + record["rejected"]]
+    assert attempts and set(attempts) == {"predator"}
+    assert load_map(out).data["refobj"] == record
 
 
 def test_registrar_runs_on_an_official_layout_checkpoint(tmp_path):

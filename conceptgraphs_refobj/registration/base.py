@@ -38,8 +38,9 @@ class RegistrationResult:
 
 @runtime_checkable
 class Registrar(Protocol):
-    """Pure registration: no file I/O of its own (an injected `store` may persist reference
-    preprocessing), no global state; `seed` fixes every random step. Reference first."""
+    """Registration without global state: it reads only the weights path it is given (a learned
+    registrar) and writes nothing itself (an injected `store` may persist reference
+    preprocessing); `seed` fixes every random step. Reference first."""
 
     name: str
     voxel_size: float
