@@ -54,11 +54,11 @@ def _write_json(path: Path, data: dict) -> None:
 
 def scene_dir(cfg: DictConfig, work: Path) -> tuple[Path, str]:
     """The scene folder and its key; synthetic scenes are rendered into the cache once."""
-    from hydra.utils import to_absolute_path
+    from .config import resolve_path
 
     name = str(cfg.scene)
     if name not in SYNTHETIC:
-        path = Path(to_absolute_path(name))
+        path = resolve_path(name)
         if not (path / "traj.txt").exists():
             raise InputError(path, f"not a Replica-layout scene (no traj.txt), and not one of {list(SYNTHETIC)}")
         return path, digest("scene", str(path), _folder_digest(path))
@@ -191,15 +191,15 @@ def checks_stage(work: Path, pred: Path, map_path: Path, refs: Path, gt: Path) -
 
 
 def run_job(cfg: DictConfig) -> dict:
-    from hydra.utils import to_absolute_path
+    from .config import resolve_path
 
     if not cfg.get("method_name"):
         raise ConfigError("method_name is not set: choose a method (method=baseline|fpfh_0.02|fpfh_0.10|ours|...)")
-    work = Path(to_absolute_path(str(cfg.work_dir)))
+    work = resolve_path(cfg.work_dir)
     t0 = time.perf_counter()
     scene, scene_key = scene_dir(cfg, work)
-    refs = Path(to_absolute_path(str(cfg.refs))) if cfg.get("refs") else scene / "refs"
-    gt = Path(to_absolute_path(str(cfg.gt))) if cfg.get("gt") else scene
+    refs = resolve_path(cfg.refs) if cfg.get("refs") else scene / "refs"
+    gt = resolve_path(cfg.gt) if cfg.get("gt") else scene
     map_path, map_key, map_info = map_stage(cfg, work, scene, scene_key)
     pred, pred_key, ref_info = refine_stage(cfg, work, map_path, map_key, refs, scene)
     m = metrics_stage(cfg, work, pred, gt)

@@ -45,9 +45,9 @@ class PipelineRun:
 
 
 def dataset_dir(cfg: DictConfig) -> Path:
-    from hydra.utils import to_absolute_path
+    from .config import resolve_path
 
-    return Path(to_absolute_path(str(cfg.dataset_root))) / str(cfg.scene_id)
+    return resolve_path(cfg.dataset_root) / str(cfg.scene_id)
 
 
 def ensure_dataset(cfg: DictConfig) -> Path:
@@ -88,10 +88,10 @@ def _saved_cfg(cfg: DictConfig) -> dict:
 
 
 def _refs_dir(node: DictConfig, root: Path) -> Path:
-    from hydra.utils import to_absolute_path
+    from .config import resolve_path
 
     if node.get("refs"):
-        return Path(to_absolute_path(str(node.refs)))
+        return resolve_path(node.refs)
     if (root / "refs" / "refs.yaml").exists():
         return root / "refs"
     raise ConfigError(f"refine.refs is not set and {root / 'refs'} holds no refs.yaml: "

@@ -32,10 +32,10 @@ class RefineSession:
     def from_config(cls, node, refs_dir=None, embedder=None, library=None) -> "RefineSession":
         """The stage and the reference library (`refs_dir`, or an already loaded `library`) of a
         stage node; `embedder` lets a host hand over its loaded CLIP (or a pipeline its text model)."""
-        from .config import build_stage, load_stage_library
+        from .config import build_stage, load_stage_library, resolve_path
 
         if library is None:
-            library = load_stage_library(node, refs_dir)
+            library = load_stage_library(node, resolve_path(refs_dir))
         return cls(node, build_stage(node, embedder=embedder), library)
 
     # -- decisions every driver shares ---------------------------------------------------
