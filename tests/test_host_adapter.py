@@ -102,3 +102,8 @@ def test_a_split_segment_rest_is_appended_to_the_live_list(tmp_path):
     assert isinstance(objects[2]["bbox"], o3d.geometry.AxisAlignedBoundingBox)
     assert objects[2]["class_name"] == objects[0]["class_name"]
     assert report.refobj_record()["splits"][0]["new_index"] == 2
+    # the rest is a new object: its id is derived from the source's, as in a saved map (it used to
+    # carry the source's own UUID, two live objects with one id)
+    import uuid
+
+    assert objects[2]["id"] == uuid.uuid5(objects[0]["id"], "refobj-rest") != objects[0]["id"]
