@@ -92,9 +92,18 @@ def child(work: Path, overrides: list[str]) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = save_map(refined, Path(tmp) / "refined.pkl.gz")
         after = evaluate_map(out, work / "gt.npz")
+    # every placement against the workload's true poses (a wrong one is a bug, not a cost)
+    import yaml
+
+    from conceptgraphs_refobj.eval.placements import check
+
+    truth = yaml.safe_load((work / "truth.yaml").read_text())["placements"]
+    rows = check(refined.data["refobj"], truth, {r.id: r.points for r in library})
+    wrong = sum(r["wrong"] for r in rows)
     pairs = len([d for d in report.decisions if d.attempts])
     return {"stage_s": t_stage, "library_s": t_lib, "pairs": pairs, "attempts": report.n_attempts,
-            "placed": len(report.placements), "peak_rss_mb": peak, "giou": after["giou"], "miou": after["miou"],
+            "placed": len(report.placements), "wrong": wrong, "peak_rss_mb": peak, "giou": after["giou"],
+            "miou": after["miou"],
             "objects": len(objects), "points": int(sum(len(o.points) for o in objects))}
 
 
@@ -158,7 +167,7 @@ def mapper_share(runs: int) -> dict:
 
 def print_table(rows: list[dict]) -> None:
     cols = [("workload", "{}"), ("schedule", "{}"), ("objects", "{:.0f}"), ("points", "{:.0f}"), ("pairs", "{:.0f}"),
-            ("attempts", "{:.0f}"), ("placed", "{:.0f}"), ("stage_s", "{:.2f}"), ("cold_stage_s", "{:.2f}"),
+            ("attempts", "{:.0f}"), ("placed", "{:.0f}"), ("wrong", "{:.0f}"), ("stage_s", "{:.2f}"), ("cold_stage_s", "{:.2f}"),
             ("s_per_pair", "{:.3f}"), ("peak_rss_mb", "{:.0f}"), ("giou_before", "{:.3f}"), ("giou", "{:.3f}"),
             ("miou", "{:.3f}"), ("speedup_vs_paper", "{:.1f}x"), ("runs", "{:.0f}")]
     for r in rows:
