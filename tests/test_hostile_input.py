@@ -161,7 +161,8 @@ def test_bad_numbers_on_the_command_line(tmp_path, example_dir, override, match)
 def test_the_command_exits_2_with_one_line(tmp_path):
     os.mkfifo(tmp_path / "m.fifo")
     p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", f"map={tmp_path / 'm.fifo'}",
-                        f"refs={tmp_path}", f"out={tmp_path / 'o.pkl.gz'}"], capture_output=True, text=True, timeout=120)
+                        f"refs={tmp_path}", f"out={tmp_path / 'o.pkl.gz'}", f"hydra.run.dir={tmp_path / 'run'}"],
+                       capture_output=True, text=True, timeout=120)     # run dir in tmp: nothing written in the checkout
     assert p.returncode == 2 and "not a regular file" in p.stderr and "Traceback" not in p.stderr
 
 
