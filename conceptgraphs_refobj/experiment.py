@@ -165,12 +165,15 @@ def _library_digest(refs: Path) -> str:
     return h.hexdigest()[:12]
 
 
+def _stem(pred: Path) -> str:
+    return pred.name[:-len(".pkl.gz")] if pred.name.endswith(".pkl.gz") else pred.stem
+
+
 def metrics_stage(cfg: DictConfig, work: Path, pred: Path, gt: Path) -> dict:
     from .eval.maps import evaluate_map
 
-    stem = pred.name[:-len(".pkl.gz")] if pred.name.endswith(".pkl.gz") else pred.stem
     key = digest("metrics", str(pred), str(gt), _folder_digest(gt), float(cfg.eval_voxel))
-    out = work / "metrics" / f"{stem}_v{float(cfg.eval_voxel):g}_{key}.json"
+    out = work / "metrics" / f"{_stem(pred)}_v{float(cfg.eval_voxel):g}_{key}.json"
     if out.exists():
         return json.loads(out.read_text())
     m = evaluate_map(pred, gt, voxel_size=float(cfg.eval_voxel))
@@ -178,11 +181,11 @@ def metrics_stage(cfg: DictConfig, work: Path, pred: Path, gt: Path) -> dict:
     return m
 
 
-def checks_stage(work: Path, pred: Path, map_path: Path, refs: Path, gt: Path) -> list[str]:
-    """`_wrong_placements`, cached like the metrics (keyed by the prediction, the truth and the library)."""
-    stem = pred.name[:-len(".pkl.gz")] if pred.name.endswith(".pkl.gz") else pred.stem
-    key = digest("checks", str(pred), pred.stat().st_mtime_ns, str(map_path), _folder_digest(gt), _library_digest(refs))
-    out = work / "checks" / f"{stem}_{key}.json"
+def checks_stage(work: Path, pred: Path, pred_key: str, map_path: Path, refs: Path, gt: Path) -> list[str]:
+    """`_wrong_placements`, cached like the metrics: keyed by the refine stage's key (which holds
+    the map's, the settings and the library's content, truth.yaml included) and the GT folder."""
+    key = digest("checks", pred_key, _folder_digest(gt))
+    out = work / "checks" / f"{_stem(pred)}_{key}.json"
     if out.exists():
         return json.loads(out.read_text())["wrong"]
     wrong = _wrong_placements(pred, map_path, refs, gt)
@@ -203,7 +206,7 @@ def run_job(cfg: DictConfig) -> dict:
     map_path, map_key, map_info = map_stage(cfg, work, scene, scene_key)
     pred, pred_key, ref_info = refine_stage(cfg, work, map_path, map_key, refs, scene)
     m = metrics_stage(cfg, work, pred, gt)
-    wrong = checks_stage(work, pred, map_path, refs, gt) if ref_info.get("placed") else []
+    wrong = checks_stage(work, pred, pred_key, map_path, refs, gt) if ref_info.get("placed") else []
     row = {"scene": Path(str(cfg.scene)).name, "stride": int(cfg.stride), "method": str(cfg.method_name),
            "miou": m["miou"], "giou": m["giou"], "unmatched": m["unmatched"], "orphans": m["orphans"],
            "n_gt": m.get("n_gt"), "n_pred": m.get("n_pred"), "placed": ref_info.get("placed", 0),

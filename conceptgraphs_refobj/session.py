@@ -1,11 +1,11 @@
-"""One refine session: load -> stage -> apply -> save, the same for every driver.
+"""One refine session: stage -> apply (around the driver's load and save), the same for every driver.
 
 The refine command (`refine.py`), the embedded pipeline (`pipeline.py`), the host hooks
 (`host.py`), the experiment grid (`experiment.py`) and the benchmarks build a
-`RefineSession` from a stage node and call one of its three entry points:
+`RefineSession` from a stage node and call one of its two entry points:
 
-* `refine_map(mapfile)`: a loaded map -> (refined `MapFile`, report), the input untouched;
-* `refine_file(src, dst)`: the same from a file to a file (written atomically);
+* `refine_map(mapfile)`: a loaded map -> (refined `MapFile`, report), the input untouched (the
+  drivers load and save it with `io.mapfile`: they differ in where the map comes from and goes);
 * `refine_live(objects)`: a host's live object list, edited in place (no object removed).
 
 The voxel the refined objects are resampled at is decided in one place (`map_voxel`): the
@@ -71,15 +71,6 @@ class RefineSession:
         report = self.stage.run(mapfile.scene_objects(), self.library,
                                 map_voxel=self.map_voxel(mapfile, map_voxel), views=views)
         return apply_report(mapfile, report), report
-
-    def refine_file(self, src, dst, views=None, max_bytes: int | None = None):
-        """Load `src`, refine, save `dst` atomically: (input MapFile, refined MapFile, report)."""
-        from .io.mapfile import DEFAULT_MAX_MAP_BYTES, load_map, save_map
-
-        mapfile = load_map(src, max_bytes=max_bytes or DEFAULT_MAX_MAP_BYTES)
-        refined, report = self.refine_map(mapfile, views=views)
-        save_map(refined, dst)
-        return mapfile, refined, report
 
     def refine_live(self, objects, map_voxel: float | None = None):
         """A host's live list (open3d `pcd`, torch `clip_ft`), edited in place: placements

@@ -24,7 +24,7 @@ torch = pytest.importorskip("torch")
 from conceptgraphs_refobj.registration.predator import features as features_cli  # noqa: E402
 from conceptgraphs_refobj.registration.predator.checkpoint import load_model  # noqa: E402
 from conceptgraphs_refobj.registration.predator.neighbors import (  # noqa: E402
-    build_pyramid, calibrate_limits, grid_subsample)
+    build_pyramid, grid_subsample)
 from conceptgraphs_refobj.registration.predator.registrar import (  # noqa: E402
     OFFICIAL_RECIPE, OURS_RECIPE, RECIPE_KEYS, PredatorRegistrar)
 
@@ -86,10 +86,12 @@ def test_official_pyramid_gives_the_official_outputs(network, official):
 
 
 # ----------------------------------------------------------------------------- our preprocessing
-def test_official_style_pyramid_matches_level_by_level(clouds, official):
+def test_official_style_pyramid_matches_level_by_level(clouds, official, network):
     src, tgt = clouds
     o, L = official, _levels(official)
-    assert calibrate_limits([src, tgt], L, 0.025, 2.5) == o["limits"].tolist()
+    _, cfg = network          # indoor: 0.025 m first voxel, conv radius 2.5, L levels
+    a, b = (features_cli.prepare_cloud(c, cfg, "official", subsample=False) for c in (src, tgt))
+    assert features_cli.pair_limits(a, b) == o["limits"].tolist()       # the registrar's calibration
     pyr = build_pyramid(src, tgt, L, 0.025, 2.5, o["limits"].tolist(), "official")
     for level in range(L):
         assert pyr["lengths"][level].tolist() == o[f"lengths_{level}"].tolist(), level

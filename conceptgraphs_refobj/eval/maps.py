@@ -13,9 +13,9 @@ from ..errors import InputError
 
 def evaluate_map(pred_path: Path, gt_path: Path, voxel_size: float = 0.02, exclude_classes=None,
                  exclude_pred_background: bool = True, min_frame_overlap: float = 0.1, seed: int = 0) -> dict:
-    from .metrics import STRUCTURAL_CLASSES, evaluate_segments, is_structural
     from ..io.gt import load_gt
-    from ..io.mapfile import load_map
+    from ..io.mapfile import load_map, placed_labels
+    from .metrics import STRUCTURAL_CLASSES, evaluate_segments, is_structural
 
     exclude = tuple(exclude_classes) if exclude_classes is not None else STRUCTURAL_CLASSES
     mapfile = load_map(pred_path)
@@ -23,8 +23,6 @@ def evaluate_map(pred_path: Path, gt_path: Path, voxel_size: float = 0.02, exclu
     gt_groups, gt_ids, gt_names = gt.groups(exclude)
     if not gt_groups:
         raise InputError(gt_path, "no GT objects are left after removing structural classes")
-    from ..io.mapfile import placed_labels
-
     try:
         refined = set(placed_labels(mapfile.data.get("refobj") or {}, output=True))
     except (TypeError, ValueError, KeyError, AttributeError) as exc:

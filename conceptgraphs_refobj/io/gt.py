@@ -204,7 +204,7 @@ def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:
     for p in (mesh_path, info_path):
         if not p.exists():
             raise InputError(p, "Replica-layout GT needs habitat/mesh_semantic.ply and habitat/info_semantic.json")
-    names = _semantic_names(info_path)
+    names = semantic_names(info_path)
     verts, faces, ids = read_ply_with_face_ids(mesh_path)
     if ids is None:
         raise InputError(mesh_path, "faces carry no object_id property")
@@ -228,7 +228,7 @@ def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:
     return GroundTruth(pts, inst, labels, folder)
 
 
-def _semantic_names(info_path: Path) -> dict[int, str]:
+def semantic_names(info_path: Path) -> dict[int, str]:
     """Object id -> class name from Replica's info_semantic.json; malformed content is an
     InputError naming the file and what is wrong."""
     try:

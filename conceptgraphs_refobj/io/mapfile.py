@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..domain import SceneObject  # noqa: F401  (built here, defined with the other domain types)
+from ..domain import SceneObject
 from ..errors import InputError, UnsafeMapError
 from .atomic import atomic_write
 from .safe_pickle import safe_loads

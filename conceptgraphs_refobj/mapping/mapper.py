@@ -146,10 +146,7 @@ class Mapper:
     classes it can return; `mislabels` asks the mapper to apply `wrong_class_rate`; `rng` is the
     mapper's own seeded generator, so one seed gives one map."""
 
-    def __init__(self, seq: ReplicaSequence, cfg: MapperConfig | None = None, segmenter=None, embedder=None):
-        if segmenter is None:
-            raise TypeError("Mapper needs a segmenter: synth.detector.SimulatedDetector(seq, cfg) for a "
-                            "synthetic scene, DepthEdgeSegmenter() for real frames")
+    def __init__(self, seq: ReplicaSequence, cfg: MapperConfig | None = None, *, segmenter, embedder=None):
         self.seq = seq
         self.cfg = cfg or MapperConfig()
         self.rng = np.random.default_rng(self.cfg.seed)

@@ -12,11 +12,9 @@ random stream.
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
-from ..io.gt import read_ply_with_face_ids
+from ..io.gt import read_ply_with_face_ids, semantic_names
 from .render import Renderer
 
 
@@ -36,10 +34,8 @@ class SimulatedDetector:
             np.array([[f[0], f[k], f[k + 1]] for f in faces for k in range(1, len(f) - 1)])
         tri_ids = ids if len(tri) == len(ids) else np.repeat(ids, [len(f) - 2 for f in faces])
         self.renderer = Renderer(verts, tri, tri_ids)
-        info = json.loads((seq.root / "habitat" / "info_semantic.json").read_text())
-        classes = {c["id"]: c["name"] for c in info.get("classes", [])}
-        self.names = {int(o["id"]): o.get("class_name") or classes.get(o.get("class_id"), "object")
-                      for o in info.get("objects", [])}
+        self.names = {oid: name or "object"
+                      for oid, name in semantic_names(seq.root / "habitat" / "info_semantic.json").items()}
 
     @property
     def vocabulary(self) -> list[str]:

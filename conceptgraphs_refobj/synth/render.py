@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..domain import Camera  # noqa: F401  (re-exported: the renderer's camera)
+from ..domain import Camera
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

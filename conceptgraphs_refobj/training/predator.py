@@ -171,6 +171,17 @@ def pair_losses(feats, overlap, match, source, target, T, cfg: TrainConfig, rng)
     return out
 
 
+def _step(model, opt, losses: dict, cfg: TrainConfig) -> None:
+    """One optimiser step on the weighted losses of a pair (gradient norm clipped at 10)."""
+    import torch
+
+    loss = cfg.w_circle * losses["circle"] + cfg.w_overlap * losses["overlap"] + cfg.w_match * losses["match"]
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+
+
 # ----------------------------------------------------------------------------- validation
 def validation_trials(n: int, seed: int = 0):
     """Held-out (reference, observed, truth) trials of the default scene's chair/table/sofa models."""
@@ -302,11 +313,7 @@ def _train(cfg: TrainConfig) -> dict:
             feats, overlap, match = model(batch)
             losses = pair_losses(feats, overlap, match, pair["source"], pair["target"], pair["T"], cfg, rng)
         if losses is not None:
-            loss = cfg.w_circle * losses["circle"] + cfg.w_overlap * losses["overlap"] + cfg.w_match * losses["match"]
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            opt.step()
+            _step(model, opt, losses, cfg)
             for k in ("circle", "overlap", "match"):
                 value = float(losses[k].detach())
                 running[k] = 0.95 * running.get(k, value) + 0.05 * value
@@ -395,8 +402,9 @@ def _overfit(cfg: TrainConfig, pair: dict | None = None, model=None, verbose: bo
     curve: list[dict] = []
 
     def record(it, feats, losses):
-        row = {"iteration": it, "recall": round(feature_match_recall(feats[:n], feats[n:], src, tgt, T,
-                                                                     cfg.overlap_radius, cfg.fmr_radius), 4)}
+        recall = losses["feature_match_recall"] if losses is not None else \
+            feature_match_recall(feats[:n], feats[n:], src, tgt, T, cfg.overlap_radius, cfg.fmr_radius)
+        row = {"iteration": it, "recall": round(recall, 4)}
         if losses is not None:
             row.update({k: round(float(losses[k].detach()), 4) for k in ("circle", "overlap", "match")})
             row["loss"] = round(row["circle"] + row["overlap"] + row["match"], 4)
@@ -416,11 +424,7 @@ def _overfit(cfg: TrainConfig, pair: dict | None = None, model=None, verbose: bo
             raise ValueError("the overfit pair has too few correspondences; pick another seed")
         if it % every == 0:
             record(it, feats, losses)   # the state after `it` updates
-        loss = cfg.w_circle * losses["circle"] + cfg.w_overlap * losses["overlap"] + cfg.w_match * losses["match"]
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
+        _step(model, opt, losses, cfg)
     with torch.no_grad():
         feats, overlap, match = model(batch)
         losses = pair_losses(feats, overlap, match, src, tgt, T, cfg, np.random.default_rng([cfg.seed, cfg.iterations]))

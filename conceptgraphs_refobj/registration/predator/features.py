@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...cli import UsageError, as_int
 from ...errors import InputError, RefobjError
 from .neighbors import (UNCAPPED, cloud_pyramid, grid_subsample, limits_from_histogram, neighbor_histogram,
                         stack_pyramids, truncate_pyramid)
@@ -127,7 +128,6 @@ def pair_features(model, cfg, source: np.ndarray, target: np.ndarray, limits=Non
 KEYS = {"weights": None, "preset": None, "source": None, "target": None, "out": None, "limits": None,
         "subsample": "auto", "style": "official", "threads": None, "device": "cpu"}
 REQUIRED = ("weights", "source", "target", "out")
-from ...cli import UsageError  # noqa: E402 - the shared command-line error (exit 2)
 
 
 def parse_args(argv: list[str]) -> dict:
@@ -149,10 +149,7 @@ def parse_args(argv: list[str]) -> dict:
         if any(v < 1 for v in values["limits"]):
             raise UsageError(f"limits must be >= 1, got {values['limits']}")
     if values["threads"] is not None:
-        try:
-            values["threads"] = int(values["threads"])
-        except ValueError:
-            raise UsageError(f"threads must be an integer, got '{values['threads']}'") from None
+        values["threads"] = as_int(values, "threads")
     if values["preset"] in ("", "null", "none"):
         values["preset"] = None
     return values

@@ -161,19 +161,6 @@ def limits_from_histogram(hist: np.ndarray, keep_ratio: float = 0.8) -> list[int
     return [int(v) for v in np.sum(cumsum < keep_ratio * cumsum[-1, :], axis=0)]
 
 
-def calibrate_limits(clouds, num_layers: int, first_dl: float, conv_radius: float, deform_radius: float = 5.0,
-                     keep_ratio: float = 0.8) -> list[int]:
-    """Neighbour limits per level, the official way (`calibrate_neighbors`): the histogram of
-    neighbourhood sizes at each level of the official-style pyramids of `clouds`, clipped at
-    `histogram_size(deform_radius)` bins, cut at `keep_ratio`."""
-    hist_n = histogram_size(deform_radius)
-    hist = np.zeros((num_layers, hist_n), dtype=np.int64)
-    for points in clouds:
-        pyr = cloud_pyramid(points, num_layers, first_dl, conv_radius, [UNCAPPED], "official", neighbors_only=True)
-        hist += neighbor_histogram(pyr, hist_n)
-    return limits_from_histogram(hist, keep_ratio)
-
-
 def truncate_pyramid(pyramid: dict, limits) -> dict:
     """A single-cloud pyramid with every list cut to its level's limit (official: the full,
     sorted list cut to the limit, so the width is min(largest neighbourhood, limit))."""
@@ -187,7 +174,7 @@ UNCAPPED = 10**9
 
 
 def cloud_pyramid(points: np.ndarray, num_layers: int, first_dl: float, conv_radius: float,
-                  neighbor_limits, style: str = "ours", neighbors_only: bool = False) -> dict:
+                  neighbor_limits, style: str = "ours") -> dict:
     """KPConv inputs of one cloud, already grid-subsampled at `first_dl`.
 
     Layer l has radius first_dl * conv_radius * 2**l; layer l+1 is the grid
@@ -207,9 +194,8 @@ def cloud_pyramid(points: np.ndarray, num_layers: int, first_dl: float, conv_rad
         out["neighbors"].append(batch_radius_neighbors(points, points, n, n, r, limit, style))
         if layer < num_layers - 1:
             pool = grid_subsample(points, 2 * r / conv_radius, style)
-            if not neighbors_only:
-                out["pools"].append(batch_radius_neighbors(pool, points, [len(pool)], n, r, limit, style))
-                out["upsamples"].append(batch_radius_neighbors(points, pool, n, [len(pool)], 2 * r, limit, style))
+            out["pools"].append(batch_radius_neighbors(pool, points, [len(pool)], n, r, limit, style))
+            out["upsamples"].append(batch_radius_neighbors(points, pool, n, [len(pool)], 2 * r, limit, style))
             points = pool
         r *= 2
     return out

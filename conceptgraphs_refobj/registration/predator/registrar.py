@@ -84,25 +84,21 @@ class PredatorRegistrar(CorrespondenceRegistrar):
                  "edge_length_threshold": edge_length_threshold}
         base = OFFICIAL_RECIPE if recipe == "official" else OURS_RECIPE
         v = {k: (base[k] if given[k] is None else given[k]) for k in RECIPE_KEYS}
-        n_points, max_points, mutual, subsample, neighbor_limits = (v["n_points"], v["max_points"], v["mutual"],
-                                                                    v["subsample"], v["neighbor_limits"])
-        ransac_distance_factor, ransac_max_iteration = v["ransac_distance_factor"], v["ransac_max_iteration"]
-        ransac_confidence, edge_length_threshold = v["ransac_confidence"], v["edge_length_threshold"]
-        if subsample not in SUBSAMPLE_MODES:
-            raise ValueError(f"subsample must be true, false or auto, got {subsample!r}")
-        self.subsample = subsample
-        self.neighbor_limits = None if neighbor_limits is None else tuple(int(x) for x in neighbor_limits)
-        self._init_shared(voxel_size, ransac_distance_factor, ransac_max_iteration, ransac_confidence,
-                          edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store)
+        if v["subsample"] not in SUBSAMPLE_MODES:
+            raise ValueError(f"subsample must be true, false or auto, got {v['subsample']!r}")
+        self.subsample = v["subsample"]
+        self.neighbor_limits = None if v["neighbor_limits"] is None else tuple(int(x) for x in v["neighbor_limits"])
+        self._init_shared(voxel_size, v["ransac_distance_factor"], v["ransac_max_iteration"], v["ransac_confidence"],
+                          v["edge_length_threshold"], icp_fine_voxel, icp_max_iteration, min_points, store)
         self.weights = Path(weights).expanduser() if weights else SHIPPED_WEIGHTS
         if network is None and not self.weights.is_file():
             from .checkpoint import CheckpointError
 
             raise CheckpointError(self.weights, "PREDATOR weights file not found")
         self.preset = preset
-        self.n_points = int(n_points)
-        self.max_points = int(max_points)
-        self.mutual = bool(mutual)
+        self.n_points = int(v["n_points"])
+        self.max_points = int(v["max_points"])
+        self.mutual = bool(v["mutual"])
         self.device = device
         self.threads = None if threads is None else int(threads)
         self._shared = {"model": None if network is None else network.eval(),
