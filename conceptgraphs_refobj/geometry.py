@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -153,3 +155,70 @@ def rigid(R: np.ndarray, t) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = t
     return T
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    transformation: np.ndarray   # 4x4, source -> target
+    fitness: float               # share of source points with a correspondence
+    inlier_rmse: float           # RMS point distance over the correspondences (inf: none)
+    iterations: int
+
+
+def point_to_plane_icp(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
+                       max_distance: float, max_iteration: int = 30, tree=None,
+                       relative_fitness: float = 1e-6, relative_rmse: float = 1e-6) -> IcpResult:
+    """Point-to-plane ICP (Gauss-Newton on the linearised rotation), bit-for-bit deterministic:
+    nearest neighbours from a KD-tree, every sum in a fixed order (no threads). Open3D's
+    `registration_icp` sums with a parallel reduction whose order changes run to run, so two
+    runs of one configuration part after a few iterations. Stops when fitness and RMSE change
+    by less than `relative_fitness` / `relative_rmse` (absolute changes, as Open3D's criteria).
+    `tree`: a `cKDTree` over `target`, built once by the caller for many calls."""
+    from scipy.spatial import cKDTree
+
+    src = np.asarray(source, dtype=np.float64)
+    tgt = np.asarray(target, dtype=np.float64)
+    nrm = np.asarray(target_normals, dtype=np.float64)
+    tree = tree if tree is not None else cKDTree(tgt)
+    T = np.asarray(init, dtype=np.float64).copy()
+
+    def correspond(T):
+        moved = src @ T[:3, :3].T + T[:3, 3]
+        d, idx = tree.query(moved, k=1, distance_upper_bound=max_distance)
+        ok = np.isfinite(d)
+        fit = float(ok.mean()) if len(src) else 0.0
+        rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
+        return moved[ok], idx[ok], fit, rmse
+
+    moved, idx, fit, rmse = correspond(T)
+    it = 0
+    for it in range(1, max_iteration + 1):
+        if len(moved) < 6:
+            break
+        q, n = tgt[idx], nrm[idx]
+        r = np.einsum("ij,ij->i", moved - q, n)
+        J = np.concatenate([np.cross(moved, n), n], axis=1)          # d r / d (omega, t)
+        A = np.einsum("ki,kj->ij", J, J)
+        b = -np.einsum("ki,k->i", J, r)
+        try:
+            x = np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            break
+        step = np.eye(4)
+        step[:3, :3] = _euler_zyx(x[0], x[1], x[2])
+        step[:3, 3] = x[3:]
+        T = step @ T
+        prev_fit, prev_rmse = fit, rmse
+        moved, idx, fit, rmse = correspond(T)
+        if abs(prev_fit - fit) < relative_fitness and abs(prev_rmse - rmse) < relative_rmse:
+            break
+    return IcpResult(T, fit, rmse, it)
+
+
+def _euler_zyx(a: float, b: float, c: float) -> np.ndarray:
+    """R = Rz(c) Ry(b) Rx(a)."""
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+    Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    Rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx

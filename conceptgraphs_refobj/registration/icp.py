@@ -1,4 +1,8 @@
-"""Coarse-to-fine point-to-plane ICP (Open3D): the observation is moved onto the reference."""
+"""Coarse-to-fine point-to-plane ICP: the observation is moved onto the reference.
+
+Open3D prepares the clouds (voxel downsampling, normals); the ICP itself is
+`geometry.point_to_plane_icp`, deterministic bit for bit (Open3D's `registration_icp` is not:
+its parallel sums change order run to run, and one configuration gave different maps)."""
 
 from __future__ import annotations
 
@@ -52,24 +56,25 @@ def refine_icp(reference: np.ndarray, observed: np.ndarray, init: np.ndarray, vo
     `reference_cache`: a dict keeping the reference's downsampled clouds between calls;
     `store`: where they persist (`cache.DiskCache`). `stages`: explicit (voxel, max distance)
     pairs instead of the coarse-to-fine schedule; voxel 0 means the full-resolution cloud."""
+    from scipy.spatial import cKDTree
+
+    from ..geometry import point_to_plane_icp
+
     T = np.asarray(init, dtype=np.float64).copy()
     result = None
     for vox, dist in (stages if stages is not None else icp_schedule(voxel_size, fine_voxel)):
         key = ("icp", round(vox, 6))
         if reference_cache is not None and key in reference_cache:
-            ref_pcd = reference_cache[key]
+            ref_pts, ref_nrm, tree = reference_cache[key]
         else:
             ref_pcd = reference_cloud(reference, vox, 2.5 * max(vox, dist / 2.0), store=store)
+            ref_pts, ref_nrm = np.asarray(ref_pcd.points), np.asarray(ref_pcd.normals)
+            tree = cKDTree(ref_pts)
             if reference_cache is not None:
-                reference_cache[key] = ref_pcd
-        obs_pcd = make_cloud(observed, vox)
-        if len(obs_pcd.points) < 3 or len(ref_pcd.points) < 3:
+                reference_cache[key] = (ref_pts, ref_nrm, tree)
+        obs = np.asarray(make_cloud(observed, vox).points) if vox > 0 else np.asarray(observed, dtype=np.float64)
+        if len(obs) < 3 or len(ref_pts) < 3:
             continue
-        result = reg.registration_icp(
-            source=obs_pcd, target=ref_pcd, max_correspondence_distance=dist, init=T,
-            estimation_method=reg.TransformationEstimationPointToPlane(),
-            criteria=reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
-                                                max_iteration=max_iteration),
-        )
-        T = np.asarray(result.transformation)
+        result = point_to_plane_icp(obs, ref_pts, ref_nrm, T, dist, max_iteration, tree=tree)
+        T = result.transformation
     return T, result

@@ -122,8 +122,8 @@ class CorrespondenceRegistrar:
         T_ref_obs, icp = self._icp(reference, observed, T_ref_obs)
         fitness = float(icp.fitness) if icp is not None else 0.0
         rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
-        # Open3D's OpenMP reductions differ run to run in the last bit (~1e-16); rounding
-        # to 1e-10 makes reruns of one config bit-identical without any loss that matters.
+        # the ICP is deterministic (geometry.point_to_plane_icp); rounding to 1e-10 keeps the
+        # saved poses short and free of last-bit noise from the matrix inverse
         T_map_ref = np.round(np.linalg.inv(T_ref_obs), 10)
         return RegistrationResult(T_map_ref, fitness, rmse, icp is not None and fitness > 0,
                                   time.perf_counter() - t0, self.name, self.voxel_size, info)
