@@ -200,7 +200,18 @@ class SceneContext:
         self.all_tree = cKDTree(np.concatenate([o.points for o in usable])) if usable else None
         # support surfaces: the floor, and horizontal surfaces of every other object
         self.support_tree, self.support_owners = None, np.zeros(0, int)
+        self._footprint = None
         if self.floor is not None:
+            fl = np.concatenate([o.points for o in floor_objs])
+            fl = fl[np.abs(fl @ self.floor.up - self.floor.height) <= max(0.05, 3.0 * self.floor.noise)]
+            if len(fl):
+                e1 = np.cross(self.floor.up, [1.0, 0.0, 0.0])
+                if np.linalg.norm(e1) < 0.1:
+                    e1 = np.cross(self.floor.up, [0.0, 1.0, 0.0])
+                e1 /= np.linalg.norm(e1)
+                e2 = np.cross(self.floor.up, e1)
+                uv = np.stack([fl @ e1, fl @ e2], axis=1)
+                self._footprint = (e1, e2, uv.min(axis=0), uv.max(axis=0))
             pts, own = [], []
             radius = max(3.0 * self.voxel, 0.03)
             for o in usable:
@@ -217,18 +228,36 @@ class SceneContext:
     def up(self) -> np.ndarray | None:
         return None if self.floor is None else self.floor.up
 
-    def support(self, placed: np.ndarray, own_index: int, contact: float, band: float) -> float | None:
+    def support(self, placed: np.ndarray, own, contact: float, band: float) -> float | None:
         """Fraction of the placed model's lowest band (`band` thick) that rests within `contact`
-        of a support surface of another object; None when the map has no floor."""
-        if self.floor is None or self.support_tree is None or not len(placed):
+        of a support surface of another object (`own`: the candidate's own object index, or the
+        indices of a group), or on the fitted floor plane inside the floor's footprint: nobody
+        sees the floor under a bed or a desk, but the plane goes on under it. None when the map
+        has no floor."""
+        if self.floor is None or not len(placed):
             return None
+        own_ix = np.atleast_1d(np.asarray(sorted(own) if isinstance(own, (set, frozenset)) else own, dtype=int))
         h = placed @ self.floor.up
         bottom = placed[h <= h.min() + band]
-        dist, idx = self.support_tree.query(bottom, k=4, distance_upper_bound=contact)
-        dist, idx = dist.reshape(len(bottom), -1), idx.reshape(len(bottom), -1)
-        ok = np.isfinite(dist)
-        own = self.support_owners[np.where(ok, idx, 0)]
-        return float((ok & (own != own_index)).any(axis=1).mean())
+        ok_any = self.on_floor_plane(bottom, contact)
+        if self.support_tree is not None:
+            dist, idx = self.support_tree.query(bottom, k=4, distance_upper_bound=contact)
+            dist, idx = dist.reshape(len(bottom), -1), idx.reshape(len(bottom), -1)
+            ok = np.isfinite(dist)
+            owners = self.support_owners[np.where(ok, idx, 0)]
+            ok_any |= (ok & ~np.isin(owners, own_ix)).any(axis=1)
+        return float(ok_any.mean())
+
+    def on_floor_plane(self, points: np.ndarray, contact: float) -> np.ndarray:
+        """Per point: within `contact` (plus the floor's noise) of the floor plane, inside the
+        floor's footprint (its observed extent in the plane, grown by 0.5 m)."""
+        if self.floor is None or self._footprint is None or not len(points):
+            return np.zeros(len(points), bool)
+        near = np.abs(points @ self.floor.up - self.floor.height) <= contact + 3.0 * self.floor.noise
+        e1, e2, lo, hi = self._footprint
+        uv = np.stack([points @ e1, points @ e2], axis=1)
+        inside = np.all((uv >= lo - 0.5) & (uv <= hi + 0.5), axis=1)
+        return near & inside
 
     def elsewhere(self, points: np.ndarray, own_index: int, dist: float) -> np.ndarray:
         """Per point: on the floor (within a band above its plane) or within `dist` of another

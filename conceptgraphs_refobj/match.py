@@ -31,6 +31,23 @@ Which features are compared ("rule used", logged and reported):
     gate. `auto` falls back to it when the map has neither usable `clip_ft` nor class
     names or captions (class-agnostic maps, e.g. the mapper's `DepthEdgeSegmenter`).
 
+Words are a prior, not a gate (`vocab.relation`: the reference's label, else its description,
+against the object's class name and captions). An object whose words name the reference's
+concept ("couch" and `sofa`, "loo" and `toilet`) or one a detector confuses it with ("bedside
+table" and `side table`) is a candidate whatever the embedding says, and one whose words name
+another known kind (`chair` for "bed") is not, whatever the embedding says; an object with a generic
+name ("object", "furniture", `otherfurniture`, none) is of *unknown* kind, a candidate judged on
+geometry alone (with the stricter rules of `verify.py` for pairs without words); every other object of
+compatible size is held in *reserve*: the stage tries the best `reserve_k` of them (by how
+well their size fits) for a reference no candidate explained. Each candidate carries its
+`prior` ("words", "text", "related", "unknown", "reserve"), and the candidates of a reference
+are ranked by it, then by similarity, then by size.
+
+Groups (`group_max` > 1): real segmentation cuts one object into pieces. Adjacent map objects
+(within `group_gap`) whose names agree with the reference, or say nothing, form a *group
+candidate* when their union fits the reference's size better than any of its pieces; the
+stage registers the reference on the union, and a group placement absorbs its pieces.
+
 Size gate: the candidate's principal extents (sorted) must fit inside the
 reference's within `size_tolerance` (relative) + `size_abs_tolerance` (m), and its
 largest extent must be at least `min_extent_ratio` of the reference's. A segment larger than
@@ -54,6 +71,14 @@ log = logging.getLogger(__name__)
 FEATURE_MODES = ("auto", "clip", "text", "none")
 
 
+#: a group must fit the reference's size this much better than its best piece (size_fit units:
+#: 0.1 is a union some 10 % closer to the reference's extents)
+GROUP_GAIN = 0.1
+
+PRIORS = ("words", "text", "related", "unknown", "reserve")     # best first
+STRICT_PRIORS = frozenset({"unknown", "reserve"})               # no words for it: geometry alone decides
+
+
 @dataclass
 class Candidate:
     ref_index: int
@@ -61,6 +86,21 @@ class Candidate:
     similarity: float
     rule: str
     oversize: bool = False     # larger than the reference: judged on the part the model explains (split)
+    prior: str = "text"        # what the words say (PRIORS); unknown and reserve pairs are judged strictly
+    size_fit: float = 0.0      # how far the extents are from the reference's (0: equal; log ratios)
+    members: tuple[int, ...] = ()   # a group candidate: the map objects it joins (object_index is virtual)
+
+    @property
+    def strict(self) -> bool:
+        return self.prior in STRICT_PRIORS
+
+
+@dataclass
+class Group:
+    """Adjacent map objects registered as one (`index` is virtual: after the map's objects)."""
+
+    index: int
+    members: tuple[int, ...]
 
 
 @dataclass
@@ -77,6 +117,8 @@ class MatchResult:
     candidates: list[Candidate] = field(default_factory=list)
     rejected: list[Rejection] = field(default_factory=list)
     similarity: np.ndarray | None = None  # (n_refs, n_objects)
+    reserve: list[Candidate] = field(default_factory=list)   # tried only for references nothing else explains
+    groups: list[Group] = field(default_factory=list)
 
 
 class Matcher:
@@ -85,7 +127,9 @@ class Matcher:
                  margin: float = 0.02, top_k: int | None = None, use_captions: bool = True,
                  map_feature_space: str = "open_clip:ViT-H-14:laion2b_s32b_b79k",
                  size_tolerance: float = 0.25, size_abs_tolerance: float = 0.05,
-                 min_extent_ratio: float = 0.2, min_points: int = 30, split_max_ratio: float = 2.0):
+                 min_extent_ratio: float = 0.2, min_points: int = 30, split_max_ratio: float = 2.0,
+                 words: bool = True, reserve_k: int = 4, group_max: int = 3, group_gap: float = 0.25,
+                 groups_per_ref: int = 6):
         if feature not in FEATURE_MODES:
             raise ValueError(f"matcher.feature must be one of {FEATURE_MODES}, got '{feature}'")
         self.feature = feature
@@ -107,6 +151,13 @@ class Matcher:
         if split_max_ratio < 0:
             raise ValueError(f"matcher.split_max_ratio must be >= 0 (0: no oversize candidates), got {split_max_ratio}")
         self.split_max_ratio = float(split_max_ratio)
+        if reserve_k < 0 or group_max < 1 or group_gap < 0 or groups_per_ref < 0:
+            raise ValueError("matcher needs reserve_k >= 0, group_max >= 1, group_gap >= 0 and groups_per_ref >= 0")
+        self.words = bool(words)
+        self.reserve_k = int(reserve_k)
+        self.group_max = int(group_max)
+        self.group_gap = float(group_gap)
+        self.groups_per_ref = int(groups_per_ref)
 
     # -- semantic ----------------------------------------------------------------------
     def _clip_usable(self, objects, embedder) -> tuple[bool, str]:
@@ -192,6 +243,37 @@ class Matcher:
         ext = pca_extents(obj_points)
         return bool(np.all(ext <= ref_extents * self.split_max_ratio + self.size_abs_tolerance))
 
+    def size_fit(self, ext: np.ndarray, ref_ext: np.ndarray) -> float:
+        """Sum over the sorted extents of |log| of their ratios (with 5 cm added to both: thin
+        parts): 0 for a segment of the reference's size, larger the further it is from it."""
+        a = 0.05
+        return float(np.abs(np.log((np.asarray(ext) + a) / (np.asarray(ref_ext) + a))).sum())
+
+    def _texts(self, o) -> list[str]:
+        texts = [o.class_name] if o.class_name else []
+        if self.use_captions:
+            texts += list(o.captions[:5])
+        return texts
+
+    def word_relation(self, ref, o) -> str:
+        """What the words say about (reference, object): the best relation of the reference's
+        label (else its description) to the object's class name and captions (`vocab.relation`)."""
+        from .vocab import relation
+
+        texts = [t for t in self._texts(o) if str(t).strip()]
+        if not texts:
+            return "unknown"
+        order = ("same", "related", "open", "different", "unknown")   # a generic text says least
+
+        def best(label: str) -> str:
+            return min((relation(label, t) for t in texts), key=order.index)
+
+        rel = best(ref.label)
+        if rel == "open" and str(ref.description or "").strip():
+            rel_desc = best(ref.description)
+            rel = rel_desc if rel_desc != "open" else rel
+        return rel
+
     def match(self, objects, refs, embedder) -> MatchResult:
         sims, rule = self.similarities(objects, refs, embedder)
         floor = self.clip_min_similarity if rule == "clip" else self.min_similarity
@@ -200,37 +282,142 @@ class Matcher:
         ref_ext = [pca_extents(r.points) for r in refs]
         result = MatchResult(rule=rule, similarity=sims)
         eligible = [j for j, o in enumerate(objects) if o.usable and not o.is_background]
+        obj_ext = {j: pca_extents(objects[j].points) if len(objects[j].points) >= 3 else np.zeros(3) for j in eligible}
+        relations: dict[tuple[int, int], str] = {}
         for i, ref in enumerate(refs):
             other = labels != labels[i]
             top = max((float(sims[i, j]) for j in eligible), default=-1.0)
-            passing = []
+            passing, reserve = [], []
             for j in eligible:
                 o = objects[j]
                 s = float(sims[i, j])
+                prior, why_not = "unknown", ""
                 if rule != "none":
+                    rel = self.word_relation(ref, o) if self.words else "open"
+                    if rule == "clip" and o.clip_ft is not None and rel == "unknown":
+                        rel = "open"                       # its image features say what it is
+                    relations[(i, j)] = rel
                     if s < floor:
-                        continue
-                    if s < top - window and (rule == "clip" or s < self.strong_similarity):
-                        result.rejected.append(Rejection(i, j, s, f"ranks below the reference's best match "
-                                                                  f"(sim {top:.2f} - window {window:.2f})"))
-                        continue
-                    rival = float(sims[other, j].max()) if other.any() else -1.0
-                    if s < rival + self.margin:
-                        result.rejected.append(Rejection(i, j, s, f"closer to another reference label (sim {rival:.2f})"))
-                        continue
-                why = self.size_check(o.points, ref_ext[i])
-                if why.startswith("larger") and self.oversize_ok(o.points, ref_ext[i]):
-                    passing.append(Candidate(i, j, s, rule, oversize=True))
+                        why_not = f"similarity {s:.2f} < {floor:.2f}"
+                    elif s < top - window and (rule == "clip" or s < self.strong_similarity):
+                        why_not = f"ranks below the reference's best match (sim {top:.2f} - window {window:.2f})"
+                    else:
+                        rival = float(sims[other, j].max()) if other.any() else -1.0
+                        if s < rival + self.margin:
+                            why_not = f"closer to another reference label (sim {rival:.2f})"
+                    if rule == "clip" and o.clip_ft is not None:
+                        prior = "reserve" if why_not else "text"   # features, not names, decide
+                    elif rel == "same":
+                        prior = "words"
+                    elif rel == "unknown":
+                        prior = "unknown"
+                    elif rel == "different":
+                        prior = "reserve"                  # two known kinds: the words speak against it
+                        why_not = why_not or "the words name another kind of object"
+                    elif not why_not:
+                        prior = "text"
+                    elif rel == "related":
+                        prior = "related"
+                    else:
+                        prior = "reserve"
+                size_why = self.size_check(o.points, ref_ext[i])
+                oversize = bool(size_why.startswith("larger") and self.oversize_ok(o.points, ref_ext[i]))
+                cand = Candidate(i, j, s, rule, oversize=oversize, prior=prior,
+                                 size_fit=self.size_fit(obj_ext[j], ref_ext[i]))
+                if prior == "reserve":
+                    if not size_why or oversize:
+                        reserve.append(cand)
+                    result.rejected.append(Rejection(i, j, s, why_not or "the words name another kind of object"))
                     continue
-                if why:
-                    result.rejected.append(Rejection(i, j, s, why))
+                if size_why and not oversize:
+                    result.rejected.append(Rejection(i, j, s, size_why))
                     continue
-                passing.append(Candidate(i, j, s, rule))
-            passing.sort(key=lambda c: (-c.similarity, c.object_index))
+                passing.append(cand)
+            passing.sort(key=lambda c: (PRIORS.index(c.prior), -c.similarity, c.size_fit, c.object_index))
             if self.top_k is not None:
                 for c in passing[self.top_k:]:
                     result.rejected.append(Rejection(i, c.object_index, c.similarity, f"beyond top_k={self.top_k}"))
                 passing = passing[: self.top_k]
             result.candidates.extend(passing)
-        log.info("candidate matching by %s: %d candidate pair(s)", rule, len(result.candidates))
+            reserve.sort(key=lambda c: (c.oversize, c.size_fit, -c.similarity, c.object_index))
+            result.reserve.extend(reserve[: self.reserve_k])
+        if self.group_max > 1 and self.groups_per_ref > 0:
+            self._add_groups(result, objects, refs, eligible, obj_ext, ref_ext, relations)
+        log.info("candidate matching by %s: %d candidate pair(s), %d in reserve, %d group(s)", rule,
+                 len(result.candidates), len(result.reserve), len(result.groups))
         return result
+
+    # -- groups: one object in pieces --------------------------------------------------------
+    def adjacency(self, objects, eligible: list[int]) -> dict[int, set[int]]:
+        """Eligible objects within `group_gap` of each other (nearest points)."""
+        from scipy.spatial import cKDTree
+
+        pts = {j: np.asarray(objects[j].points, dtype=np.float64) for j in eligible if len(objects[j].points) >= 3}
+        keys = sorted(pts)
+        lo = {j: pts[j].min(axis=0) for j in keys}
+        hi = {j: pts[j].max(axis=0) for j in keys}
+        trees: dict[int, cKDTree] = {}
+        adj: dict[int, set[int]] = {j: set() for j in keys}
+        for a_i, a in enumerate(keys):
+            for b in keys[a_i + 1:]:
+                if np.any(lo[a] > hi[b] + self.group_gap) or np.any(lo[b] > hi[a] + self.group_gap):
+                    continue
+                if b not in trees:
+                    trees[b] = cKDTree(pts[b])
+                d, _ = trees[b].query(pts[a], k=1, distance_upper_bound=self.group_gap)
+                if np.isfinite(d).any():
+                    adj[a].add(b)
+                    adj[b].add(a)
+        return adj
+
+    def _add_groups(self, result: MatchResult, objects, refs, eligible, obj_ext, ref_ext, relations) -> None:
+        adj = self.adjacency(objects, eligible)
+        # connected sets of 2..group_max objects, each listed once (sorted members)
+        sets: set[tuple[int, ...]] = set()
+        frontier = [(j,) for j in sorted(adj)]
+        for _ in range(self.group_max - 1):
+            grown = set()
+            for g in frontier:
+                for m in g:
+                    for n in adj[m]:
+                        if n not in g:
+                            grown.add(tuple(sorted((*g, n))))
+            sets |= grown
+            frontier = sorted(grown)
+        if not sets:
+            return
+        ok_words = {"text", "words", "related", "unknown"}
+        per_ref: dict[int, list[tuple[float, tuple[int, ...]]]] = {}
+        cand_pairs = {(c.ref_index, c.object_index) for c in result.candidates}
+        ext_cache: dict[tuple[int, ...], np.ndarray] = {}
+        for i, ref in enumerate(refs):
+            for g in sorted(sets):
+                if result.rule != "none" and not all(
+                        (i, m) in cand_pairs or relations.get((i, m)) in ("same", "related", "unknown")
+                        for m in g):
+                    continue
+                if g not in ext_cache:
+                    ext_cache[g] = pca_extents(np.concatenate([objects[m].points for m in g]))
+                ext = ext_cache[g]
+                limit = ref_ext[i] * (1 + self.size_tolerance) + self.size_abs_tolerance
+                if np.any(ext > limit):
+                    continue
+                fit = self.size_fit(ext, ref_ext[i])
+                if fit > min(self.size_fit(obj_ext[m], ref_ext[i]) for m in g) - GROUP_GAIN:
+                    continue            # a piece alone fits the reference about as well: no reason to join
+                per_ref.setdefault(i, []).append((fit, g))
+        index = {}
+        base = len(objects)
+        for i in sorted(per_ref):
+            for fit, g in sorted(per_ref[i])[: self.groups_per_ref]:
+                if g not in index:
+                    index[g] = base + len(result.groups)
+                    result.groups.append(Group(index[g], g))
+                priors = [next((c.prior for c in result.candidates if (c.ref_index, c.object_index) == (i, m)),
+                               "unknown") for m in g]
+                prior = min(priors, key=PRIORS.index) if result.rule != "none" else "unknown"
+                if prior not in ok_words:
+                    prior = "unknown"
+                sim = max(float(result.similarity[i, m]) for m in g)
+                result.candidates.append(Candidate(i, index[g], sim, result.rule, prior=prior, size_fit=fit,
+                                                   members=g))

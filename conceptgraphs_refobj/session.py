@@ -78,8 +78,11 @@ class RefineSession:
         indexes the list, so no object may be removed. Returns the report."""
         from .io.live import apply_in_place, scene_objects_from_live
 
-        self.stage.absorb = False
-        report = self.stage.run(scene_objects_from_live(objects), self.library,
-                                map_voxel=self.map_voxel(known=map_voxel))
+        absorb, self.stage.absorb = self.stage.absorb, False      # for this call only
+        try:
+            report = self.stage.run(scene_objects_from_live(objects), self.library,
+                                    map_voxel=self.map_voxel(known=map_voxel))
+        finally:
+            self.stage.absorb = absorb
         apply_in_place(objects, report)
         return report

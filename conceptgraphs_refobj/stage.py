@@ -57,6 +57,8 @@ class Decision:
     copy: bool = False                 # a second object of a reference already placed (copies)
     points: np.ndarray | None = None   # placed reference, resampled at the map's voxel
     colors: np.ndarray | None = None
+    prior: str = "text"                # what the words said about the pair (match.PRIORS)
+    members: tuple[int, ...] = ()      # a group candidate's map objects (the placement absorbs the others)
     split: dict | None = None          # an oversize segment placed on its claimed part: point counts
     rest_index: np.ndarray | None = None   # ... its points that become a new object (input order)
     _tree: cKDTree | None = field(default=None, repr=False, compare=False)
@@ -84,7 +86,10 @@ class Decision:
             "similarity": float(self.similarity),
             "description": self.ref.description,
             "affordances": list(self.ref.affordances),
+            "prior": self.prior,
         }
+        if self.members:
+            rec["group"] = [int(m) for m in self.members]
         if self.split is not None:
             rec["split"] = dict(self.split)
         if not self.accepted:
@@ -177,21 +182,50 @@ class RefineStage:
         match = self.matcher.match(objects, refs, self.embedder)
         if not (self.split and self.verifier.mode == "adaptive"):
             self._drop_oversize(match, objects, refs)
+        if self.verifier.mode != "adaptive":       # the paper's rule: words gate, one object per candidate
+            match.candidates = [c for c in match.candidates if not c.members]
+            match.groups, match.reserve = [], []
         report = RefineReport(rule=match.rule, match=match,
                               skipped_objects=[(o.index, o.skip_reason) for o in objects if not o.usable])
         context = SceneContext(objects, voxel, views) if self.verifier.mode == "adaptive" else \
             SceneContext(objects, voxel)
+        every = list(objects) + [_group_object(g, objects) for g in match.groups]
         labels = [r.label.strip().lower() for r in refs]
         same_label: dict[str, set[int]] = {}
         for c in match.candidates:
-            same_label.setdefault(labels[c.ref_index], set()).add(c.object_index)
-        pairs = sorted(match.candidates, key=lambda c: (c.ref_index, c.object_index))
-        jobs = {(c.ref_index, c.object_index): (refs[c.ref_index], objects[c.object_index],
-                                                same_label.get(labels[c.ref_index], set()), c.oversize)
-                for c in pairs}
+            same_label.setdefault(labels[c.ref_index], set()).update(c.members or (c.object_index,))
+        jobs = {}
+        for c in sorted(match.candidates + match.reserve, key=lambda c: (c.ref_index, c.object_index)):
+            jobs[(c.ref_index, c.object_index)] = Pair(refs[c.ref_index], every[c.object_index],
+                                                       same_label.get(labels[c.ref_index], set()), c.oversize,
+                                                       c.strict or match.rule == "none", c.members, c.prior,
+                                                       c.similarity)
         payload = {"strategy": self.strategy, "registrars": self.registrars, "scorer": self.scorer,
                    "verifier": self.verifier, "context": context, "seed": self.seed}
-        keys = list(jobs)
+        main_keys = sorted((c.ref_index, c.object_index) for c in match.candidates)
+        outcomes, full = self._outcomes(payload, jobs, main_keys)
+        # the reserve: objects the words name otherwise, for references nothing above explains
+        explained = {k[0] for k, out in outcomes.items() if out.accepted}
+        reserve_keys = sorted((c.ref_index, c.object_index) for c in match.reserve if c.ref_index not in explained)
+        if reserve_keys:
+            log.info("reserve: %d pair(s) for %d reference(s) no candidate explained", len(reserve_keys),
+                     len({k[0] for k in reserve_keys}))
+            more, more_full = self._outcomes(payload, jobs, reserve_keys)
+            outcomes.update(more)
+            full |= more_full
+        report.full_pairs = len(full)
+        decisions = self._decide(outcomes, jobs, context, voxel, full)
+        report.decisions = self._ungroup(decisions, jobs, objects, report)
+        if self.absorb:
+            report.absorbed += self._absorb(report, objects, voxel)
+        matched = {k[0] for k in outcomes}
+        report.unmatched_refs = [r for i, r in enumerate(refs) if i not in matched]
+        report.runtime_s = time.perf_counter() - t0
+        return report
+
+    def _outcomes(self, payload: dict, jobs: dict, keys: list) -> tuple[dict, set]:
+        """Outcomes of `keys`: a first look at every pair, the full schedule for every pair the
+        first look does not rule out. (outcomes, keys that got the full schedule)."""
         if self.strategy.screen and self.strategy.mode == "best_of" and self.verifier.mode == "adaptive":
             first = self._compute(payload, jobs, keys, budget=1, desc="first look")
             full_keys = self._promising(first, jobs)
@@ -200,15 +234,25 @@ class RefineStage:
             first, full_keys = {}, keys
         outcomes = dict(first)
         outcomes.update(self._compute(payload, jobs, full_keys, budget=None, desc="registering", resume=first))
-        sims = {(c.ref_index, c.object_index): c.similarity for c in match.candidates}
-        report.full_pairs = len(full_keys)
-        report.decisions = self._decide(outcomes, jobs, sims, context, voxel, set(full_keys))
-        if self.absorb:
-            report.absorbed = self._absorb(report, objects, voxel)
-        matched = {c.ref_index for c in match.candidates}
-        report.unmatched_refs = [r for i, r in enumerate(refs) if i not in matched]
-        report.runtime_s = time.perf_counter() - t0
-        return report
+        return outcomes, set(full_keys)
+
+    def _ungroup(self, decisions: list, jobs: dict, objects, report: RefineReport) -> list:
+        """A group's decision is written on its largest piece; an accepted group absorbs the others."""
+        for d in decisions:
+            if not d.members:
+                continue
+            main = max(d.members, key=lambda m: (len(objects[m].points), -m))
+            d.object_index, d.object_id = main, objects[main].object_id
+            if d.accepted:
+                for m in d.members:
+                    if m != main:
+                        report.absorbed.append((m, main))
+        absorbed = {m for m, _ in report.absorbed}
+        for d in decisions:
+            if not d.accepted and not d.members and d.object_index in absorbed:
+                into = next(p for m, p in report.absorbed if m == d.object_index)
+                d.reason = f"absorbed into the group placement on object {into} (a piece of it; was: {d.reason})"
+        return decisions
 
     def _drop_oversize(self, match: MatchResult, objects, refs) -> None:
         """Without split (or with the paper's threshold acceptance), a segment larger than the
@@ -239,7 +283,7 @@ class RefineStage:
             from tqdm import tqdm
 
             iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
-        return {k: _pair_outcome(payload, k, *jobs[k], budget, resume.get(k)) for k in iterator}
+        return {k: _pair_outcome(payload, k, jobs[k], budget, resume.get(k)) for k in iterator}
 
     def _parallel(self, payload: dict, jobs: dict, keys: list, budget, resume: dict) -> dict:
         """Worker processes (spawned: Open3D holds the GIL, so threads would not run in
@@ -250,7 +294,7 @@ class RefineStage:
 
         data = {**payload, "jobs": {k: jobs[k] for k in keys}, "resume": {k: resume[k] for k in keys if k in resume}}
         # biggest observations first, so the pool does not end on one long pair
-        order = sorted(keys, key=lambda k: -len(jobs[k][1].points))
+        order = sorted(keys, key=lambda k: -len(jobs[k].obj.points))
         try:
             with ProcessPoolExecutor(max_workers=min(self.workers, len(order)), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(data,)) as pool:
@@ -263,31 +307,30 @@ class RefineStage:
         return dict(zip(order, results))
 
     def _promising(self, first: dict, jobs: dict) -> list:
-        """Pairs worth the full schedule after the first look: all but those that failed for a
-        reason no other pose changes (the observation is far too small a part of the model:
-        coverage under half the minimum). One RANSAC draw proves nothing about the pose itself,
-        so a poor first pose never prunes a pair."""
+        """Pairs worth the full schedule after the first look: all but those no pose can make
+        plausible, by a measure independent of the first draw's pose: the observation covers
+        at most `coverage_bound` of the model, under half the minimum coverage (a fragment far
+        too small a part of the model). A poor first pose never prunes a pair."""
         keep = []
         for (ri, oi), out in first.items():
-            c = out.chosen
-            if c is None or c.score.threshold == 0:
-                keep.append((ri, oi))       # no registration possible at the first voxel: try the others
-                continue
-            if c.score.coverage < self.verifier.min_coverage * 0.5:
+            pair = jobs[(ri, oi)]
+            if coverage_bound(self.scorer, pair.ref.points, pair.obj.points) < self.verifier.min_coverage * 0.5:
                 continue
             keep.append((ri, oi))
         return sorted(keep)
 
     # -- deciding -----------------------------------------------------------------------
-    def _decide(self, outcomes: dict, jobs: dict, sims: dict, context, voxel: float, full: set) -> list[Decision]:
+    def _decide(self, outcomes: dict, jobs: dict, context, voxel: float, full: set) -> list[Decision]:
         v = self.verifier
         decisions: dict[tuple, Decision] = {}
         plausible: list[tuple] = []
         for key in sorted(outcomes):
-            ref, obj = jobs[key][:2]
+            pair = jobs[key]
+            ref, obj = pair.ref, pair.obj
             out = outcomes[key]
-            d = Decision(obj.index, obj.object_id, ref, sims[key], False, attempts=len(out.attempts),
-                         runtime_s=sum(a.result.runtime_s for a in out.attempts))
+            d = Decision(obj.index, obj.object_id, ref, pair.similarity, False, attempts=len(out.attempts),
+                         runtime_s=sum(a.result.runtime_s for a in out.attempts), prior=pair.prior,
+                         members=pair.members)
             decisions[key] = d
             best = out.chosen
             if best is None:
@@ -325,7 +368,7 @@ class RefineStage:
         for key in plausible:
             q = outcomes[key].chosen.score.quality
             bq, bo = best_q[key[0]]
-            if v.mode == "adaptive" and v.beyond_best(q, bq):
+            if v.mode == "adaptive" and v.beyond_best(q, bq, strict=jobs[key].strict):
                 decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
                                          f"reference explains object {bo} up to {1 - bq:.0%}")
                 continue
@@ -348,7 +391,7 @@ class RefineStage:
 
         # qualities to 0.1 %: two references with the same geometry, registered from different
         # seeds, differ in the 6th digit; finer differences mean nothing, so they tie and the earlier reference wins
-        weight = {k: round(outcomes[k].chosen.score.quality, 3) * self._explained_points(outcomes[k], jobs[k][1])
+        weight = {k: round(outcomes[k].chosen.score.quality, 3) * self._explained_points(outcomes[k], jobs[k].obj)
                   for k in ranked}
         refs_ix = sorted({k[0] for k in ranked})
         objs_ix = sorted({k[1] for k in ranked})
@@ -361,10 +404,23 @@ class RefineStage:
             first = [(refs_ix[r], objs_ix[c]) for r, c in zip(rows, cols) if W[r, c] > 0]
         holder: dict[int, Decision] = {}
         accepted: list[Decision] = []
+        observed: dict[int, np.ndarray] = {}     # id(decision) -> the observation it was placed on
 
         def place(key, copy: bool) -> None:
             d = decisions[key]
-            ref, obj, _, oversize = jobs[key]
+            pair = jobs[key]
+            ref, obj, oversize = pair.ref, pair.obj, pair.oversize
+            held = [holder[m] for m in pair.own if m in holder]
+            if held:
+                d.reason = (f"object {held[0].object_index if not held[0].members else held[0].members} holds "
+                            f"reference '{held[0].ref.id}', the better explanation in the assignment "
+                            f"(quality {held[0].quality:.2f} vs {d.quality:.2f})")
+                return
+            if copy:
+                why = self._piece_of(obj, ref, accepted, observed)
+                if why:
+                    d.reason = why
+                    return
             points, colors = voxel_downsample(transform_points(d.T_map_ref, ref.points), voxel, ref.colors)
             why = self._duplicate(points, accepted, self.scorer.model_extent(ref.points), voxel)
             if why:
@@ -375,13 +431,15 @@ class RefineStage:
             d.accepted, d.points = True, points
             d.colors = colors if colors is not None else self._transfer_colors(points, obj)
             d.copy = copy
-            holder[obj.index] = d
+            observed[id(d)] = obj.points
+            for m in pair.own:
+                holder[m] = d
             accepted.append(d)
 
         for key in sorted(first, key=lambda k: (-weight[k], k)):
             place(key, copy=False)
         placed_refs = {d_key[0] for d_key in first if decisions[d_key].accepted}
-        rest = [k for k in ranked if k[1] not in holder and not decisions[k].accepted]
+        rest = [k for k in ranked if not any(m in holder for m in jobs[k].own) and not decisions[k].accepted]
         best_for: dict[int, tuple] = {}
         for k in sorted(rest, key=lambda k: (-round(outcomes[k].chosen.score.quality, 3), k)):
             best_for.setdefault(k[1], k)
@@ -401,6 +459,20 @@ class RefineStage:
             else:
                 d.reason = "the assignment placed this reference elsewhere or not at all"
         return accepted
+
+    def _piece_of(self, obj: SceneObject, ref: Reference, accepted: list, observed: dict) -> str:
+        """A copy whose observation lies within `matcher.group_gap` of an observation the same
+        reference is already placed on is a piece of that object (a chair's legs under its
+        seat), not a second one."""
+        gap = self.matcher.group_gap
+        for other in accepted:
+            if other.ref.id != ref.id or id(other) not in observed:
+                continue
+            d, _ = cKDTree(observed[id(other)]).query(obj.points, k=1, distance_upper_bound=gap)
+            if np.isfinite(d).any():
+                return (f"a piece next to the placement of '{ref.id}' on object {other.object_index} (within "
+                        f"{gap:g} m): one object, not a copy")
+        return ""
 
     @staticmethod
     def _explained_points(out: Outcome, obj: SceneObject) -> float:
@@ -431,15 +503,21 @@ class RefineStage:
         as for duplicates), and their class is the placed object's, the reference's label, or
         none. They go into the placement (the caller removes them from the map and remaps
         indices and edges); each absorbed object's own decision says so."""
+        from .vocab import is_generic, relation
+
         placed = {d.object_index: d for d in report.placements}
+        gone = {m for m, _ in report.absorbed}
         out = []
         for o in objects:
-            if o.index in placed or not o.usable or o.is_background or not len(o.points):
+            if o.index in placed or o.index in gone or not o.usable or o.is_background or not len(o.points):
                 continue
             name = o.class_name.strip().lower()
             for d in sorted(report.placements, key=lambda d: (-(d.quality or 0.0), d.object_index)):
+                if d.prior == "reserve":
+                    continue            # no fragment goes into a placement the words speak against
                 host = objects[d.object_index].class_name.strip().lower()
-                if name and name not in (host, d.ref.label.strip().lower()):
+                if not is_generic(name) and name not in (host, d.ref.label.strip().lower()) and \
+                        relation(d.ref.label, name) != "same":
                     continue
                 thr = max(0.1 * self.scorer.model_extent(d.ref.points), 2.0 * voxel)
                 dist, _ = d.tree().query(o.points, k=1, distance_upper_bound=thr)
@@ -473,13 +551,54 @@ class RefineStage:
         return obj.colors[idx]
 
 
-def _pair_outcome(w: dict, key: tuple[int, int], ref: Reference, obj: SceneObject, same: set[int],
-                  oversize: bool, budget, resume: Outcome | None = None) -> Outcome:
+@dataclass(frozen=True)
+class Pair:
+    """One candidate pair as the stage works on it."""
+
+    ref: Reference
+    obj: SceneObject              # a map object, or a group's union (virtual index)
+    same: set                     # objects of references with the same label (no collision between them)
+    oversize: bool = False        # larger than the reference: judged on the claimed part (split)
+    strict: bool = False          # no words for it: rule 4' of verify.py
+    members: tuple[int, ...] = ()  # a group's map objects
+    prior: str = "text"
+    similarity: float = 0.0
+
+    @property
+    def own(self) -> tuple[int, ...]:
+        """The map objects this pair's observation is made of."""
+        return self.members or (self.obj.index,)
+
+
+def _group_object(group, objects: list[SceneObject]) -> SceneObject:
+    """The union of a group's pieces, as one observation (its index is the group's virtual one)."""
+    parts = [objects[m] for m in group.members]
+    colors = None
+    if all(p.colors is not None and len(p.colors) == len(p.points) for p in parts):
+        colors = np.concatenate([p.colors for p in parts])
+    names = [p.class_name for p in parts if p.class_name.strip()]
+    return SceneObject(group.index, "group:" + "+".join(str(m) for m in group.members), names[0] if names else "",
+                       [c for p in parts for c in p.captions], np.concatenate([p.points for p in parts]), colors, None)
+
+
+def coverage_bound(scorer, reference: np.ndarray, observed: np.ndarray) -> float:
+    """An upper bound on the coverage any pose can reach, from point counts alone: the
+    observation's cells over the model's, both on a grid of the coverage distance, doubled
+    (a cell of observation covers model points in its neighbours too)."""
+    tol = scorer.threshold(reference, observed)
+    cell = max(tol.coverage, 1e-3)
+    n_obs = len(np.unique(np.floor(np.asarray(observed) / cell).astype(np.int64), axis=0))
+    n_ref = len(np.unique(np.floor(scorer.model_sample(reference) / cell).astype(np.int64), axis=0))
+    return float(min(1.0, 2.0 * n_obs / max(n_ref, 1)))
+
+
+def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Outcome | None = None) -> Outcome:
     with digest_memo():
-        judge = w["verifier"].judge(w["scorer"], ref.points, obj.points, w["context"], obj.index,
-                                    exempt=same, supported=ref.supported, up=ref.up, split=oversize)
-        return w["strategy"].run(w["registrars"], ref.points, obj.points, judge, w["seed"], key, budget=budget,
-                                 resume=resume)
+        judge = w["verifier"].judge(w["scorer"], pair.ref.points, pair.obj.points, w["context"], pair.obj.index,
+                                    exempt=pair.same, supported=pair.ref.supported, up=pair.ref.up,
+                                    split=pair.oversize, strict=pair.strict, members=pair.members)
+        return w["strategy"].run(w["registrars"], pair.ref.points, pair.obj.points, judge, w["seed"], key,
+                                 budget=budget, resume=resume)
 
 
 # -- worker processes ------------------------------------------------------------------------
@@ -495,4 +614,4 @@ def _worker_init(payload: dict) -> None:
 
 
 def _worker_pair(key: tuple[int, int], budget) -> Outcome:
-    return _pair_outcome(_WORKER, key, *_WORKER["jobs"][key], budget, _WORKER["resume"].get(key))
+    return _pair_outcome(_WORKER, key, _WORKER["jobs"][key], budget, _WORKER["resume"].get(key))

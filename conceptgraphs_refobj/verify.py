@@ -22,6 +22,11 @@ Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible*
    reference declares its `up` axis, it stands within `max_tilt` degrees of upright,
 5. it collides with other solid objects on no more than `collision_max` of its points,
 6. with camera views, no more than `free_space_max` of it lies where a camera saw through,
+4'. pairs without words for them (an object with a generic name, a reserve candidate, every
+   pair in geometry-only mode; `strict`): coverage >= `strict_min_coverage`, and (maps with a
+   floor) the observation spans at least `strict_min_extent` of the placed model along the
+   model's largest horizontal axis: a large model does not claim a small object whose extent
+   it cannot account for,
 7'. on a segment larger than the reference (`split`, see `stage.py`): Q is measured on the
    observed points inside the placed model's box (grown by the loose tolerance); they must be at
    least `split_min_claim` of the segment, and at most `split_attached_max` of the rest may be
@@ -71,6 +76,7 @@ class Evidence:
     tilt: float | None = None          # degrees between the model's declared up and the map's
     claimed: float | None = None       # split (oversize segment): share of its points in the model's box
     attached: float | None = None      # ... share of the rest that continues the claimed part
+    extent: float | None = None        # strict pairs: observed span / placed model's span (worst axis)
 
     def record(self) -> dict:
         out = {"quality": round(self.score.quality, 4), "coverage": round(self.score.coverage, 4),
@@ -79,7 +85,7 @@ class Evidence:
         for k in ("support", "below_floor", "free_space", "tilt"):
             v = getattr(self, k)
             out[k] = None if v is None else round(float(v), 4)
-        for k in ("claimed", "attached"):
+        for k in ("claimed", "attached", "extent"):
             v = getattr(self, k)
             if v is not None:
                 out[k] = round(float(v), 4)
@@ -106,14 +112,16 @@ class Verifier:
                  collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 15.0,
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
                  exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
-                 split_min_claim: float = 0.4, split_attached_max: float = 0.1):
+                 split_min_claim: float = 0.4, split_attached_max: float = 0.1,
+                 strict_min_coverage: float = 0.25, strict_min_extent: float = 0.5, strict_exact_ratio: float = 1.5):
         if mode not in MODES:
             raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
                         ("fitness_threshold", fitness_threshold), ("split_min_claim", split_min_claim),
-                        ("split_attached_max", split_attached_max)):
+                        ("split_attached_max", split_attached_max), ("strict_min_coverage", strict_min_coverage),
+                        ("strict_min_extent", strict_min_extent)):
             if not 0.0 <= float(v) <= 1.0:
                 raise ValueError(f"verify.{name} must be in [0, 1], got {v}")
         if ambiguity_margin < 0 or exact_ratio < 1 or ambiguity_ratio < 1:
@@ -136,13 +144,22 @@ class Verifier:
         self.fitness_threshold = float(fitness_threshold)
         self.split_min_claim = float(split_min_claim)
         self.split_attached_max = float(split_attached_max)
+        if strict_exact_ratio < 1:
+            raise ValueError(f"verify.strict_exact_ratio must be >= 1, got {strict_exact_ratio}")
+        self.strict_min_coverage = float(strict_min_coverage)
+        self.strict_min_extent = float(strict_min_extent)
+        self.strict_exact_ratio = float(strict_exact_ratio)
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
-              exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False) -> "PairJudge":
+              exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
+              strict: bool = False, members: tuple[int, ...] = ()) -> "PairJudge":
         """`up`: the reference's declared up axis (model frame), or None. `split`: the observed
-        segment is larger than the reference and is judged on the part the model explains."""
+        segment is larger than the reference and is judged on the part the model explains.
+        `strict`: no words for this pair (rule 4'). `members`: a group candidate's map objects
+        (its own points for support and collisions)."""
+        own = set(members) | {own_index}
         return PairJudge(self, scorer, reference, observed, context, own_index,
-                         set(exempt or ()) | {own_index}, supported, up, split)
+                         set(exempt or ()) | own, supported, up, split, strict, frozenset(own))
 
     # -- stage-level rules ----------------------------------------------------------------
     def ambiguous(self, best: Evidence, rival: Evidence | None) -> bool:
@@ -155,8 +172,12 @@ class Verifier:
         u_best, u_rival = 1.0 - best.score.quality, 1.0 - rival.score.quality
         return u_rival < self.ambiguity_ratio * u_best + self.ambiguity_margin
 
-    def beyond_best(self, quality: float, best_quality: float) -> bool:
-        """Rule 8: this pair leaves far more unexplained than the reference's best pair."""
+    def beyond_best(self, quality: float, best_quality: float, strict: bool = False) -> bool:
+        """Rule 8: this pair leaves far more unexplained than the reference's best pair. A pair
+        without words (`strict`) must explain its object about as well as the best:
+        ``1 - Q <= strict_exact_ratio * (1 - Q_best) + ambiguity_margin``."""
+        if strict:
+            return (1.0 - quality) > self.strict_exact_ratio * (1.0 - best_quality) + self.ambiguity_margin
         return (1.0 - quality) > max(self.exact_ratio * (1.0 - best_quality), self.exact_floor)
 
 
@@ -164,7 +185,7 @@ class PairJudge:
     """Verdicts for hypotheses of one (reference, observed object) pair."""
 
     def __init__(self, verifier: Verifier, scorer, reference, observed, context, own_index, exempt, supported,
-                 ref_up=None, split: bool = False):
+                 ref_up=None, split: bool = False, strict: bool = False, own: frozenset = frozenset()):
         self.v = verifier
         self.ref_up = None if ref_up is None else np.asarray(ref_up, dtype=np.float64) / np.linalg.norm(ref_up)
         self.scorer = scorer
@@ -172,6 +193,8 @@ class PairJudge:
         self.observed = observed
         self.context = context
         self.own_index = own_index
+        self.own = frozenset(own) or frozenset({own_index})
+        self.strict = bool(strict)
         self.exempt = exempt
         self.supported = supported
         self.tol: Tolerances = scorer.threshold(reference, observed)
@@ -257,14 +280,28 @@ class PairJudge:
         placed = self.placed(T)
         contact = max(self.tol.loose, 3.0 * ctx.voxel)
         band = max(2.0 * ctx.voxel, 0.02)
-        support = ctx.support(placed, self.own_index, contact, band) if self.supported else None
+        support = ctx.support(placed, self.own, contact, band) if self.supported else None
         below = ctx.below_floor(placed, self.tol.loose)
         coll, who = ctx.collisions(placed, self.exempt, self.tol.fit)
         tilt = None
         if self.ref_up is not None and ctx.up is not None:
             cos = float(np.clip((np.asarray(T)[:3, :3] @ self.ref_up) @ ctx.up, -1.0, 1.0))
             tilt = float(np.degrees(np.arccos(cos)))
-        return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached)
+        extent = self.extent_share(placed) if self.strict and ctx.up is not None else None
+        return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent)
+
+    def extent_share(self, placed: np.ndarray) -> float:
+        """The observation's span over the placed model's along the model's largest horizontal
+        axis (spans between the 2nd and 98th percentiles): a sweep sees a piece of furniture's
+        width, so a model far wider than all that was seen claims an object it cannot account for."""
+        up = self.up
+        centred = placed - placed.mean(axis=0)
+        flat = centred - np.outer(centred @ up, up)
+        axis = np.linalg.svd(flat, full_matrices=False)[2][0]
+        pm, po = placed @ axis, self.observed @ axis
+        span_m = float(np.percentile(pm, 98) - np.percentile(pm, 2))
+        span_o = float(np.percentile(po, 98) - np.percentile(po, 2))
+        return float(span_o / span_m) if span_m > 1e-6 else 1.0
 
     def with_free_space(self, T: np.ndarray, ev: Evidence) -> Evidence:
         if self.context is None or self.context.views is None:
@@ -288,6 +325,12 @@ class PairJudge:
         if s.coverage < v.min_coverage:
             return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.min_coverage:.2f} "
                                       "(observation too small a part)")
+        if self.strict and s.coverage < v.strict_min_coverage:
+            return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.strict_min_coverage:.2f}, and no "
+                                      "words name this object (strict)")
+        if ev.extent is not None and ev.extent < v.strict_min_extent:
+            return Verdict(ev, False, f"the observation spans only {ev.extent:.0%} of the placed model "
+                                      f"(< {v.strict_min_extent:.0%}), and no words name this object (strict)")
         if ev.claimed is not None and ev.claimed < v.split_min_claim:
             return Verdict(ev, False, f"explains only {ev.claimed:.0%} of a segment larger than the model "
                                       f"(< {v.split_min_claim:.0%})")

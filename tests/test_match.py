@@ -156,8 +156,11 @@ def test_clip_rule_matches_on_features_not_names(embedder):
     assert res.rule == "clip"
     pairs = {(c.ref_index, c.object_index) for c in res.candidates}
     # the unnamed chair and the sofa mislabelled "table" are found by their features; the table
-    # named "chair" is not (its features say table); the chair without features is not a candidate
-    assert pairs == {(0, 0), (1, 1)}, pairs
+    # named "chair" is not (its features say table: it waits in reserve); the chair without
+    # features is a candidate by its name (real maps lose features; words are then the prior)
+    assert pairs == {(0, 0), (1, 1), (0, 3)}, pairs
+    assert {c.prior for c in res.candidates if (c.ref_index, c.object_index) == (0, 3)} == {"words"}
+    assert (0, 2) in {(c.ref_index, c.object_index) for c in res.reserve}
     assert res.similarity[0, 0] > res.similarity[0, 2] + matcher.clip_window
     # `auto` takes the same rule when the embedder shares the map's space, text otherwise
     assert Matcher(feature="auto").match(objs, refs, space).rule == "clip"

@@ -47,6 +47,12 @@ matcher:
   min_extent_ratio: 0.2       # candidate's largest extent >= ratio * reference's
   min_points: 30
   split_max_ratio: 2.0        # oversize segments up to this x the reference's extents are split candidates
+  words: true                 # words as a prior: synonyms (vocab.CONCEPTS) and detector confusions are candidates,
+                              # generic names ("object", "furniture") are of unknown kind (judged strictly)
+  reserve_k: 4                # objects the words name otherwise: the best-sized few, tried for a reference nothing explains
+  group_max: 3                # adjacent pieces (up to this many) registered as one object (1: no groups)
+  group_gap: 0.25             # ... pieces within this of each other (m; real pieces part where nobody saw: a seat's underside)
+  groups_per_ref: 6           # ... at most this many groups per reference, best-sized first
 
 scorer:
   distance_factor: 2.0        # inlier distance to the model surface = factor * observed spacing / 2
@@ -72,3 +78,6 @@ verify:
   exact_floor: 0.1            # ... or this: exact references do not sit on look-alikes
   split_min_claim: 0.4        # split: the model's box must hold at least this share of the segment ...
   split_attached_max: 0.1     # ... and at most this share of the rest may continue the claimed part
+  strict_min_coverage: 0.25   # pairs without words (generic names, reserve, geometry-only): coverage at least this ...
+  strict_min_extent: 0.5      # ... the observation spans this share of the placed model's width (maps with a floor) ...
+  strict_exact_ratio: 1.5     # ... and explains its object about as well as the reference's best (1.5x unexplained)

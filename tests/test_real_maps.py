@@ -1,0 +1,202 @@
+"""Maps as open-vocabulary mapping makes them: words as a prior (synonyms, detector words,
+generic names), one object in pieces (group candidates), the floor plane under furniture,
+geometry-only safety, and a deterministic ICP."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conceptgraphs_refobj.domain import Reference, SceneObject
+from conceptgraphs_refobj.geometry import point_to_plane_icp, rigid, transform_points
+from conceptgraphs_refobj.match import Matcher
+from conceptgraphs_refobj.synth import shapes
+from conceptgraphs_refobj.synth.partial import sample_mesh
+from conceptgraphs_refobj.vocab import concepts_of, is_generic, relation
+from test_config import compose_app
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scannet_scenes"
+
+# (what a person types, the class name a map or a detector gives); British and American
+WORDINGS = [
+    ("couch", "sofa"), ("settee", "sofa"), ("loveseat", "sofa"), ("sofa", "couch"),
+    ("loo", "toilet"), ("wc", "toilet"), ("commode", "toilet"), ("lavatory", "toilet"),
+    ("bedside table", "night stand"), ("nightstand", "night stand"), ("bedside cabinet", "nightstand"),
+    ("side table", "side table"), ("end table", "table"), ("coffee table", "table"), ("small table", "side table"),
+    ("dining chair", "chair"), ("office chair", "chair"), ("armchair", "chair"), ("seat", "chair"),
+    ("bar stool", "stool"), ("footstool", "stool"),
+    ("fridge", "refrigerator"), ("fridge freezer", "refrigerator"),
+    ("telly", "television"), ("tv", "television"), ("flat screen", "tv"),
+    ("wardrobe", "cabinet"), ("cupboard", "cabinet"), ("filing cabinet", "cabinet"),
+    ("chest of drawers", "dresser"), ("bookcase", "bookshelf"), ("shelving unit", "bookshelf"),
+    ("waste bin", "trash can"), ("rubbish bin", "trash can"), ("dustbin", "garbage bin"),
+    ("worktop", "counter"), ("washbasin", "sink"), ("bath", "bathtub"), ("writing desk", "desk"),
+    ("double bed", "bed"),
+]
+DISTRACTORS = ["lamp", "pillow", "bag", "box", "monitor", "piano", "radiator"]
+
+
+def _pts(kind, n, seed, **variant):
+    return sample_mesh(shapes.build(kind, **variant), n, seed=seed, with_color=False)[0]
+
+
+def test_the_word_table_knows_every_wording():
+    for label, cls in WORDINGS:
+        assert relation(label, cls) in ("same", "related"), (label, cls, concepts_of(label), concepts_of(cls))
+    assert relation("couch", "sofa") == "same" and relation("loo", "toilet") == "same"
+    assert relation("bedside table", "side table") == "related"      # a detector's confusion, not the same
+    assert relation("chair", "stool") == "related"
+    assert relation("chair", "table") == "different" and relation("bed", "toilet") == "different"
+    for generic in ("object", "Furniture", "item", "thing", "", "otherfurniture", "other_furniture"):
+        assert is_generic(generic) and relation("sofa", generic) == "unknown"
+    assert relation("potted plant", "plant") == "open"                # no listed concept: the embedding decides
+
+
+@pytest.mark.parametrize("label,cls", WORDINGS)
+def test_a_wording_reaches_its_class_among_distractors(embedder, label, cls):
+    """Every object has the same geometry, so only the words decide: the map's class is a
+    candidate, ranked before every distractor; the distractors wait in reserve."""
+    classes = [cls, *DISTRACTORS]
+    pts = _pts("chair", 1500, 3)
+    objs = [SceneObject(i, f"o{i}", c, [], pts, None, None) for i, c in enumerate(classes)]
+    ref = Reference("r", label, None, _pts("chair", 3000, 1))
+    res = Matcher().match(objs, [ref], embedder)
+    cands = [c.object_index for c in res.candidates]
+    assert 0 in cands, f"{label!r} did not reach {cls!r}: {[(classes[c.object_index], c.prior) for c in res.candidates]}"
+    assert cands[0] == 0, f"{label!r}: {classes[cands[0]]!r} ranks above {cls!r}"
+    assert len(set(cands) - {0}) <= 1, f"{label!r}: distractor candidates {[classes[c] for c in cands]}"
+
+
+@pytest.mark.skipif(not SHARED.exists(), reason="../shared/data/scannet_scenes is absent (the real class list)")
+def test_the_real_scans_class_list_meets_the_word_table(embedder):
+    """ScanNet's NYU40 furniture classes, worded as people type them, reach their class."""
+    names = json.loads((SHARED / "nyu40.json").read_text())["nyu40_names"]
+    typed = {"sofa": "couch", "night stand": "bedside table", "toilet": "loo", "table": "coffee table",
+             "chair": "dining chair", "bed": "double bed", "cabinet": "cupboard", "refrigerator": "fridge",
+             "television": "telly", "bookshelf": "bookcase", "dresser": "chest of drawers", "desk": "writing desk",
+             "sink": "washbasin", "bathtub": "bath", "counter": "worktop"}
+    for cls, label in typed.items():
+        assert cls in names
+        assert relation(label, cls) == "same", (label, cls)
+    assert is_generic("otherfurniture") and is_generic("otherprop")
+
+
+def test_a_generic_name_is_unknown_not_a_mismatch(embedder):
+    pts = _pts("chair", 1500, 3)
+    objs = [SceneObject(0, "a", "furniture", [], pts, None, None), SceneObject(1, "b", "table", [], pts, None, None)]
+    res = Matcher().match(objs, [Reference("r", "armchair", None, _pts("chair", 3000, 1))], embedder)
+    priors = {c.object_index: c.prior for c in res.candidates}
+    assert priors.get(0) == "unknown" and 1 not in priors
+    assert [c.object_index for c in res.reserve] == [1]
+
+
+def _floor(rng, hole=None):
+    fx, fy = np.meshgrid(np.arange(-1.5, 3.5, 0.02), np.arange(-1.5, 2.5, 0.02))
+    pts = np.c_[fx.ravel(), fy.ravel(), rng.normal(0, 0.002, fx.size)]
+    if hole is not None:
+        (x0, y0), (x1, y1) = hole
+        pts = pts[~((pts[:, 0] > x0) & (pts[:, 0] < x1) & (pts[:, 1] > y0) & (pts[:, 1] < y1))]
+    return pts
+
+
+def test_the_floor_plane_supports_a_model_where_no_floor_was_seen():
+    """A bed-sized box over a hole in the observed floor rests on the fitted plane; lifted
+    30 cm it floats."""
+    from conceptgraphs_refobj.context import SceneContext
+
+    rng = np.random.default_rng(0)
+    floor = SceneObject(0, "f", "floor", [], _floor(rng, hole=((0.0, 0.0), (2.0, 1.6))), None, None, is_background=True)
+    box = np.c_[rng.uniform(0.1, 1.9, 4000), rng.uniform(0.1, 1.5, 4000), rng.uniform(0.0, 0.5, 4000)]
+    bed = SceneObject(1, "b", "bed", [], box[box[:, 2] > 0.45], None, None)
+    ctx = SceneContext([floor, bed], 0.02)
+    assert ctx.floor is not None and abs(ctx.floor.height) < 0.01
+    assert not ctx.support_tree.query(box[box[:, 2] < 0.02], distance_upper_bound=0.05)[0].min() < 0.05, \
+        "the test's floor has a hole under the bed"
+    on = ctx.support(box, {1}, contact=0.05, band=0.03)
+    lifted = ctx.support(box + [0, 0, 0.3], {1}, contact=0.05, band=0.03)
+    assert on > 0.9 and lifted == 0.0
+    # outside the floor's footprint the plane holds nothing up
+    assert ctx.support(box + [10.0, 0, 0], {1}, contact=0.05, band=0.03) == 0.0
+
+
+def _upright(kind, seed, at, yaw, **variant):
+    from conceptgraphs_refobj.verify import _axis_angle
+
+    mesh = shapes.build(kind, **variant)
+    ref = sample_mesh(mesh, 20000, seed=2 * seed + 1, with_color=False)[0]
+    full = sample_mesh(mesh, 30000, seed=2 * seed + 2, with_color=False)[0]
+    T = rigid(_axis_angle(np.array([0.0, 0.0, 1.0]), yaw), np.asarray(at, float))
+    return ref, transform_points(T, full), T
+
+
+def _seen(world, view, rng, keep=0.6):
+    from conceptgraphs_refobj.synth.partial import observe_partial
+
+    return observe_partial(world, None, rng, keep_fraction=keep, noise=0.004, voxel=0.01, direction=view)[0]
+
+
+def test_a_chair_in_two_pieces_is_registered_as_one_group(embedder):
+    """The upper part named "chair", the legs named "object": neither piece is the chair's
+    size, their union is; the reference is placed on the group, in the true pose, and the
+    other piece is absorbed."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
+
+    rng = np.random.default_rng(5)
+    ref, world, T = _upright("chair", 0, (1.0, 0.5, 0.0), 0.7)
+    obs = _seen(world, np.array([np.cos(1.0), np.sin(1.0), 0.6]), rng)
+    z = obs[:, 2]
+    floor = SceneObject(2, "f", "floor", [], _floor(rng), None, None, is_background=True)
+    objs = [SceneObject(0, "a", "chair", [], obs[z >= 0.45], None, None),
+            SceneObject(1, "b", "object", [], obs[z < 0.45], None, None), floor]
+    m = Matcher().match(objs, [Reference("c", "dining chair", None, ref)], embedder)
+    assert [g.members for g in m.groups] == [(0, 1)]
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    report = stage.run(objs, [Reference("c", "dining chair", None, ref)], map_voxel=0.01)
+    [p] = report.placements
+    assert p.members == (0, 1) and p.object_index == max((0, 1), key=lambda i: len(objs[i].points))
+    other = 1 - p.object_index
+    assert (other, p.object_index) in report.absorbed
+    err = placement_error(p.T_map_ref, T, ref, shape_symmetries(ref), 5.0, 0.05)
+    assert not err["wrong"], err
+    assert p.record()["group"] == [0, 1]
+
+
+def test_geometry_only_refuses_a_large_model_on_a_small_object(embedder):
+    """No words (matcher.feature=none): a 1.6 m table model does not claim a 40 cm stool-like
+    box whose width it cannot account for, however well its corner explains the box."""
+    from conceptgraphs_refobj.config import build_stage
+
+    rng = np.random.default_rng(1)
+    table = sample_mesh(shapes.build("table", width=1.6, depth=0.8), 20000, seed=1, with_color=False)[0]
+    small = sample_mesh(shapes.build("table", width=0.4, depth=0.4, height=0.45), 8000, seed=2, with_color=False)[0]
+    small = _seen(small + [1.0, 0.5, 0.0], np.array([1.0, 0.3, 0.7]), rng)
+    floor = SceneObject(1, "f", "floor", [], _floor(rng), None, None, is_background=True)
+    objs = [SceneObject(0, "a", "", [], small, None, None), floor]
+    stage = build_stage(compose_app(["progress=false", "matcher.feature=none"]), embedder=embedder)
+    report = stage.run(objs, [Reference("t", "table", None, table)], map_voxel=0.01)
+    assert not report.placements
+    reasons = " ".join(d.reason for d in report.rejected) + " ".join(r.reason for r in report.match.rejected)
+    assert "spans only" in reasons or "too small a part" in reasons or "coverage" in reasons, reasons
+
+
+def test_icp_is_deterministic_and_finds_the_pose():
+    """The same input gives the same bits, every time (Open3D's parallel ICP does not)."""
+    import open3d as o3d
+
+    rng = np.random.default_rng(0)
+    tgt = _pts("chair", 6000, 1)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
+    from conceptgraphs_refobj.verify import _axis_angle
+
+    T_true = rigid(_axis_angle(np.array([0.2, 0.1, 1.0]), 0.08), np.array([0.03, -0.02, 0.01]))
+    src = transform_points(np.linalg.inv(T_true), tgt[rng.permutation(len(tgt))[:3000]])
+    runs = {point_to_plane_icp(src, tgt, np.asarray(pcd.normals), np.eye(4), 0.1, 50).transformation.tobytes()
+            for _ in range(5)}
+    assert len(runs) == 1
+    T = np.frombuffer(runs.pop()).reshape(4, 4)
+    assert np.abs(T - T_true).max() < 1e-3
