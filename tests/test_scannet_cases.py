@@ -1,0 +1,173 @@
+"""The real-data cases built from ScanNet scans (`synth.scannet`): deterministic, true poses that
+put each reference onto its instance, a realistic segmentation that really splits, fuses, bleeds
+and renames, labels that are never the NYU40 name. Skips without `../shared/data/scannet_scenes`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "scannet_scenes"
+CASE = "0005-real"          # map scene0005_01, references from scene0005_00 (another scan), realistic
+
+pytestmark = pytest.mark.skipif(not (DATA / "nyu40.json").exists(),
+                                reason=f"{DATA} not found (the shared ScanNet scans are not part of a user's checkout)")
+
+
+def _build(out: Path, seed: int = 0) -> dict:
+    from conceptgraphs_refobj.synth.scannet import CASES, build_case
+
+    scan_map, scan_ref, seg = CASES[CASE]
+    return build_case(DATA / f"{scan_map}.npz", DATA / f"{scan_ref}.npz", out, seg, seed, cache=False)
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    out = tmp_path_factory.mktemp("scannet") / CASE
+    return out, _build(out)
+
+
+def _scan_lookup(scan):
+    """Exact scan point -> its instance (the map's points are the scan's points)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(scan.points)
+
+    def instances(points):
+        d, idx = tree.query(points, k=1)
+        assert np.all(d < 1e-6), "a map point is not a point of the scan"
+        return scan.instance[idx]
+    return instances
+
+
+def test_same_seed_same_case(case, tmp_path):
+    from conceptgraphs_refobj.io.mapfile import load_map
+
+    out, info = case
+    again = tmp_path / "again"
+    info2 = _build(again)
+    assert info2 == json.loads(json.dumps(info))
+    a, b = load_map(out / "map.pkl.gz").objects, load_map(again / "map.pkl.gz").objects
+    assert len(a) == len(b) > 10
+    for oa, ob in zip(a, b):
+        assert oa["class_name"] == ob["class_name"] and oa["id"] == ob["id"]
+        assert oa["is_background"] == ob["is_background"]
+        for key in ("pcd_np", "pcd_color_np", "bbox_np"):
+            np.testing.assert_array_equal(oa[key], ob[key])
+        assert (oa["clip_ft"] is None) == (ob["clip_ft"] is None)
+        if oa["clip_ft"] is not None:
+            np.testing.assert_array_equal(oa["clip_ft"], ob["clip_ft"])
+    ta = yaml.safe_load((out / "truth.yaml").read_text())["placements"]
+    tb = yaml.safe_load((again / "truth.yaml").read_text())["placements"]
+    assert len(ta) == len(tb) >= 6
+    for ea, eb in zip(ta, tb):
+        assert {k: v for k, v in ea.items() if k != "T_map_ref"} == {k: v for k, v in eb.items() if k != "T_map_ref"}
+        np.testing.assert_allclose(ea["T_map_ref"], eb["T_map_ref"], atol=1e-7)
+    assert (out / "refs" / "refs.yaml").read_text() == (again / "refs" / "refs.yaml").read_text()
+    for r in info["references"]:
+        assert (out / "refs" / "models" / f"{r['id']}.ply").read_bytes() == \
+            (again / "refs" / "models" / f"{r['id']}.ply").read_bytes()
+
+
+def test_truth_puts_each_reference_on_its_instance(case):
+    """Every truth pose maps the reference's points onto its instance in the map scan: median
+    distance to the instance's surface under 2 cm (point to point under 2.5 cm: the scans'
+    spacing), and the same pose 17 cm off (10 cm on each axis) is far off (the check can fail)."""
+    from scipy.spatial import cKDTree
+
+    from conceptgraphs_refobj.geometry import transform_points
+    from conceptgraphs_refobj.io.references import load_library
+    from conceptgraphs_refobj.synth.scannet import CASES, load_scan, surface_distance
+
+    out, info = case
+    scan = load_scan(DATA / f"{CASES[CASE][0]}.npz")
+    refs = {r.id: r for r in load_library(out / "refs", seed=0)}
+    truth = yaml.safe_load((out / "truth.yaml").read_text())["placements"]
+    assert {t["ref_id"] for t in truth} == set(refs)
+    for r in refs.values():
+        assert np.allclose(r.up, [0, 0, 1])          # z kept up, declared
+    checked = set()
+    for t in truth:
+        key = (t["ref_id"], t["instance_id"])
+        if key in checked:
+            continue
+        checked.add(key)
+        inst = scan.points[scan.instance == t["instance_id"]]
+        T = np.asarray(t["T_map_ref"])
+        placed = transform_points(T, refs[t["ref_id"]].points)
+        med = float(np.median(surface_distance(placed, inst)))
+        nn = float(np.median(cKDTree(inst).query(placed, k=1)[0]))
+        assert med < 0.02 and nn < 0.025, f"{key}: median surface distance {med * 100:.1f} cm, point {nn * 100:.1f} cm"
+        off = T.copy()
+        off[:3, 3] += [0.1, 0.1, 0.1]
+        worse = float(np.median(cKDTree(inst).query(transform_points(off, refs[t["ref_id"]].points), k=1)[0]))
+        assert worse > 0.04 > nn, f"{key}: 17 cm off is only {worse * 100:.1f} cm from the instance"
+    # the references of a cross-scan case come from the other scan where it fits
+    assert any(r["source"] == CASES[CASE][1] for r in info["references"])
+
+
+def test_realistic_segmentation_splits_fuses_bleeds_renames(case):
+    from conceptgraphs_refobj.io.mapfile import load_map
+    from conceptgraphs_refobj.synth.scannet import CASES, DETECTOR_NAMES, load_scan
+
+    out, info = case
+    scan = load_scan(DATA / f"{CASES[CASE][0]}.npz")
+    inst_of = _scan_lookup(scan)
+    objs = load_map(out / "map.pkl.gz").objects
+    floor_ids = [i for i, c in scan.classes.items() if c == "floor"]
+    pieces: dict[int, int] = {}
+    fused, bled, renamed, generic, things, no_clip = 0, 0, 0, 0, 0, 0
+    for o in objs:
+        ids, counts = np.unique(inst_of(o["pcd_np"]), return_counts=True)
+        held = [int(i) for i, c in zip(ids, counts) if c >= 10 and i > 0 and i not in floor_ids]
+        if o["is_background"]:
+            assert o["class_name"] in ("floor", "wall", "ceiling", "door", "window"), o["class_name"]
+            continue
+        things += 1
+        no_clip += o["clip_ft"] is None
+        for i in held:
+            pieces[i] = pieces.get(i, 0) + 1
+        fused += len(held) >= 2
+        bled += int(counts[np.isin(ids, floor_ids)].sum()) >= 100
+        main = scan.classes[int(ids[np.argmax(counts)])]
+        renamed += o["class_name"] != main
+        generic += o["class_name"] in ("furniture", "object") and main not in ("otherfurniture", "otherprop",
+                                                                              "otherstructure")
+        assert o["class_name"] in set(DETECTOR_NAMES.get(main, [main])) | {"furniture", "object"} or len(held) >= 2
+    split = sum(n >= 2 for n in pieces.values())
+    n_inst = len(pieces)
+    assert split == len(info["edits"]["split"]) and 0.2 * n_inst <= split <= 0.45 * n_inst, (split, n_inst)
+    assert all(n <= 3 for n in pieces.values())
+    assert fused == len(info["edits"]["fused"]) >= 1
+    assert bled == 1 and info["edits"]["bled"]["floor_points"] >= 100
+    assert renamed >= 3 and 1 <= generic <= 0.45 * things
+    assert no_clip == len(info["edits"]["no_clip"]) >= 1
+    # the truth names every piece: each reference's own instance has an entry on every object holding it
+    truth = yaml.safe_load((out / "truth.yaml").read_text())["placements"]
+    for r in info["references"]:
+        on = {t["object_index"] for t in truth if t["ref_id"] == r["id"] and t["instance_id"] == r["instance"]}
+        holding = {k for k, o in enumerate(objs) if not o["is_background"]
+                   and np.count_nonzero(inst_of(o["pcd_np"]) == r["instance"]) >= 10}
+        assert on == holding, r["id"]
+
+
+def test_wordings_never_the_nyu40_name(case):
+    from conceptgraphs_refobj.synth.scannet import REFERENCE_CLASSES, WORDINGS, nyu40_names
+
+    names = set(nyu40_names(DATA))
+    norm = lambda s: s.lower().replace("_", " ").replace("-", " ").strip()  # noqa: E731
+    assert set(REFERENCE_CLASSES) <= names and set(WORDINGS) == set(REFERENCE_CLASSES)
+    for cls, words in WORDINGS.items():
+        assert len(words) >= 3 and len(set(words)) == len(words), cls
+        assert all(norm(w) != norm(cls) for w in words), cls
+    out, info = case
+    manifest = yaml.safe_load((out / "refs" / "refs.yaml").read_text())["references"]
+    assert len(manifest) >= 6
+    for entry, r in zip(manifest, info["references"]):
+        assert entry["label"] in WORDINGS[r["nyu40"]] and norm(entry["label"]) != norm(r["nyu40"])
+        assert entry["up"] == [0, 0, 1]
