@@ -14,7 +14,11 @@ def _scatter_inputs(objects: list[dict], highlight: set[int], max_points: int, s
 
     cmap = matplotlib.colormaps["tab20"]
     pts, cols = [], []
+    from .io.mapfile import object_fault
+
     for i, o in enumerate(objects):
+        if object_fault(o):
+            continue  # a malformed object (left as it is in the map) is not drawn
         if o.get("is_background") and i not in highlight:
             continue  # floor, walls and ceiling would hide the objects
         p = np.asarray(o.get("pcd_np", np.zeros((0, 3))), float)
@@ -44,8 +48,11 @@ def render_before_after(before: list[dict], after: list[dict], refined: dict[int
 
     after_refined = refined if after_refined is None else after_refined
     fig = plt.figure(figsize=(13, 11))
-    allp = np.concatenate([np.asarray(o["pcd_np"], float) for o in before + after
-                           if len(o.get("pcd_np", [])) and not o.get("is_background")] or [np.zeros((1, 3))])
+    from .io.mapfile import object_fault
+
+    allp = np.concatenate([np.asarray(o["pcd_np"], float).reshape(-1, 3) for o in before + after
+                           if not object_fault(o) and np.asarray(o["pcd_np"]).size and not o.get("is_background")]
+                          or [np.zeros((1, 3))])
     lo, hi = np.percentile(allp, 0.5, axis=0), np.percentile(allp, 99.5, axis=0)
     for col, (objs, title, labels) in enumerate(((before, "before", refined),
                                                  (after, "after refinement", after_refined))):

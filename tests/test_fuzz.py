@@ -3,7 +3,8 @@ meshes, ground-truth files and command-line values.
 
 Each property: the call either succeeds or raises one of our errors (`RefobjError`: the CLI turns
 it into exit 2 and one line) whose message names the file or the key; nothing else escapes, and
-the input files are byte-identical afterwards. `make test` runs a bounded, derandomised number
+the input files are byte-identical afterwards. A value in one object never refuses the map: a
+malformed object is written back exactly as it was. `make test` runs a bounded, derandomised number
 of examples (REFOBJ_FUZZ_EXAMPLES, default 20); `make fuzz` runs many more with fresh randomness.
 """
 
@@ -106,6 +107,16 @@ def test_fuzz_map_values(tmp_path, where, index, key_i, value):
     assert _digest(path) == digest
     if isinstance(res, RefobjError):
         assert not out.exists()
+    if where == "object":
+        # one malformed object never refuses the map: it is left exactly as it was, the rest read
+        assert not isinstance(res, RefobjError), f"an object's value refused the whole map: {res}"
+        from conceptgraphs_refobj.io.mapfile import load_map, object_fault
+
+        with gzip.open(path, "rb") as fh:
+            original = pickle.load(fh)["objects"][index]
+        saved = load_map(out).objects[index]
+        if object_fault(original):
+            assert pickle.dumps(saved, protocol=4) == pickle.dumps(original, protocol=4)
 
 
 @FUZZ

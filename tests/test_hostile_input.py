@@ -8,6 +8,7 @@ import gzip
 import os
 import pathlib
 import pickle
+import re
 import shutil
 import subprocess
 import sys
@@ -21,6 +22,8 @@ from conceptgraphs_refobj.io.mapfile import load_map
 from conceptgraphs_refobj.io.references import load_library
 from conftest import write_map
 from test_config import compose_app
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]      # this checkout (its code is what subprocesses run)
 
 
 def _job(tmp_path, map_path, refs, out=None, *extra):
@@ -69,11 +72,124 @@ def test_pipes_and_devices_are_refused_before_reading(tmp_path):
 def test_a_gzip_bomb_stops_at_the_limit(tmp_path):
     path = tmp_path / "bomb.pkl.gz"
     with gzip.open(path, "wb") as fh:
-        for _ in range(64):
-            fh.write(b"\\0" * (1 << 20))     # 64 MiB of zeros, 64 kB on disk
+        fh.write(pickle.dumps({"objects": [], "junk": bytes(64 << 20)}, protocol=4))   # 64 MiB, 64 kB on disk
     assert path.stat().st_size < 1 << 20
     with pytest.raises(InputError, match="decompresses to more than"):
         load_map(path, max_bytes=8 << 20)
+    trailing = tmp_path / "trailing.pkl.gz"      # a small map, then 64 MiB after its STOP opcode
+    with gzip.open(trailing, "wb") as fh:
+        fh.write(pickle.dumps({"objects": []}, protocol=4))
+        fh.write(bytes(64 << 20))
+    with pytest.raises(InputError, match="decompresses to more than"):
+        load_map(trailing, max_bytes=8 << 20)
+
+
+_PEAK = r"""
+import gzip, pickle, sys, tracemalloc
+import numpy as np
+from conceptgraphs_refobj.io.mapfile import load_map
+rng = np.random.default_rng(0)
+objs = [{"pcd_np": rng.uniform(0, 1, (20000, 3)), "pcd_color_np": rng.uniform(0, 1, (20000, 3)),
+         "class_name": "chair"} for _ in range(16)]
+raw = pickle.dumps({"objects": objs, "cfg": {}}, protocol=4)
+with gzip.open(sys.argv[1], "wb", compresslevel=1) as fh:
+    fh.write(raw)
+limit = int(len(raw) * 1.01)                 # the map is 99 % of the limit
+del objs, raw
+small = sys.argv[1] + ".small.pkl.gz"
+with gzip.open(small, "wb") as fh:
+    pickle.dump({"objects": []}, fh)
+load_map(small)                              # the modules a load imports are not the map's memory
+tracemalloc.start()
+mf = load_map(sys.argv[1], max_bytes=limit)
+peak = tracemalloc.get_traced_memory()[1]
+assert len(mf.objects) == 16
+print(peak / limit)
+"""
+
+
+def test_a_map_at_the_byte_limit_is_read_in_one_pass(tmp_path):
+    """Issue: the gzip chunks and then their join were held at once (a map at the limit peaked at
+    twice the limit). Read straight into the unpickler, a map at 99 % of the limit peaks below 1.2x."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-c", _PEAK, str(tmp_path / "near.pkl.gz")], capture_output=True,
+                       text=True, timeout=300, cwd=tmp_path, env=env)
+    assert p.returncode == 0, p.stderr
+    ratio = float(p.stdout.split()[-1])
+    assert ratio <= 1.2, f"loading a map at the limit peaked at {ratio:.2f}x the limit"
+
+
+def test_a_map_cannot_allocate_past_its_byte_limit(tmp_path):
+    """A few bytes that ask for a huge allocation (a BYTEARRAY8 length, bytearray(n), an array
+    shape) are refused against the byte limit before anything is allocated."""
+    huge = 1 << 40
+    payloads = {
+        "bytearray8": b"\x80\x05" + b"\x96" + huge.to_bytes(8, "little") + b".",
+        "bytearray(n)": b"\x80\x04cbuiltins\nbytearray\n\x8a\x06" + huge.to_bytes(6, "little") + b"\x85R.",
+        "ndarray": b"\x80\x04cnumpy\nndarray\n\x8a\x06" + huge.to_bytes(6, "little") + b"\x85\x85R.",
+    }
+    for name, payload in payloads.items():
+        path = tmp_path / f"{name}.pkl"
+        path.write_bytes(payload)
+        with pytest.raises(InputError, match="more than the map's byte limit") as err:
+            load_map(path, max_bytes=1 << 20)
+        assert str(path) in str(err.value), name
+
+
+class _HalfBuiltPath:
+    """Pickles as `copyreg._reconstructor(PosixPath, object, None)`: both names are admitted, and
+    the result is a PosixPath without its parts."""
+
+    def __reduce__(self):
+        import copyreg
+
+        return copyreg._reconstructor, (pathlib.PosixPath, object, None)
+
+
+class _ReadOnlyBufferPickler(pickle._Pickler):
+    """Protocol 5: a bytearray in band (BYTEARRAY8), then READONLY_BUFFER (which makes it a
+    read-only memoryview; a pickler only writes that opcode after an out-of-band buffer)."""
+
+    dispatch = dict(pickle._Pickler.dispatch)
+
+    def save_bytearray(self, obj):
+        pickle._Pickler.save_bytearray(self, obj)
+        self.write(pickle.READONLY_BUFFER)
+
+    dispatch[bytearray] = save_bytearray
+
+
+def test_half_built_values_are_refused_at_load(tmp_path, alidev_map_data):
+    """Issue: a half-built PosixPath passed loading and crashed the save 26 s later (copy.deepcopy);
+    a READONLY_BUFFER left a memoryview in the map. Both are refused at load, naming the file."""
+    alidev_map_data["objects"][0]["color_path"] = [_HalfBuiltPath()]
+    half = write_map(tmp_path / "half.pkl.gz", alidev_map_data)
+    with pytest.raises(InputError, match="PosixPath in the map is half-built") as err:
+        load_map(half)
+    assert str(half) in str(err.value)
+
+    import io
+
+    buf = io.BytesIO()
+    _ReadOnlyBufferPickler(buf, protocol=5).dump({"objects": [], "blob": bytearray(b"abc")})
+    ro = tmp_path / "ro.pkl"
+    ro.write_bytes(buf.getvalue())
+    with pytest.raises(UnsafeMapError, match="READONLY_BUFFER") as err:
+        load_map(ro)
+    assert str(ro) in str(err.value)
+    # a whole path, UUID and DictConfig still load
+    alidev_map_data["objects"][0]["color_path"] = [pathlib.Path("results/frame000001.jpg")]
+    mf = load_map(write_map(tmp_path / "whole.pkl.gz", alidev_map_data))
+    assert mf.objects[0]["color_path"] == [pathlib.Path("results/frame000001.jpg")]
+
+
+def test_the_command_refuses_a_half_built_path_in_one_line(tmp_path, alidev_map_data):
+    alidev_map_data["objects"][0]["color_path"] = [_HalfBuiltPath()]
+    half = write_map(tmp_path / "half.pkl.gz", alidev_map_data)
+    p = _refine_cli(tmp_path, f"map={half}", f"refs={tmp_path}", f"out={tmp_path / 'o.pkl.gz'}")
+    assert p.returncode == 2, p.stderr
+    assert _one_error_line(p.stderr, "refine") and "half-built" in p.stderr and str(half) in p.stderr
+    assert not (tmp_path / "o.pkl.gz").exists()
 
 
 def test_deeply_nested_containers_are_refused(tmp_path):
@@ -158,6 +274,22 @@ def test_bad_numbers_on_the_command_line(tmp_path, example_dir, override, match)
         _job(tmp_path, example_dir / "map.pkl.gz", example_dir / "refs", None, override)
 
 
+def _refine_cli(tmp_path, *words, module="conceptgraphs_refobj.refine", run_dir=True):
+    """The real command of this checkout, run from tmp with its Hydra run dir there (nothing is
+    written into the checkout)."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    extra = [f"hydra.run.dir={tmp_path / 'run'}"] if run_dir else []
+    return subprocess.run([sys.executable, "-m", module, *words, *extra], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path, env=env)
+
+
+def _one_error_line(stderr: str, prog: str) -> bool:
+    """stderr ends with exactly one `prog: error: ...` line and holds no traceback."""
+    lines = [ln for ln in stderr.strip().splitlines() if ln.strip()]
+    return bool(lines) and lines[-1].startswith(f"{prog}: error: ") and "Traceback" not in stderr \
+        and sum(ln.startswith(f"{prog}: error:") for ln in lines) == 1
+
+
 def test_the_command_exits_2_with_one_line(tmp_path):
     os.mkfifo(tmp_path / "m.fifo")
     p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", f"map={tmp_path / 'm.fifo'}",
@@ -166,22 +298,73 @@ def test_the_command_exits_2_with_one_line(tmp_path):
     assert p.returncode == 2 and "not a regular file" in p.stderr and "Traceback" not in p.stderr
 
 
-# -- typed validation of a map's objects at load ---------------------------------------------------
+# -- one policy for a malformed object: named, left exactly as it was, the rest refined -------------
 @pytest.mark.parametrize("key,value,match", [
-    ("pcd_np", "not points", "object 0: pcd_np is a str"),
-    ("pcd_np", np.array([["a", "b", "c"]]), "object 0: pcd_np holds <U1"),
-    ("pcd_np", np.zeros((5, 2)), r"object 0: pcd_np has shape \(5, 2\)"),
-    ("pcd_np", np.array([pathlib.Path("x")] * 3, dtype=object), "object 0: pcd_np holds object"),
-    ("pcd_color_np", np.zeros((3, 3)), "pcd_color_np has 3 rows for 200 points"),
-    ("clip_ft", "abc", "object 0: clip_ft is a str"),
+    ("pcd_np", "not points", "pcd_np is a str"),
+    ("pcd_np", np.array([["a", "b", "c"]]), "pcd_np holds <U1"),
+    ("pcd_np", np.zeros((5, 2)), r"pcd_np has shape \(5, 2\)"),
+    ("pcd_np", np.array([pathlib.Path("x")] * 3, dtype=object), "pcd_np holds object"),
+    ("pcd_np", np.full((200, 3), np.nan), "pcd_np holds 200 NaN/inf point"),
+    ("pcd_color_np", np.zeros((199, 3)), "pcd_color_np has 199 rows for 200 points"),
+    ("clip_ft", "abc", "clip_ft is a str"),
+    ("clip_ft", np.zeros((2, 512)), r"clip_ft has shape \(2, 512\)"),
     ("clip_ft", np.full(8, np.nan), "clip_ft holds NaN"),
     ("bbox_np", np.full((8, 3), np.inf), "bbox_np holds NaN or inf"),
     ("pcd_np", np.zeros((4, 3), dtype=np.longdouble), "expected float32 or float64"),
+    ("is_background", np.ones(3, bool), "is_background is a ndarray"),
+    (None, "not an object", "a str, expected a dict"),
+    ("-pcd_np", None, "no 'pcd_np'"),
 ])
-def test_malformed_object_arrays_are_named_at_load(tmp_path, alidev_map_data, key, value, match):
-    alidev_map_data["objects"][0][key] = value
-    with pytest.raises(InputError, match=match):
-        load_map(write_map(tmp_path / "m.pkl.gz", alidev_map_data))
+def test_a_malformed_object_is_named_and_left_at_load(tmp_path, alidev_map_data, key, value, match, caplog):
+    if key is None:
+        alidev_map_data["objects"][0] = value
+    elif key.startswith("-"):
+        del alidev_map_data["objects"][0][key[1:]]
+    else:
+        alidev_map_data["objects"][0][key] = value
+    mf = load_map(write_map(tmp_path / "m.pkl.gz", alidev_map_data))       # the map as a whole loads
+    assert list(mf.faults) == [0] and re.search(match, mf.faults[0]), mf.faults
+    views = mf.scene_objects()
+    assert not views[0].usable and len(views[0].points) == 0 and views[1].usable
+    assert re.search(rf"object 0 \(.*\) is left as it is: .*{match}", caplog.text)
+
+
+def _same(a, b) -> bool:
+    return pickle.dumps(a, protocol=4) == pickle.dumps(b, protocol=4)
+
+
+def test_a_map_with_malformed_objects_is_refined_around_them(tmp_path, example_dir, caplog):
+    """Issue: NaN points skipped the object, while colours one row short or (N, 2) points refused
+    the whole map. Now every per-object fault leaves that object exactly as it was, names it, and
+    the rest of the map is refined."""
+    with gzip.open(example_dir / "map.pkl.gz", "rb") as fh:
+        data = pickle.load(fh)
+    objs = data["objects"]
+    objs[0]["pcd_color_np"] = objs[0]["pcd_color_np"][:-1]          # a chair the stage would place
+    objs[5]["pcd_np"] = objs[5]["pcd_np"][:, :2].copy()
+    objs[6]["pcd_np"] = objs[6]["pcd_np"].copy()
+    objs[6]["pcd_np"][3] = np.nan
+    objs[7]["clip_ft"] = np.zeros((2, 512), np.float32)
+    objs[8] = "not an object"
+    malformed = {0: "pcd_color_np has", 5: "pcd_np has shape", 6: "NaN/inf point", 7: "clip_ft has shape",
+                 8: "expected a dict"}
+    src = write_map(tmp_path / "map.pkl.gz", data)
+    before = src.read_bytes()
+    record = _job(tmp_path, src, example_dir / "refs", None, f"obj_json={tmp_path / 'g.json'}",
+                  f"render={tmp_path / 'r.png'}")
+    assert src.read_bytes() == before
+    out = load_map(tmp_path / "out.pkl.gz")
+    assert sorted(out.faults) == sorted(malformed)
+    for i, problem in malformed.items():
+        assert _same(out.objects[i], objs[i]), f"object {i} changed"
+        assert problem in out.faults[i]
+        assert re.search(rf"object {i} \(.*\) is left as it is: .*{problem}", caplog.text)
+    left = {e["object_index"]: e["problem"] for e in record["left_as_is"]}
+    assert sorted(left) == sorted(malformed) and all(p in left[i] for i, p in malformed.items())
+    placed = {p["object_index"] for p in record["placements"]}
+    assert placed and not placed & set(malformed)             # the well-formed objects are refined
+    assert {3, 4} <= placed
+    assert (tmp_path / "g.json").is_file() and (tmp_path / "r.png").is_file()
 
 
 def test_lone_surrogates_in_class_names_are_replaced(tmp_path, alidev_map_data):

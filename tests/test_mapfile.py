@@ -114,7 +114,8 @@ def test_nan_points_skip_the_object(tmp_path, alidev_map_data, caplog):
     objs = m.scene_objects()
     assert not objs[0].usable and "NaN" in objs[0].skip_reason
     assert objs[1].usable
-    assert "skipped" in caplog.text
+    assert "object 0 (chair) is left as it is: pcd_np holds 1 NaN/inf point(s)" in caplog.text
+    assert m.faults == {0: "pcd_np holds 1 NaN/inf point(s)"}
 
 
 def test_save_is_atomic_and_leaves_no_temp_on_failure(tmp_path, alidev_map_data):

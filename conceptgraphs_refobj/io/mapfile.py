@@ -18,6 +18,7 @@ import copy
 import gzip
 import logging
 import pickle
+import uuid
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ import numpy as np
 from ..domain import SceneObject
 from ..errors import InputError, UnsafeMapError
 from .atomic import atomic_write
-from .safe_pickle import safe_loads
+from .safe_pickle import safe_load
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,7 @@ class MapFile:
     layout: str
     path: Path | None = None
     warnings: list[str] = field(default_factory=list)
+    faults: dict[int, str] = field(default_factory=dict)   # object index -> why it is left as it is
 
     @property
     def objects(self) -> list[dict]:
@@ -67,10 +69,10 @@ class MapFile:
         return float(value)
 
     def copy(self) -> "MapFile":
-        return MapFile(copy.deepcopy(self.data), self.layout, self.path, list(self.warnings))
+        return MapFile(copy.deepcopy(self.data), self.layout, self.path, list(self.warnings), dict(self.faults))
 
     def scene_objects(self) -> list[SceneObject]:
-        return [scene_object(i, o, self.path) for i, o in enumerate(self.objects)]
+        return [scene_object(i, o, self.path, self.faults.get(i)) for i, o in enumerate(self.objects)]
 
 
 def plain_cfg(cfg) -> dict:
@@ -131,51 +133,54 @@ def n_points_value(old, n: int):
     return int(n)
 
 
-def scene_object(index: int, obj: dict, path: Path | None) -> SceneObject:
-    """The stage's view of one object dict (serialised keys); unusable objects say why."""
+def _label(index: int, obj) -> str:
+    """An object's name in messages: its class name, else its id, else its position."""
+    if isinstance(obj, dict):
+        name = class_name_of(obj.get("class_name"))
+        if name.strip():
+            return name
+        oid = obj.get("id")
+        if isinstance(oid, (str, int, uuid.UUID)) and not isinstance(oid, bool):
+            return str(oid)
+    return f"object_{index}"
+
+
+def scene_object(index: int, obj: dict, path: Path | None, fault: str | None = None) -> SceneObject:
+    """The stage's view of one object dict (serialised keys). A malformed object (`fault`, or
+    `object_fault(obj)` when not given) is an unusable view with no points: the stage skips it
+    and the writers leave it as it is."""
+    fault = object_fault(obj) if fault is None else fault
+    if fault:
+        is_dict = isinstance(obj, dict)
+        oid = str(obj.get("id", f"object_{index}")) if is_dict else f"object_{index}"
+        name = class_name_of(obj.get("class_name")) if is_dict else ""
+        return SceneObject(index, oid, name, [], np.zeros((0, 3)), None, None, False, False,
+                           f"left as it is: {fault}")
     oid = str(obj.get("id", f"object_{index}"))
     name = class_name_of(obj.get("class_name"))
     captions = _as_text_list(obj.get("captions")) + _as_text_list(obj.get("consolidated_caption"))
     clip = obj.get("clip_ft")
     clip = None if clip is None else np.asarray(clip, dtype=np.float32).reshape(-1)
-    pts = np.asarray(obj.get("pcd_np", np.zeros((0, 3))), dtype=np.float64)
+    pts = np.asarray(obj["pcd_np"], dtype=np.float64).reshape(-1, 3)
     cols = obj.get("pcd_color_np")
     cols = None if cols is None else np.asarray(cols, dtype=np.float64)
-    usable, reason = True, ""
-    if pts.ndim != 2 or pts.shape[-1] != 3:
-        usable, reason = False, f"pcd_np has shape {pts.shape}, expected (N, 3)"
-        pts = np.zeros((0, 3))
-    elif not np.isfinite(pts).all():
-        bad = int((~np.isfinite(pts)).any(axis=1).sum())
-        usable, reason = False, f"pcd_np holds {bad} NaN/inf point(s)"
-    elif len(pts) == 0:
-        usable, reason = False, "object has no points"
     if cols is not None and cols.shape != pts.shape:
         cols = None
-    if not usable:
+    usable, reason = True, ""
+    if len(pts) == 0:
+        usable, reason = False, "object has no points"
         log.warning("%s: object %d (%s) skipped: %s", path, index, name or oid, reason)
-    background = bool(obj.get("is_background", False)) or name.strip().lower() in SUPPORT_CLASSES
+    background = _flag(obj.get("is_background")) or name.strip().lower() in SUPPORT_CLASSES
     return SceneObject(index, oid, name, captions, pts, cols, clip, background, usable, reason)
 
 
-def _check_depth(data, path: Path, limit: int = 64) -> None:
-    """Refuse containers nested deeper than `limit` (a saved map is a few levels deep; a list
-    nested 20,000 deep would crash every later copy or save with a RecursionError)."""
-    stack = [(data, 0)]
-    seen = set()
-    while stack:
-        value, depth = stack.pop()
-        if depth > limit:
-            raise InputError(path, f"containers nested more than {limit} levels deep: not a ConceptGraphs map")
-        if isinstance(value, (dict, list, tuple, set, frozenset)):
-            if id(value) in seen:
-                continue
-            seen.add(id(value))
-            items = value.values() if isinstance(value, dict) else value
-            stack.extend((v, depth + 1) for v in items)
+def _flag(value) -> bool:
+    return False if value is None else bool(value)
 
 
 def _validate(data, path: Path) -> str:
+    """The map as a whole: a dict with an `objects` list. What is wrong with one object is
+    `object_fault`'s business (that object is left as it is, the rest refined)."""
     if not isinstance(data, dict):
         raise InputError(path, f"expected a dict at the top of the pickle, found {type(data).__name__}")
     if "objects" not in data:
@@ -183,13 +188,6 @@ def _validate(data, path: Path) -> str:
     objs = data["objects"]
     if not isinstance(objs, list):
         raise InputError(path, f"'objects' must be a list, found {type(objs).__name__}")
-    for i, obj in enumerate(objs):
-        if not isinstance(obj, dict):
-            raise InputError(path, f"object {i} is a {type(obj).__name__}, expected a dict")
-        missing = [k for k in ("pcd_np",) if k not in obj]
-        if missing:
-            raise InputError(path, f"object {i} lacks {missing}: not a serialised map object")
-        _validate_object(i, obj, path)
     is_main = "bg_objects" in data or type(data.get("cfg")).__name__ == "DictConfig"
     return "main" if is_main else "ali-dev"
 
@@ -199,89 +197,146 @@ _ARRAYS = {"pcd_np": ((3,), False), "pcd_color_np": ((3,), True), "bbox_np": ((3
            "clip_ft": (None, True), "text_ft": (None, True)}
 
 
-def _numeric(value, path: Path, where: str) -> np.ndarray:
-    """`value` as a real-number array, or an InputError naming the object and key."""
-    if isinstance(value, (str, bytes, dict, set)) or value is None:
-        raise InputError(path, f"{where} is a {type(value).__name__}, expected a numeric array")
+def _numeric(value, key: str) -> tuple[np.ndarray | None, str]:
+    """`value` as a real-number array, or the problem with it."""
+    if isinstance(value, (str, bytes, bytearray, dict, set, frozenset)) or value is None:
+        return None, f"{key} is a {type(value).__name__}, expected a numeric array"
     try:
         arr = np.asarray(value)
     except Exception as exc:  # noqa: BLE001 - ragged lists and odd objects
-        raise InputError(path, f"{where} cannot be read as an array ({type(exc).__name__}: {exc})") from exc
+        return None, f"{key} cannot be read as an array ({type(exc).__name__}: {exc})"
     if arr.dtype.kind not in "fiub":
-        raise InputError(path, f"{where} holds {arr.dtype} values, expected numbers")
+        return None, f"{key} holds {arr.dtype} values, expected numbers"
     if arr.dtype.kind == "f" and arr.dtype.itemsize > 8:
-        raise InputError(path, f"{where} is {arr.dtype}, expected float32 or float64")
-    return arr
+        return None, f"{key} is {arr.dtype}, expected float32 or float64"
+    return arr, ""
 
 
-def _validate_object(i: int, obj: dict, path: Path) -> None:
-    """Shapes, dtypes and lengths of the arrays the stage reads, checked once at load; the
-    error names the object and the key. NaN points are not an error (the object is skipped
-    with a warning when the stage reads it)."""
-    name = f"object {i}"
+def object_fault(obj) -> str:
+    """What makes one serialised object unusable ('' when nothing does): not a dict, no
+    `pcd_np`, an array the stage reads that is not numeric, has the wrong shape or dtype,
+    rows that disagree with the points, NaN or inf in points, a box or a feature; an
+    `is_background` that is not a flag. Such an object is left exactly as it is."""
+    if not isinstance(obj, dict):
+        return f"a {type(obj).__name__}, expected a dict"
+    if "pcd_np" not in obj:
+        return "no 'pcd_np': not a serialised map object"
+    arrays = {}
     for key, (tail, optional) in _ARRAYS.items():
         if key not in obj or (optional and obj[key] is None):
             continue
-        arr = _numeric(obj[key], path, f"{name}: {key}")
+        arr, problem = _numeric(obj[key], key)
+        if problem:
+            return problem
+        arrays[key] = arr
         if tail is None:
             if arr.size and arr.squeeze().ndim > 1:
-                raise InputError(path, f"{name}: {key} has shape {arr.shape}, expected a feature vector")
+                return f"{key} has shape {arr.shape}, expected a feature vector"
             if arr.size and not np.isfinite(arr.astype(np.float64)).all():
-                raise InputError(path, f"{name}: {key} holds NaN or inf")
+                return f"{key} holds NaN or inf"
             continue
         if arr.size == 0:
             continue
         if arr.ndim != 2 or arr.shape[1:] != tail:
-            raise InputError(path, f"{name}: {key} has shape {arr.shape}, expected (N, 3)")
-    pts = np.asarray(obj["pcd_np"])
-    cols = obj.get("pcd_color_np")
-    if cols is not None and np.asarray(cols).size and pts.size and len(np.asarray(cols)) != len(pts):
-        raise InputError(path, f"{name}: pcd_color_np has {len(np.asarray(cols))} rows for {len(pts)} points")
-    bbox = obj.get("bbox_np")
-    if bbox is not None and np.asarray(bbox).size and not np.isfinite(np.asarray(bbox, dtype=np.float64)).all():
-        raise InputError(path, f"{name}: bbox_np holds NaN or inf")
+            return f"{key} has shape {arr.shape}, expected (N, 3)"
+    pts = arrays["pcd_np"]
+    if pts.size and not np.isfinite(pts.astype(np.float64)).all():
+        bad = int((~np.isfinite(pts.astype(np.float64))).any(axis=1).sum())
+        return f"pcd_np holds {bad} NaN/inf point(s)"
+    cols = arrays.get("pcd_color_np")
+    if cols is not None and cols.size and len(cols) != len(pts):
+        return f"pcd_color_np has {len(cols)} rows for {len(pts)} points"
+    bbox = arrays.get("bbox_np")
+    if bbox is not None and bbox.size and not np.isfinite(bbox.astype(np.float64)).all():
+        return "bbox_np holds NaN or inf"
+    flag = obj.get("is_background")
+    if flag is not None and not isinstance(flag, (bool, np.bool_, int, np.integer)):
+        return f"is_background is a {type(flag).__name__}, expected true or false"
+    return ""
 
 
 DEFAULT_MAX_MAP_BYTES = 4 * 1024**3
 
 
-def _read_capped(path: Path, max_bytes: int) -> bytes:
-    """The file's bytes, gunzipped when it is gzip, refusing more than `max_bytes` of them
-    (a small gzip bomb would otherwise fill the memory before the pickle is even read)."""
+def _gib(n: int) -> str:
+    return f"{n / 1024**3:g} GiB"
+
+
+class _CappedReader:
+    """A binary file's bytes (gunzipped when it is gzip) handed to the unpickler as it asks for
+    them, never more than `max_bytes` in all: the map is read in one pass, with no copy of the
+    decompressed bytes beside the objects they become (a small gzip bomb stops at the limit)."""
+
+    def __init__(self, fh, path: Path, max_bytes: int, gz: bool):
+        self._path, self._max, self.total = path, max_bytes, 0
+        self._gz = gz
+        self._src = gzip.GzipFile(fileobj=fh, mode="rb") if gz else fh
+
+    @property
+    def remaining(self) -> int:
+        return self._max - self.total
+
+    def _too_large(self) -> InputError:
+        if self._gz:
+            return InputError(self._path, f"decompresses to more than {_gib(self._max)}; if the map is really "
+                                          "that large, raise the limit (max_map_bytes=...)")
+        return InputError(self._path, f"larger than {_gib(self._max)}; raise the limit (max_map_bytes=...)")
+
+    def _call(self, fn, *args):
+        try:
+            return fn(*args)
+        except (EOFError, OSError, zlib.error) as exc:
+            if self._gz:
+                raise InputError(self._path, f"truncated or corrupt gzip data ({exc})") from exc
+            raise InputError(self._path, f"cannot read the map ({exc})") from exc
+
+    def _count(self, data: bytes) -> bytes:
+        self.total += len(data)
+        if self.total > self._max:
+            raise self._too_large()
+        return data
+
+    def read(self, n: int = -1) -> bytes:
+        n = self.remaining + 1 if n is None or n < 0 else min(n, self.remaining + 1)
+        return self._count(self._call(self._src.read, n))
+
+    def readline(self, limit: int = -1) -> bytes:
+        cap = self.remaining + 1
+        return self._count(self._call(self._src.readline, cap if limit is None or limit < 0 else min(limit, cap)))
+
+    def drain(self) -> None:
+        """Read to the end (what follows the pickle counts against the limit; a gzip stream's
+        checksum and length are verified there)."""
+        while self._count(self._call(self._src.read, min(1 << 20, self.remaining + 1))):
+            pass
+
+
+def _load_capped(path: Path, max_bytes: int):
+    """The map's objects, unpickled with the restricted unpickler straight from the file (gunzipped
+    when it is gzip), refusing more than `max_bytes` of decompressed data."""
     with open(path, "rb") as fh:
         magic = fh.read(2)
         fh.seek(0)
-        if magic != b"\x1f\x8b":
-            if path.suffix == ".gz":
-                raise InputError(path, "not gzip data although the name ends in .gz")
-            raw = fh.read(max_bytes + 1)
-        else:
-            chunks, total = [], 0
-            try:
-                with gzip.GzipFile(fileobj=fh, mode="rb") as gz:
-                    while True:
-                        chunk = gz.read(1 << 24)
-                        if not chunk:
-                            break
-                        total += len(chunk)
-                        if total > max_bytes:
-                            break
-                        chunks.append(chunk)
-            except (EOFError, OSError, zlib.error) as exc:
-                raise InputError(path, f"truncated or corrupt gzip data ({exc})") from exc
-            if total > max_bytes:
-                raise InputError(path, f"decompresses to more than {max_bytes / 1024**3:g} GiB; if the map is "
-                                       "really that large, raise the limit (max_map_bytes=...)")
-            raw = b"".join(chunks)
-    if len(raw) > max_bytes:
-        raise InputError(path, f"larger than {max_bytes / 1024**3:g} GiB; raise the limit (max_map_bytes=...)")
-    return raw
+        gz = magic == b"\x1f\x8b"
+        if not gz and path.suffix == ".gz":
+            raise InputError(path, "not gzip data although the name ends in .gz")
+        reader = _CappedReader(fh, path, max_bytes, gz)
+        try:
+            data = safe_load(reader, path, budget=lambda: reader.remaining)
+        except InputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure is a corrupt file
+            raise InputError(path, f"corrupt or truncated pickle ({type(exc).__name__}: {exc})") from exc
+        reader.drain()
+    return data
 
 
 def load_map(path: str | Path, max_bytes: int = DEFAULT_MAX_MAP_BYTES) -> MapFile:
     """Load a saved map with the restricted unpickler; raise InputError naming the problem.
 
-    `max_bytes`: the most (decompressed) bytes a map may take."""
+    `max_bytes`: the most (decompressed) bytes a map may take. A fault of the map as a whole (not
+    a pickle, an unsafe or half-built type, no `objects` list) raises; a fault of one object is
+    recorded in `MapFile.faults` (and logged), and that object is left as it is."""
     path = Path(path)
     if not path.exists():
         raise InputError(path, "map file does not exist")
@@ -291,16 +346,16 @@ def load_map(path: str | Path, max_bytes: int = DEFAULT_MAX_MAP_BYTES) -> MapFil
 
     if not stat.S_ISREG(path.stat().st_mode):      # a FIFO blocks, /dev/zero never ends
         raise InputError(path, "not a regular file (a pipe, device or socket): give a saved map file")
-    raw = _read_capped(path, max_bytes)
-    try:
-        data = safe_loads(raw, path)
-    except UnsafeMapError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a corrupt file
-        raise InputError(path, f"corrupt or truncated pickle ({type(exc).__name__}: {exc})") from exc
-    _check_depth(data, path)
+    data = _load_capped(path, max_bytes)
     layout = _validate(data, path)
     mf = MapFile(data, layout, path)
+    for i, obj in enumerate(data["objects"]):
+        problem = object_fault(obj)
+        if problem:
+            mf.faults[i] = problem
+            msg = f"object {i} ({_label(i, obj)}) is left as it is: {problem}"
+            mf.warnings.append(msg)
+            log.warning("%s: %s", path, msg)
     if not data["objects"]:
         mf.warnings.append("the map holds no objects: nothing to refine")
         log.warning("%s: the map holds no objects: nothing to refine", path)
@@ -373,6 +428,9 @@ def apply_report(mapfile: MapFile, report) -> MapFile:
     if report.placements and edges is not None and _edges_layout(edges) == "mapping":
         # ali-dev's edge mapping carries its own copy of the objects: it must show the refined ones
         out.data["edges"] = dict(edges, objects=copy.deepcopy(out.data["objects"]))
+    if mapfile.faults:
+        # malformed objects are left exactly as they were; the record says which and why
+        record["left_as_is"] = [{"object_index": i, "problem": p} for i, p in sorted(mapfile.faults.items())]
     out.data["refobj"] = record
     return out
 

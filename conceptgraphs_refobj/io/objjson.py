@@ -25,7 +25,10 @@ from .atomic import atomic_write
 def _box(corners) -> tuple[list[float], list[float], float]:
     """(extent, centre, volume) as upstream's save_obj_json rounds them, from 8 box corners in
     Open3D's `get_box_points` order (or from points, through their oriented box)."""
-    c = np.asarray(corners, float).reshape(-1, 3)
+    try:
+        c = np.asarray(corners, float).reshape(-1, 3)
+    except (TypeError, ValueError):      # a malformed object's box (the object is left as it is)
+        c = np.zeros((0, 3))
     if len(c) < 4 or not np.isfinite(c).all():
         return [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.0
     if len(c) == 8:
@@ -63,12 +66,18 @@ def scene_graph_entries(objects: list[dict], refobj: dict | None = None) -> dict
     placed = {int(p.get("output_index", p["object_index"])): p for p in (refobj or {}).get("placements", [])}
     out = {}
     for i, obj in enumerate(objects):
+        if not isinstance(obj, dict):    # a malformed object, left as it is in the map
+            obj = {}
         caption = obj.get("consolidated_caption")
         if not isinstance(caption, str) or not caption:
-            caps = obj.get("captions") or []
+            caps = obj.get("captions")
+            caps = caps if isinstance(caps, (list, tuple)) else []
             caption = next((c for c in caps if isinstance(c, str) and c), "")
         ext, centre, vol = _box(obj.get("bbox_np", obj.get("pcd_np", np.zeros((0, 3)))))
-        entry = {"id": _object_id(obj, i), "object_tag": obj.get("class_name", ""), "object_caption": caption,
+        tag = obj.get("class_name", "")
+        if not (isinstance(tag, str) or (isinstance(tag, list) and all(isinstance(t, str) for t in tag))):
+            tag = ""
+        entry = {"id": _object_id(obj, i), "object_tag": tag, "object_caption": caption,
                  "bbox_extent": ext, "bbox_center": centre, "bbox_volume": vol}
         p = placed.get(i)
         if p is not None:
