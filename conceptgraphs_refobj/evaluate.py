@@ -13,7 +13,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from .errors import RefobjError
+from .errors import InputError, RefobjError
 from .eval.maps import evaluate_map  # noqa: F401  (the command's scorer; also imported from here)
 
 
@@ -45,16 +45,23 @@ def _path(cfg, key) -> Path:
 @hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf", config_name="evaluate_app")
 def main(cfg: DictConfig) -> None:
     try:
+        out = _path(cfg, "out") if cfg.get("out") else None
+        if out is not None:
+            from .io.atomic import check_writable
+
+            check_writable(out, "out")          # before the work, not after it
         m = evaluate_map(_path(cfg, "pred"), _path(cfg, "gt"), float(cfg.voxel_size),
                          None if cfg.exclude_classes is None else list(cfg.exclude_classes),
                          bool(cfg.exclude_pred_background), float(cfg.min_frame_overlap), int(cfg.seed))
         print_metrics(m)
-        if cfg.get("out"):
+        if out is not None:
             from .io.atomic import atomic_write
 
-            out = _path(cfg, "out")
-            with atomic_write(out, "w") as fh:
-                json.dump(m, fh, indent=2)
+            try:
+                with atomic_write(out, "w") as fh:
+                    json.dump(m, fh, indent=2)
+            except OSError as exc:
+                raise InputError(out, f"out: cannot write ({exc.strerror or exc})") from None
             print(f"wrote {out}")
     except (RefobjError, ValueError) as exc:
         print(f"evaluate: error: {exc}", file=sys.stderr)

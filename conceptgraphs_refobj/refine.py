@@ -30,18 +30,20 @@ def _path(cfg: DictConfig, key: str) -> Path:
 
 
 def _check_writable(path: Path, key: str) -> None:
-    """The output can be written: not a directory, under an existing, writable directory."""
-    import os
+    """The output can be written (`io.atomic.check_writable`); a directory gets a hint."""
+    from .io.atomic import check_writable
 
     if path.is_dir():
         raise InputError(path, f"{key} is a directory; give a file name such as refined.pkl.gz")
-    parent = path.parent
-    if not parent.exists():
-        raise InputError(path, f"{key}: the folder {parent} does not exist")
-    if not parent.is_dir():
-        raise InputError(path, f"{key}: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(path, f"{key}: the folder {parent} is not writable")
+    check_writable(path, key)
+
+
+def _write(path: Path, key: str, write):
+    """`write()`, with a failure of the file system (full, gone read-only) as one line naming the file."""
+    try:
+        return write()
+    except OSError as exc:
+        raise InputError(path, f"{key}: cannot write ({exc.strerror or exc})") from None
 
 
 def max_map_bytes(cfg: DictConfig) -> int:
@@ -79,26 +81,30 @@ def run(cfg: DictConfig) -> dict:
              mapfile.layout, len(library))
     if not cfg.get("enabled", True):
         log.info("refine.enabled=false: writing the map unchanged")
-        save_map(mapfile, out_path)
+        _write(out_path, "out", lambda: save_map(mapfile, out_path))
         return {}
     session = RefineSession.from_config(cfg, library=library)
     views = session.views(_path(cfg, "dataset") if cfg.get("dataset") else None)
     refined, report = session.refine_map(mapfile, views=views)
-    save_map(refined, out_path)
+    _write(out_path, "out", lambda: save_map(refined, out_path))
     print_summary(report, library)
     print(f"wrote {out_path}")
     if cfg.get("obj_json"):
         from .io.objjson import write_obj_json
 
-        print(f"wrote {write_obj_json(_path(cfg, 'obj_json'), refined.objects, refined.data['refobj'])}")
+        obj_json = _path(cfg, "obj_json")
+        _write(obj_json, "obj_json", lambda: write_obj_json(obj_json, refined.objects, refined.data["refobj"]))
+        print(f"wrote {obj_json}")
     if cfg.get("render"):
         from .viz import render_before_after
 
         from .io.mapfile import placed_labels
 
         rec = refined.data["refobj"]
-        png = render_before_after(mapfile.objects, refined.objects, placed_labels(rec, output=False),
-                                  _path(cfg, "render"), after_refined=placed_labels(rec, output=True))
+        render = _path(cfg, "render")
+        png = _write(render, "render", lambda: render_before_after(
+            mapfile.objects, refined.objects, placed_labels(rec, output=False), render,
+            after_refined=placed_labels(rec, output=True)))
         print(f"wrote {png}")
     return refined.data["refobj"]
 

@@ -267,6 +267,52 @@ def test_outputs_are_checked_before_the_stage_runs(tmp_path, example_dir):
     assert not (tmp_path / "out.pkl.gz").exists()
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs a /proc file system")
+def test_an_out_that_cannot_be_created_is_refused_before_the_map_is_read(tmp_path, example_dir):
+    """Issue: out=/proc/x.pkl.gz passed the folder check, the stage ran 36 s, then a traceback.
+    Now a probe file is created beside `out` first; the map (here a FIFO, which the loader would
+    refuse itself) is never reached. An existing non-regular file (a device) is refused too: the
+    atomic rename would have replaced it."""
+    fifo = tmp_path / "m.fifo"
+    os.mkfifo(fifo)
+    for out, match in (("/proc/x.pkl.gz", "out: cannot create a file in /proc"),
+                       ("/dev/null", "out is not a regular file")):
+        with pytest.raises(InputError, match=match):
+            _job(tmp_path, fifo, example_dir / "refs", pathlib.Path(out))
+    with pytest.raises(InputError, match="render: cannot create a file in /proc"):
+        _job(tmp_path, fifo, example_dir / "refs", None, "render=/proc/x.png")
+    assert stat_is_char_device("/dev/null")
+
+
+def stat_is_char_device(path) -> bool:
+    import stat
+
+    return stat.S_ISCHR(os.stat(path).st_mode)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs a /proc file system")
+def test_the_command_refuses_an_unwritable_out_in_one_line(tmp_path, example_dir):
+    p = _refine_cli(tmp_path, f"map={example_dir / 'map.pkl.gz'}", f"refs={example_dir / 'refs'}",
+                    "out=/proc/x.pkl.gz")
+    assert p.returncode == 2, p.stderr
+    assert _one_error_line(p.stderr, "refine") and "/proc/x.pkl.gz" in p.stderr
+    assert "map " not in p.stdout + p.stderr                  # refused before the map was loaded
+
+
+def test_evaluate_out_an_existing_directory_exits_2(tmp_path, alidev_map_data):
+    gt = tmp_path / "gt.npz"
+    np.savez(gt, points=np.random.default_rng(0).uniform(0, 1, (500, 3)), instance=np.zeros(500, int),
+             labels=np.array(["chair"] * 500))
+    m = write_map(tmp_path / "m.pkl.gz", alidev_map_data)
+    (tmp_path / "metrics").mkdir()
+    p = _refine_cli(tmp_path, f"pred={m}", f"gt={gt}", f"out={tmp_path / 'metrics'}",
+                    module="conceptgraphs_refobj.evaluate")
+    assert p.returncode == 2, p.stderr
+    assert _one_error_line(p.stderr, "evaluate") and "out is a directory" in p.stderr
+    assert "mIoU" not in p.stdout                              # refused before the evaluation
+    assert list((tmp_path / "metrics").iterdir()) == []
+
+
 @pytest.mark.parametrize("override,match", [("seed=abc", "invalid stage config"),
                                             ("reference_points=-1", "reference_points must be")])
 def test_bad_numbers_on_the_command_line(tmp_path, example_dir, override, match):

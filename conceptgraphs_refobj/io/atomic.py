@@ -7,6 +7,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from ..errors import InputError
+
 
 def _final_mode(path: Path) -> int:
     """Keep an existing file's permissions; otherwise 0666 less the umask (like open())."""
@@ -38,3 +40,28 @@ def atomic_write(path: str | Path, mode: str = "wb"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def check_writable(path: str | Path, key: str = "out") -> Path:
+    """Refuse an output path that cannot be written, before any work is done: a directory, an
+    existing file that is not a regular one (a device, a pipe), a missing folder or one that is a
+    file, and a folder where no file can be created (read-only, or a virtual file system such as
+    /proc), found by creating and removing a hidden probe file beside it."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(path, f"{key} is a directory; give a file name")
+    if path.exists() and not path.is_file():
+        raise InputError(path, f"{key} is not a regular file (a device, pipe or socket); give a file name")
+    parent = path.parent
+    if not parent.exists():
+        raise InputError(path, f"{key}: the folder {parent} does not exist")
+    if not parent.is_dir():
+        raise InputError(path, f"{key}: {parent} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=parent)
+    except OSError as exc:
+        raise InputError(path, f"{key}: cannot create a file in {parent} ({exc.strerror or exc})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
+    return path
