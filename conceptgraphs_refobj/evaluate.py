@@ -69,4 +69,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from .hydra_cli import run_app
+
+    run_app("evaluate", main, "evaluate_app")

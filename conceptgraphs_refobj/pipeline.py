@@ -213,5 +213,7 @@ def embedded_main() -> None:
     """The Hydra app behind `python -m conceptgraphs.slam.rerun_realtime_mapping` without upstream."""
     import hydra
 
-    hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf",
-               config_name="embedded_mapping")(_embedded)()
+    from .hydra_cli import run_app
+
+    run_app("rerun_realtime_mapping", hydra.main(version_base=None, config_path="pkg://conceptgraphs_refobj.conf",
+                                                 config_name="embedded_mapping")(_embedded), "embedded_mapping")

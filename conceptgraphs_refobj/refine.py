@@ -119,4 +119,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from .hydra_cli import run_app
+
+    run_app("refine", main, "refine_app")

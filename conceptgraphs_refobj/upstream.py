@@ -264,5 +264,16 @@ def run_upstream() -> StageHook:
     task = getattr(module.main, "__wrapped__", None)
     if task is not None:
         task.__module__ = "__main__"
-    module.main()
+    # upstream's main() is `@hydra.main(config_path="../hydra_configs", config_name=
+    # "rerun_realtime_mapping")`: its command line is checked against that config first, so a
+    # mistyped override exits 2 with one line, as in our own apps
+    from pathlib import Path
+
+    from .hydra_cli import run_app
+
+    configs = (Path(module.__file__).resolve().parent / ".." / "hydra_configs").resolve()
+    if (configs / "rerun_realtime_mapping.yaml").is_file():
+        run_app("rerun_realtime_mapping", module.main, "rerun_realtime_mapping", config_dir=str(configs))
+    else:
+        module.main()
     return hook

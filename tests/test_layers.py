@@ -35,7 +35,7 @@ ALLOWED = {
 }
 # the drivers and commands sit on top and may import anything
 TOP = {"session", "refine", "pipeline", "host", "upstream", "experiment", "aggregate", "evaluate", "map",
-       "viz", "viz_rerun", "__init__"}
+       "viz", "viz_rerun", "hydra_cli", "__init__"}
 
 
 def _group(module: str) -> str:
