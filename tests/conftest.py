@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import gzip
+import os
 import pickle
 import shutil
+import stat
 import uuid
 from pathlib import Path
 
@@ -16,7 +18,49 @@ from omegaconf import OmegaConf
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
+SHARED = ROOT.parent / "shared"
+SHARED_DATA = SHARED / "data"
+# the folder the session checks stays unchanged (../shared; a test of the check points it elsewhere)
+READ_ONLY = Path(os.environ.get("REFOBJ_TEST_READ_ONLY_DIR", str(SHARED)))
+
+
+def tree_snapshot(root: Path) -> dict[str, tuple]:
+    """(kind, size, mtime, link target) of `root` and everything under it, by a stat walk that
+    never follows a symlink: cheap, and it sees a file changed, added, removed or replaced by a link."""
+    def entry(path: str) -> tuple:
+        st = os.lstat(path)
+        link = os.readlink(path) if stat.S_ISLNK(st.st_mode) else None
+        return stat.S_IFMT(st.st_mode), st.st_size, st.st_mtime_ns, link
+
+    out = {".": entry(str(root))}
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames + filenames:
+            path = os.path.join(dirpath, name)
+            out[os.path.relpath(path, root)] = entry(path)
+    return out
+
+
+def tree_changes(before: dict, after: dict) -> list[str]:
+    """What differs between two `tree_snapshot`s, one line per path."""
+    out = [f"added {p}" for p in sorted(set(after) - set(before))]
+    out += [f"removed {p}" for p in sorted(set(before) - set(after))]
+    out += [f"changed {p}" for p in sorted(set(before) & set(after)) if before[p] != after[p]]
+    return out
+
+
+@pytest.fixture(scope="session", autouse=True)
+def shared_is_read_only():
+    """../shared is read-only data: the session fails if anything under it changed while it ran
+    (each pytest-xdist worker checks its own run)."""
+    if not READ_ONLY.is_dir():
+        yield
+        return
+    before = tree_snapshot(READ_ONLY)
+    yield
+    changes = tree_changes(before, tree_snapshot(READ_ONLY))
+    if changes:
+        pytest.fail(f"the tests changed {READ_ONLY}, which must stay read-only: {'; '.join(changes[:20])}",
+                    pytrace=False)
 
 
 @pytest.fixture(scope="session")
