@@ -5,6 +5,7 @@ is in test_mapfile.py.)"""
 from __future__ import annotations
 
 import gzip
+import json
 import os
 import pathlib
 import pickle
@@ -344,6 +345,49 @@ def test_the_command_exits_2_with_one_line(tmp_path):
     assert p.returncode == 2 and "not a regular file" in p.stderr and "Traceback" not in p.stderr
 
 
+# -- every Hydra app: a bad override is bad input (exit 2, one line, the nearest key) -----------------
+@pytest.mark.parametrize("module,words,expect", [
+    ("conceptgraphs_refobj.refine", ["sed=1"], "sed=1: no key 'sed' in the configuration (did you mean 'seed'?)"),
+    ("conceptgraphs_refobj.refine", ["registrar=fphh"], "no option 'fphh' in group 'registrar' (did you mean "
+                                                        "'registrar=fpfh'?)"),
+    ("conceptgraphs_refobj.refine", ["registrar.voxl_size=0.1"], "(did you mean 'registrar.voxel_size'?)"),
+    ("conceptgraphs_refobj.refine", ["hydra.run.dri=x"], "(did you mean 'hydra.run.dir'?)"),
+    ("conceptgraphs_refobj.refine", ["-m", "seed=1,2", "sed=3"], "sed=3: no key 'sed'"),
+    ("conceptgraphs_refobj.refine", ["seed=1,2"], "seed=1,2: Ambiguous value for argument"),
+    ("conceptgraphs_refobj.evaluate", ["voxl_size=0.1"], "(did you mean 'voxel_size'?)"),
+    ("conceptgraphs_refobj.experiment", ["metod=ours"], "(did you mean 'method'?)"),
+    ("conceptgraphs_refobj.experiment", ["method=ourss"], "(did you mean 'method=ours'?)"),
+    ("conceptgraphs.slam.rerun_realtime_mapping", ["strid=3"], "(did you mean 'stride'?)"),
+])
+def test_a_mistyped_override_exits_2_with_the_nearest_key(tmp_path, monkeypatch, module, words, expect):
+    """Issue: `refine ... sed=1` exited 1 with Hydra's multi-line report. Every Hydra app of the
+    package checks its command line first: exit 2, one line naming the override."""
+    monkeypatch.setenv("CONCEPTGRAPHS_REFOBJ_HOST", "embedded")      # the card's command without upstream
+    p = _refine_cli(tmp_path, *words, module=module, run_dir=False)
+    prog = module.rsplit(".", 1)[-1]
+    assert p.returncode == 2, p.stderr
+    assert _one_error_line(p.stderr, prog) and expect in p.stderr, p.stderr
+    assert not (tmp_path / "outputs").exists()                      # nothing ran
+
+
+def test_valid_hydra_use_still_works(tmp_path, alidev_map_data):
+    """--cfg, --help and -m sweeps are Hydra's as before."""
+    p = _refine_cli(tmp_path, "seed=3", "--cfg", "job", run_dir=False)
+    assert p.returncode == 0 and "seed: 3" in p.stdout, p.stderr
+    p = _refine_cli(tmp_path, "--help", run_dir=False)
+    assert p.returncode == 0 and "Powered by Hydra" in p.stdout
+    gt = tmp_path / "gt.npz"
+    np.savez(gt, points=np.random.default_rng(0).uniform(0, 1, (500, 3)), instance=np.zeros(500, int),
+             labels=np.array(["chair"] * 500))
+    m = write_map(tmp_path / "m.pkl.gz", alidev_map_data)
+    p = _refine_cli(tmp_path, "-m", f"pred={m}", f"gt={gt}", "voxel_size=0.05,0.1",
+                    "out=${hydra:runtime.output_dir}/metrics.json", f"hydra.sweep.dir={tmp_path / 'sweep'}",
+                    module="conceptgraphs_refobj.evaluate", run_dir=False)
+    assert p.returncode == 0, p.stderr
+    written = sorted((tmp_path / "sweep").glob("*/metrics.json"))
+    assert [json.loads(f.read_text())["voxel_size"] for f in written] == [0.05, 0.1]
+
+
 # -- one policy for a malformed object: named, left exactly as it was, the rest refined -------------
 @pytest.mark.parametrize("key,value,match", [
     ("pcd_np", "not points", "pcd_np is a str"),
@@ -484,3 +528,51 @@ def test_evaluate_refuses_a_garbage_record(tmp_path, alidev_map_data, record):
     with pytest.raises(InputError, match="refobj record is malformed") as err:
         evaluate_map(m, gt)
     assert "m.pkl.gz" in str(err.value)
+
+
+# -- ../shared is read-only: the session check itself ----------------------------------------------
+def test_the_read_only_check_sees_every_change(tmp_path):
+    from conftest import tree_changes, tree_snapshot
+
+    d = tmp_path / "shared"
+    (d / "sub").mkdir(parents=True)
+    (d / "sub" / "a.txt").write_text("a")
+    os.symlink("a.txt", d / "sub" / "link")
+    before = tree_snapshot(d)
+    assert tree_changes(before, tree_snapshot(d)) == []
+    os.symlink(tmp_path / "elsewhere", d / "sub" / "latest_pcd_save")     # what upstream's save did
+    (d / "sub" / "a.txt").write_text("abc")
+    (d / "sub" / "link").unlink()
+    os.symlink("b.txt", d / "sub" / "link")
+    changes = tree_changes(before, tree_snapshot(d))
+    assert {"added sub/latest_pcd_save", "changed sub/a.txt", "changed sub/link"} <= set(changes), changes
+
+
+@pytest.mark.parametrize("workers", [[], ["-n", "2", "--dist", "loadfile"]])
+def test_a_run_that_writes_into_the_read_only_folder_fails(tmp_path, workers):
+    """The session fixture of tests/conftest.py, pointed at a scratch folder, fails a pytest run
+    (plain and under pytest-xdist) whose test adds a file there, naming the file."""
+    if workers:
+        pytest.importorskip("xdist")
+    shared = tmp_path / "ro"
+    shared.mkdir()
+    (shared / "data.txt").write_text("x")
+    (tmp_path / "test_writer.py").write_text(
+        "import os\n"
+        "def test_writes():\n"
+        "    open(os.path.join(os.environ['REFOBJ_TEST_READ_ONLY_DIR'], 'latest_pcd_save'), 'w').close()\n"
+        "def test_reads():\n"
+        "    assert os.path.isdir(os.environ['REFOBJ_TEST_READ_ONLY_DIR'])\n")
+    env = dict(os.environ, REFOBJ_TEST_READ_ONLY_DIR=str(shared),
+               PYTHONPATH=os.pathsep.join([str(ROOT / "tests"), str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", *workers,
+                        str(tmp_path / "test_writer.py")], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path, env=env)
+    assert p.returncode != 0, p.stdout
+    assert "which must stay read-only: added latest_pcd_save" in p.stdout, p.stdout[-3000:]
+    (shared / "latest_pcd_save").unlink()
+    (tmp_path / "test_writer.py").write_text("def test_reads():\n    pass\n")
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", *workers,
+                        str(tmp_path / "test_writer.py")], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path, env=env)
+    assert p.returncode == 0, p.stdout[-3000:]

@@ -22,7 +22,7 @@ import pytest
 
 if str(Path(__file__).resolve().parent) not in sys.path:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-from upstream_real import REALTIME_MODULE, UPSTREAM_ROOT, upstream_session  # noqa: E402
+from upstream_real import REALTIME_MODULE, UPSTREAM_ROOT, snapshot_dir, upstream_session  # noqa: E402
 
 pytestmark = [
     pytest.mark.skipif(not UPSTREAM_ROOT.is_dir(), reason=f"upstream ConceptGraphs snapshots not found at "
@@ -71,6 +71,20 @@ def host_cfg(tmp: Path, **extra):
         "dbscan_remove_noise": True, "dbscan_eps": 0.1, "dbscan_min_points": 10, "spatial_sim_type": "overlap",
         "obj_min_points": 0, "obj_min_detections": 1, "skip_bg": False, "bg_classes": BG_CLASSES,
         "save_pcd": True, "save_json": True, **extra})
+
+
+def upstream_cfg(tmp: Path, *overrides):
+    """ali-dev's OWN `rerun_realtime_mapping` config (the snapshot's hydra_configs) with `+refine=on`
+    composed in by our search-path plugin, `repo_root` at the snapshot as upstream expects. Every
+    path upstream writes to points into `tmp`: upstream's `latest_pcd_filepath` is
+    `${repo_root}/latest_pcd_save`, and save_pointcloud would put its symlink into ../shared."""
+    from hydra import compose, initialize_config_dir
+
+    snapshot = snapshot_dir("ali-dev")
+    with initialize_config_dir(config_dir=str(snapshot / "conceptgraph" / "hydra_configs"), version_base=None):
+        return compose(config_name="rerun_realtime_mapping", overrides=[
+            "+refine=on", f"repo_root={snapshot}", f"latest_pcd_filepath={tmp / 'latest_pcd_save'}",
+            f"dataset_root={tmp}", "scene_id=room0", f"exp_suffix={SUFFIX}", *overrides])
 
 
 def example_objects(example_dir: Path) -> tuple[list[dict], list[str]]:
@@ -283,6 +297,45 @@ def test_upstream_save_pointcloud_writes_a_map_our_loader_reads(ali_dev_run):
     assert set(mf.data["edges"]) == {"edges", "objects"} and len(mf.data["edges"]["edges"]) == 5
     # upstream's boxes are oriented boxes ("overlap"): 8 corners, not axis-aligned in general
     assert all(np.asarray(o["bbox_np"]).shape == (8, 3) for o in mf.objects)
+
+
+def test_upstreams_own_config_saves_a_map_we_load_and_writes_nothing_beside_the_snapshot(example_dir, tmp_path):
+    """Issue: composed with repo_root at the snapshot, upstream's latest_pcd_filepath put a symlink
+    to a temporary file into ../shared/upstream/concept-graphs-ali-dev/. With that path in tmp, the
+    snapshot is untouched, and the map upstream's save_pointcloud writes from its own config loads."""
+    from conftest import tree_changes, tree_snapshot
+
+    from conceptgraphs_refobj.io.mapfile import load_map
+
+    before = tree_snapshot(UPSTREAM_ROOT)
+    with upstream_session("ali-dev") as up:
+        cfg = upstream_cfg(tmp_path)
+        assert cfg.refine.seed == 0 and Path(cfg.latest_pcd_filepath).parent == tmp_path
+        objects, map_edges, obj_classes = live_ali_dev_map(up, example_dir, tmp_path)
+        exp_out = tmp_path / "exps" / SUFFIX
+        up.general_utils.save_pointcloud(exp_suffix=cfg.exp_suffix, exp_out_path=exp_out, cfg=cfg, objects=objects,
+                                         obj_classes=obj_classes, latest_pcd_filepath=cfg.latest_pcd_filepath,
+                                         create_symlink=True, edges=map_edges)
+    latest = tmp_path / "latest_pcd_save"
+    assert latest.is_symlink() and latest.resolve() == (exp_out / f"pcd_{SUFFIX}.pkl.gz").resolve()
+    mf = load_map(latest)
+    assert len(mf.objects) == len(objects) and not mf.faults
+    assert mf.data["cfg"]["repo_root"] == str(snapshot_dir("ali-dev"))
+    assert tree_changes(before, tree_snapshot(UPSTREAM_ROOT)) == []
+
+
+def test_upstreams_own_config_refuses_a_mistyped_override_with_the_nearest_key():
+    """The card's command with upstream checks its command line against upstream's own config."""
+    from conceptgraphs_refobj.hydra_cli import OverrideError, check_overrides
+
+    configs = snapshot_dir("ali-dev") / "conceptgraph" / "hydra_configs"
+    if not (configs / "rerun_realtime_mapping.yaml").is_file():
+        pytest.skip(f"no upstream hydra_configs at {configs}")
+    check_overrides("rerun_realtime_mapping", ["+refine=on", "stride=5"], config_dir=str(configs))
+    with pytest.raises(OverrideError, match=r"strid=5: no key 'strid' in the configuration \(did you mean 'stride'\?\)"):
+        check_overrides("rerun_realtime_mapping", ["+refine=on", "strid=5"], config_dir=str(configs))
+    with pytest.raises(OverrideError, match=r"did you mean 'refine.seed'"):
+        check_overrides("rerun_realtime_mapping", ["+refine=on", "refine.sed=1"], config_dir=str(configs))
 
 
 def test_refine_cli_places_references_in_an_upstream_saved_map(ali_dev_run):
