@@ -74,19 +74,19 @@ def nearest(word: str, choices: list[str]) -> str | None:
     return by_leaf[close[0]] if close else None
 
 
-def _first_values(overrides) -> list[str]:
-    """The overrides as one run would see them: each sweep at its first value (a sweep that cannot
-    be enumerated, such as an interval, is left to Hydra)."""
-    out = []
+def _first_values(overrides) -> dict[str, str]:
+    """The overrides as one run would see them, each sweep at its first value (a sweep that cannot
+    be enumerated, such as an interval, is left to Hydra): {override line: as it was typed}."""
+    out = {}
     for o in overrides:
         if not o.is_sweep_override():
-            out.append(o.input_line)
+            out[o.input_line] = o.input_line
             continue
         try:
             first = next(iter(o.sweep_string_iterator()))
         except Exception:  # noqa: BLE001 - glob / interval sweeps: Hydra expands them itself
             continue
-        out.append(f"{o.get_key_element()}={first}")
+        out[f"{o.get_key_element()}={first}"] = o.input_line
     return out
 
 
@@ -115,11 +115,12 @@ def check_overrides(config_name: str, words: list[str], config_dir: str | None =
         parsed = OverridesParser.create().parse_overrides(args.overrides)
     except OverrideParseException as exc:
         raise OverrideError(f"cannot read the override: {one_line(exc)}") from None
-    if args.multirun:
-        lines = _first_values(parsed)
+    multirun = args.multirun or any(o.key_or_group == "hydra.mode" and not o.is_sweep_override()
+                                    and str(o.value()).upper() == "MULTIRUN" for o in parsed)
+    typed = _first_values(parsed) if multirun else {o.input_line: o.input_line for o in parsed}
+    lines = list(typed)
+    if multirun:
         parsed = OverridesParser.create().parse_overrides(lines)
-    else:
-        lines = [o.input_line for o in parsed]
     from hydra import compose
 
     try:
@@ -130,7 +131,7 @@ def check_overrides(config_name: str, words: list[str], config_dir: str | None =
         missing = str(getattr(exc, "missing_cfg_file", "") or "")
         group, _, choice = missing.rpartition("/")
         culprit = _culprit(str(exc), parsed) or next((o for o in parsed if o.key_or_group == group), None)
-        where = f"{culprit.input_line}: " if culprit is not None else ""
+        where = f"{typed.get(culprit.input_line, culprit.input_line)}: " if culprit is not None else ""
         if options and choice:
             best = nearest(choice, options)
             hint = f" (did you mean '{group}={best}'?)" if best else ""
@@ -142,13 +143,13 @@ def check_overrides(config_name: str, words: list[str], config_dir: str | None =
         culprit = _culprit(str(exc), parsed)
         if culprit is None:
             raise OverrideError(text) from None
-        key = culprit.key_or_group
+        key, shown = culprit.key_or_group, typed.get(culprit.input_line, culprit.input_line)
         known = _known_keys(name, [o.input_line for o in parsed if o is not culprit], config_dir)
         if known and key not in known and not culprit.is_add() and not culprit.is_force_add():
             best = nearest(key, known)
             hint = f" (did you mean '{best}'?)" if best else ""
-            raise OverrideError(f"{culprit.input_line}: no key '{key}' in the configuration{hint}") from None
-        raise OverrideError(f"{culprit.input_line}: {text}") from None
+            raise OverrideError(f"{shown}: no key '{key}' in the configuration{hint}") from None
+        raise OverrideError(f"{shown}: {text}") from None
 
 
 def run_app(prog: str, main, config_name: str, words: list[str] | None = None, config_dir: str | None = None) -> None:
