@@ -237,13 +237,14 @@ class RefineStage:
         return outcomes, set(full_keys)
 
     def _ungroup(self, decisions: list, jobs: dict, objects, report: RefineReport) -> list:
-        """A group's decision is written on its largest piece; an accepted group absorbs the others."""
+        """A group's decision is written on its largest piece; an accepted group absorbs the
+        others (unless `absorb` is off: then they stay as they are)."""
         for d in decisions:
             if not d.members:
                 continue
             main = max(d.members, key=lambda m: (len(objects[m].points), -m))
             d.object_index, d.object_id = main, objects[main].object_id
-            if d.accepted:
+            if d.accepted and self.absorb:        # absorb=false (and live host maps): every piece stays
                 for m in d.members:
                     if m != main:
                         report.absorbed.append((m, main))
@@ -391,8 +392,8 @@ class RefineStage:
 
         # qualities to 0.1 %: two references with the same geometry, registered from different
         # seeds, differ in the 6th digit; finer differences mean nothing, so they tie and the earlier reference wins
-        weight = {k: round(outcomes[k].chosen.score.quality, 3) * self._explained_points(outcomes[k], jobs[k].obj)
-                  for k in ranked}
+        weight = {k: round(outcomes[k].chosen.score.quality * self._height_fit(outcomes[k], jobs[k], context), 3)
+                  * self._explained_points(outcomes[k], jobs[k].obj) for k in ranked}
         refs_ix = sorted({k[0] for k in ranked})
         objs_ix = sorted({k[1] for k in ranked})
         first: list = []
@@ -443,8 +444,15 @@ class RefineStage:
         best_for: dict[int, tuple] = {}
         for k in sorted(rest, key=lambda k: (-round(outcomes[k].chosen.score.quality, 3), k)):
             best_for.setdefault(k[1], k)
+        best_placed = {d.ref.id: d.quality for d in accepted}
         for key in sorted(best_for.values(), key=lambda k: (-weight[k], k)):
             if key[0] in placed_refs and not decisions[key].reason:
+                d = decisions[key]
+                if self.verifier.mode == "adaptive" and self.verifier.poor_copy(d.quality, best_placed[d.ref.id]):
+                    d.reason = (f"a copy must explain its object about as well as the reference's placement "
+                                f"(leaves {1 - d.quality:.0%} unexplained, the placement "
+                                f"{1 - best_placed[d.ref.id]:.0%})")
+                    continue
                 place(key, copy=True)
         for key in ranked:
             d = decisions[key]
@@ -473,6 +481,18 @@ class RefineStage:
                 return (f"a piece next to the placement of '{ref.id}' on object {other.object_index} (within "
                         f"{gap:g} m): one object, not a copy")
         return ""
+
+    def _height_fit(self, out: Outcome, pair: "Pair", context) -> float:
+        """How well the placed model's height matches what was seen (maps with a floor): the
+        tops of furniture are seen, so a model much taller or shorter than its observation is
+        the wrong scale of it (one mesh at two scales: the one that fits wins the assignment).
+        ``exp(-(dh / 0.1 m)^2)``, dh the difference of the tops above the floor; 1 without a floor."""
+        if context is None or context.up is None or pair.oversize:
+            return 1.0
+        up = context.up
+        placed = transform_points(out.chosen.result.transformation, self.scorer.model_sample(pair.ref.points))
+        dh = float(np.percentile(placed @ up, 99) - np.percentile(pair.obj.points @ up, 99))
+        return float(np.exp(-(dh / 0.1) ** 2))
 
     @staticmethod
     def _explained_points(out: Outcome, obj: SceneObject) -> float:

@@ -44,7 +44,11 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    structure unexplained; a catalogue model that is approximate everywhere is judged by
    the other rules alone,
 9. it wins the assignment: no better explanation holds the object, and it does not
-   duplicate a better placement (a fragment of an object already completed).
+   duplicate a better placement (a fragment of an object already completed); the assignment's
+   weight is quality x explained points x height fit (the placed model's top against the
+   observation's: one mesh at two scales goes where its height fits); a copy (a second object
+   of a placed reference) explains its object about as well as the placement
+   (`copy_ratio`) and is no piece next to it.
 
 `mode: threshold` is the paper's rule: fitness >= `strategy.fitness_threshold` and coverage
 >= `strategy.min_coverage`, with the collision check; nothing else.
@@ -113,7 +117,8 @@ class Verifier:
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
                  exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1,
-                 strict_min_coverage: float = 0.25, strict_min_extent: float = 0.5, strict_exact_ratio: float = 1.5):
+                 strict_min_coverage: float = 0.25, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
+                 copy_ratio: float = 1.5):
         if mode not in MODES:
             raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
@@ -149,6 +154,9 @@ class Verifier:
         self.strict_min_coverage = float(strict_min_coverage)
         self.strict_min_extent = float(strict_min_extent)
         self.strict_exact_ratio = float(strict_exact_ratio)
+        if copy_ratio < 1:
+            raise ValueError(f"verify.copy_ratio must be >= 1, got {copy_ratio}")
+        self.copy_ratio = float(copy_ratio)
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
@@ -171,6 +179,12 @@ class Verifier:
             return False
         u_best, u_rival = 1.0 - best.score.quality, 1.0 - rival.score.quality
         return u_rival < self.ambiguity_ratio * u_best + self.ambiguity_margin
+
+    def poor_copy(self, quality: float, placed_quality: float) -> bool:
+        """Rule 9's copies: a second object of a reference must be explained about as well as
+        the placement it copies: ``1 - Q <= copy_ratio * (1 - Q_placed) + ambiguity_margin``
+        (identical furniture does; a neighbour of the same kind leaves more unexplained)."""
+        return (1.0 - quality) > self.copy_ratio * (1.0 - placed_quality) + self.ambiguity_margin
 
     def beyond_best(self, quality: float, best_quality: float, strict: bool = False) -> bool:
         """Rule 8: this pair leaves far more unexplained than the reference's best pair. A pair

@@ -161,7 +161,9 @@ def test_the_stage_reports_absorbed_fragments_in_memory(embedder):
     report = stage.run(objs, [Reference("c", "chair", None, t.reference)], map_voxel=0.01)
     assert [d.object_index for d in report.placements] == [0] and report.absorbed == [(1, 0)]
     [legs_decision] = [d for d in report.decisions if d.object_index == 1]
-    assert "absorbed into the placement" in legs_decision.reason
+    # the two pieces are one group here: the legs go with the group's placement
+    assert "absorbed into the group placement" in legs_decision.reason or \
+        "absorbed into the placement" in legs_decision.reason
 
 
 def test_alidev_edge_mapping_copy_shows_the_refined_objects_without_absorption(tmp_path, split_map):

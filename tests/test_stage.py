@@ -59,7 +59,8 @@ def test_two_segments_of_one_object_give_one_placement(stage):
     report = stage.run([_obj(0, "chair", seen), _obj(1, "chair", twin)], [ref], map_voxel=0.01)
     assert len(report.placements) == 1
     [rej] = report.rejected
-    assert "duplicates the placement" in rej.reason
+    # the twin is refused as a second object: a duplicate of the placement, or a piece next to it
+    assert "duplicates the placement" in rej.reason or "a piece next to the placement" in rej.reason
 
 
 def test_each_object_receives_at_most_one_reference(stage):

@@ -49,7 +49,7 @@ from ..io.mapfile import MapFile, save_map
 from ..vocab import BACKGROUND_CLASSES
 from .direct import DirectMap, write_truth
 
-VERSION = 2
+VERSION = 3
 VOXEL = 0.02                    # the map's downsample_voxel_size (the scans: 1.6-1.9 cm spacing)
 
 #: NYU40 classes a user would hand over as a reference (furniture, appliances)
@@ -200,12 +200,19 @@ def _cloud(points: np.ndarray, radius: float = 0.08):
 
 
 def _icp(src, dst, T: np.ndarray, distances) -> np.ndarray:
-    import open3d as o3d
+    """Point-to-plane ICP of `src` onto `dst` (Open3D clouds, `dst` with normals) at each
+    distance in turn: the deterministic `geometry.point_to_plane_icp` (Open3D's own ICP gives
+    other last bits run to run, and the truth must be one truth)."""
+    from scipy.spatial import cKDTree
 
-    reg = o3d.pipelines.registration
+    from ..geometry import point_to_plane_icp
+
+    src_pts, dst_pts = np.asarray(src.points), np.asarray(dst.points)
+    tree = cKDTree(dst_pts)
+    T = np.asarray(T, dtype=np.float64)
     for d in distances:
-        T = reg.registration_icp(src, dst, d, T, reg.TransformationEstimationPointToPlane()).transformation
-    return np.asarray(T)
+        T = point_to_plane_icp(src_pts, dst_pts, np.asarray(dst.normals), T, d, 30, tree=tree).transformation
+    return T
 
 
 def _yaw(theta: float) -> np.ndarray:
