@@ -444,15 +444,15 @@ class RefineStage:
         best_for: dict[int, tuple] = {}
         for k in sorted(rest, key=lambda k: (-round(outcomes[k].chosen.score.quality, 3), k)):
             best_for.setdefault(k[1], k)
-        best_placed = {d.ref.id: d.quality for d in accepted}
+        best_placed = {d.ref.id: d for d in accepted}
         for key in sorted(best_for.values(), key=lambda k: (-weight[k], k)):
             if key[0] in placed_refs and not decisions[key].reason:
                 d = decisions[key]
-                if self.verifier.mode == "adaptive" and self.verifier.poor_copy(d.quality, best_placed[d.ref.id]):
-                    d.reason = (f"a copy must explain its object about as well as the reference's placement "
-                                f"(leaves {1 - d.quality:.0%} unexplained, the placement "
-                                f"{1 - best_placed[d.ref.id]:.0%})")
-                    continue
+                if self.verifier.mode == "adaptive":
+                    why = self._poor_copy(d, best_placed[d.ref.id], jobs[key], context)
+                    if why:
+                        d.reason = why
+                        continue
                 place(key, copy=True)
         for key in ranked:
             d = decisions[key]
@@ -467,6 +467,28 @@ class RefineStage:
             else:
                 d.reason = "the assignment placed this reference elsewhere or not at all"
         return accepted
+
+    def _poor_copy(self, d: Decision, placed: Decision, pair: "Pair", context) -> str:
+        """Rule 9's copies: a second object of a placed reference is identical furniture, so it
+        is explained about as well as the placement (`verify.poor_copy`), with at least half its
+        coverage, and (maps with a floor) seen across most of the model's width: a neighbour
+        of the same kind but another size or shape is not a copy."""
+        v = self.verifier
+        if v.poor_copy(d.quality, placed.quality):
+            return (f"not a copy: leaves {1 - d.quality:.0%} unexplained, the placement of '{d.ref.id}' on object "
+                    f"{placed.object_index} {1 - placed.quality:.0%}")
+        need = max(v.strict_min_coverage, 0.5 * (placed.coverage or 0.0))
+        if (d.coverage or 0.0) < need:
+            return f"not a copy: model coverage {d.coverage:.2f} < {need:.2f} (half the placement's)"
+        if context is not None and context.up is not None and not pair.oversize:
+            from .verify import width_share
+
+            placed_pts = transform_points(d.T_map_ref, self.scorer.model_sample(d.ref.points))
+            share = width_share(placed_pts, pair.obj.points, context.up)
+            if share < v.copy_min_width:
+                return (f"not a copy: the observation spans {share:.0%} of the model's width "
+                        f"(< {v.copy_min_width:.0%})")
+        return ""
 
     def _piece_of(self, obj: SceneObject, ref: Reference, accepted: list, observed: dict) -> str:
         """A copy whose observation lies within `matcher.group_gap` of an observation the same
@@ -616,7 +638,8 @@ def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Out
     with digest_memo():
         judge = w["verifier"].judge(w["scorer"], pair.ref.points, pair.obj.points, w["context"], pair.obj.index,
                                     exempt=pair.same, supported=pair.ref.supported, up=pair.ref.up,
-                                    split=pair.oversize, strict=pair.strict, members=pair.members)
+                                    split=pair.oversize, strict=pair.strict, members=pair.members,
+                                    reserve=pair.prior == "reserve")
         return w["strategy"].run(w["registrars"], pair.ref.points, pair.obj.points, judge, w["seed"], key,
                                  budget=budget, resume=resume)
 

@@ -26,7 +26,8 @@ Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible*
    pair in geometry-only mode; `strict`): coverage >= `strict_min_coverage`, and (maps with a
    floor) the observation spans at least `strict_min_extent` of the placed model along the
    model's largest horizontal axis: a large model does not claim a small object whose extent
-   it cannot account for,
+   it cannot account for; a *reserve* pair (the words name another kind) reaches coverage >=
+   `reserve_min_coverage`,
 7'. on a segment larger than the reference (`split`, see `stage.py`): Q is measured on the
    observed points inside the placed model's box (grown by the loose tolerance); they must be at
    least `split_min_claim` of the segment, and at most `split_attached_max` of the rest may be
@@ -48,7 +49,8 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    weight is quality x explained points x height fit (the placed model's top against the
    observation's: one mesh at two scales goes where its height fits); a copy (a second object
    of a placed reference) explains its object about as well as the placement
-   (`copy_ratio`) and is no piece next to it.
+   (`copy_ratio`), with at least half its coverage, seen across `copy_min_width` of the model's
+   width (maps with a floor), and is no piece next to it.
 
 `mode: threshold` is the paper's rule: fitness >= `strategy.fitness_threshold` and coverage
 >= `strategy.min_coverage`, with the collision check; nothing else.
@@ -113,12 +115,12 @@ class Verifier:
 
     def __init__(self, mode: str = "adaptive", min_quality: float = 0.5, min_coverage: float = 0.15,
                  support: bool = True, min_support: float = 0.1, max_below_floor: float = 0.05,
-                 collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 15.0,
+                 collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 10.0,
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
                  exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1,
                  strict_min_coverage: float = 0.25, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
-                 copy_ratio: float = 1.5):
+                 copy_ratio: float = 1.2, copy_min_width: float = 0.85, reserve_min_coverage: float = 0.4):
         if mode not in MODES:
             raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
@@ -157,17 +159,22 @@ class Verifier:
         if copy_ratio < 1:
             raise ValueError(f"verify.copy_ratio must be >= 1, got {copy_ratio}")
         self.copy_ratio = float(copy_ratio)
+        for name, v in (("copy_min_width", copy_min_width), ("reserve_min_coverage", reserve_min_coverage)):
+            if not 0.0 <= float(v) <= 1.0:
+                raise ValueError(f"verify.{name} must be in [0, 1], got {v}")
+        self.copy_min_width = float(copy_min_width)
+        self.reserve_min_coverage = float(reserve_min_coverage)
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
-              strict: bool = False, members: tuple[int, ...] = ()) -> "PairJudge":
+              strict: bool = False, members: tuple[int, ...] = (), reserve: bool = False) -> "PairJudge":
         """`up`: the reference's declared up axis (model frame), or None. `split`: the observed
         segment is larger than the reference and is judged on the part the model explains.
         `strict`: no words for this pair (rule 4'). `members`: a group candidate's map objects
         (its own points for support and collisions)."""
         own = set(members) | {own_index}
         return PairJudge(self, scorer, reference, observed, context, own_index,
-                         set(exempt or ()) | own, supported, up, split, strict, frozenset(own))
+                         set(exempt or ()) | own, supported, up, split, strict or reserve, frozenset(own), reserve)
 
     # -- stage-level rules ----------------------------------------------------------------
     def ambiguous(self, best: Evidence, rival: Evidence | None) -> bool:
@@ -199,7 +206,8 @@ class PairJudge:
     """Verdicts for hypotheses of one (reference, observed object) pair."""
 
     def __init__(self, verifier: Verifier, scorer, reference, observed, context, own_index, exempt, supported,
-                 ref_up=None, split: bool = False, strict: bool = False, own: frozenset = frozenset()):
+                 ref_up=None, split: bool = False, strict: bool = False, own: frozenset = frozenset(),
+                 reserve: bool = False):
         self.v = verifier
         self.ref_up = None if ref_up is None else np.asarray(ref_up, dtype=np.float64) / np.linalg.norm(ref_up)
         self.scorer = scorer
@@ -209,6 +217,7 @@ class PairJudge:
         self.own_index = own_index
         self.own = frozenset(own) or frozenset({own_index})
         self.strict = bool(strict)
+        self.reserve = bool(reserve)
         self.exempt = exempt
         self.supported = supported
         self.tol: Tolerances = scorer.threshold(reference, observed)
@@ -305,17 +314,8 @@ class PairJudge:
         return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent)
 
     def extent_share(self, placed: np.ndarray) -> float:
-        """The observation's span over the placed model's along the model's largest horizontal
-        axis (spans between the 2nd and 98th percentiles): a sweep sees a piece of furniture's
-        width, so a model far wider than all that was seen claims an object it cannot account for."""
-        up = self.up
-        centred = placed - placed.mean(axis=0)
-        flat = centred - np.outer(centred @ up, up)
-        axis = np.linalg.svd(flat, full_matrices=False)[2][0]
-        pm, po = placed @ axis, self.observed @ axis
-        span_m = float(np.percentile(pm, 98) - np.percentile(pm, 2))
-        span_o = float(np.percentile(po, 98) - np.percentile(po, 2))
-        return float(span_o / span_m) if span_m > 1e-6 else 1.0
+        """`width_share` of this pair's observation under the placed model."""
+        return width_share(placed, self.observed, self.up)
 
     def with_free_space(self, T: np.ndarray, ev: Evidence) -> Evidence:
         if self.context is None or self.context.views is None:
@@ -339,6 +339,9 @@ class PairJudge:
         if s.coverage < v.min_coverage:
             return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.min_coverage:.2f} "
                                       "(observation too small a part)")
+        if self.reserve and s.coverage < v.reserve_min_coverage:
+            return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.reserve_min_coverage:.2f}, and the "
+                                      "words name another kind of object (reserve)")
         if self.strict and s.coverage < v.strict_min_coverage:
             return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.strict_min_coverage:.2f}, and no "
                                       "words name this object (strict)")
@@ -441,6 +444,19 @@ class PairJudge:
                 break
         T[:3, 3] = t
         return T
+
+
+def width_share(placed: np.ndarray, observed: np.ndarray, up: np.ndarray) -> float:
+    """The observation's span over the placed model's along the model's largest horizontal
+    axis (spans between the 2nd and 98th percentiles): a sweep sees a piece of furniture's
+    width, so a model far wider than all that was seen claims an object it cannot account for."""
+    centred = placed - placed.mean(axis=0)
+    flat = centred - np.outer(centred @ up, up)
+    axis = np.linalg.svd(flat, full_matrices=False)[2][0]
+    pm, po = placed @ axis, np.asarray(observed) @ axis
+    span_m = float(np.percentile(pm, 98) - np.percentile(pm, 2))
+    span_o = float(np.percentile(po, 98) - np.percentile(po, 2))
+    return float(span_o / span_m) if span_m > 1e-6 else 1.0
 
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:

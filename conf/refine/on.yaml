@@ -71,7 +71,7 @@ verify:
   max_below_floor: 0.05       # share of the model allowed under the floor plane
   collision_max: 0.2          # share of the model allowed on other solid objects
   free_space_max: 0.05        # share of the model allowed where cameras saw through (with `dataset`)
-  max_tilt: 15.0              # degrees off upright, for references that declare their `up` axis
+  max_tilt: 10.0              # degrees off upright, for references that declare their `up` axis
   ambiguity_ratio: 1.5        # a different pose must leave >= 1.5x the unexplained share ...
   ambiguity_margin: 0.02      # ... plus this, or the pose is ambiguous and not placed
   exact_ratio: 3.0            # unexplained share <= 3x the reference's best match ...
@@ -81,4 +81,6 @@ verify:
   strict_min_coverage: 0.25   # pairs without words (generic names, reserve, geometry-only): coverage at least this ...
   strict_min_extent: 0.6      # ... the observation spans this share of the placed model's width (maps with a floor) ...
   strict_exact_ratio: 1.5     # ... and explains its object about as well as the reference's best (1.5x unexplained)
-  copy_ratio: 1.5             # a copy leaves at most 1.5x (+ ambiguity_margin) the unexplained share of the placement it copies
+  copy_ratio: 1.2             # a copy leaves at most 1.2x (+ ambiguity_margin) the unexplained share of the placement it copies,
+  copy_min_width: 0.85        # ... is seen across this share of the model's width (maps with a floor), with half its coverage
+  reserve_min_coverage: 0.4   # a reserve pair (the words name another kind) covers at least this much of the model
