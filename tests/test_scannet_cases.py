@@ -171,3 +171,47 @@ def test_wordings_never_the_nyu40_name(case):
     for entry, r in zip(manifest, info["references"]):
         assert entry["label"] in WORDINGS[r["nyu40"]] and norm(entry["label"]) != norm(r["nyu40"])
         assert entry["up"] == [0, 0, 1]
+
+
+def _strip_timing(x):
+    timing = {"mapping_time_s", "runtime_s", "stage_s", "elapsed_s", "time_s", "refine_s"}
+    if isinstance(x, dict):
+        return {k: _strip_timing(v) for k, v in x.items() if k not in timing}
+    if isinstance(x, list):
+        return [_strip_timing(v) for v in x]
+    return x
+
+
+def test_a_real_case_refines_the_same_every_time(case, tmp_path):
+    """Three refine sessions in one process and two in fresh processes give the same
+    placements and the same rejections, to the last digit (a realistic real map: pieces,
+    generic names, several candidates per reference; Open3D's parallel ICP once made this differ)."""
+    import os
+    import subprocess
+    import sys
+
+    from hydra import compose, initialize_config_module
+
+    from conceptgraphs_refobj.io.mapfile import load_map
+    from conceptgraphs_refobj.refine import run
+
+    out_dir, _ = case
+    args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={out_dir / 'refs'}", "progress=false", "overwrite=true"]
+    records = []
+    for k in range(3):
+        with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+            cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp_path / f'in{k}.pkl.gz'}",
+                                                               f"hydra.run.dir={tmp_path}"])
+        records.append(_strip_timing(run(cfg)))
+    env = {**os.environ, "PYTHONHASHSEED": "random"}
+    for k in range(2):
+        out = tmp_path / f"sub{k}.pkl.gz"
+        subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
+                        f"hydra.run.dir={tmp_path / f'run{k}'}", "hydra.output_subdir=null"],
+                       check=True, env=env, cwd=tmp_path, capture_output=True)
+        records.append(_strip_timing(load_map(out).data["refobj"]))
+    first = records[0]
+    assert first["placements"], "the case places nothing: the comparison would prove little"
+    for k, rec in enumerate(records[1:], 1):
+        for key in ("placements", "rejected"):
+            assert rec[key] == first[key], f"run {k}: {key} differ"
