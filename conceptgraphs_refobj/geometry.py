@@ -167,13 +167,18 @@ class IcpResult:
 
 def point_to_plane_icp(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
                        max_distance: float, max_iteration: int = 30, tree=None,
-                       relative_fitness: float = 1e-6, relative_rmse: float = 1e-6) -> IcpResult:
+                       relative_fitness: float = 1e-6, relative_rmse: float = 1e-6,
+                       up: np.ndarray | None = None) -> IcpResult:
     """Point-to-plane ICP (Gauss-Newton on the linearised rotation), bit-for-bit deterministic:
     nearest neighbours from a KD-tree, every sum in a fixed order (no threads). Open3D's
     `registration_icp` sums with a parallel reduction whose order changes run to run, so two
     runs of one configuration part after a few iterations. Stops when fitness and RMSE change
     by less than `relative_fitness` / `relative_rmse` (absolute changes, as Open3D's criteria).
-    `tree`: a `cKDTree` over `target`, built once by the caller for many calls."""
+    `tree`: a `cKDTree` over `target`, built once by the caller for many calls.
+
+    `up` (the target frame's unit up axis): the *upright* ICP, 4 degrees of freedom: every step
+    turns about `up` only (yaw) and translates (a 4 x 4 normal-equation solve), so a pose that
+    maps the source's up onto `up` stays so; without it, the free 6-DoF ICP."""
     from scipy.spatial import cKDTree
 
     src = np.asarray(source, dtype=np.float64)
@@ -181,6 +186,7 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, target_normals: n
     nrm = np.asarray(target_normals, dtype=np.float64)
     tree = tree if tree is not None else cKDTree(tgt)
     T = np.asarray(init, dtype=np.float64).copy()
+    axis = None if up is None else unit_vector(up, "up")
 
     def correspond(T):
         moved = src @ T[:3, :3].T + T[:3, 3]
@@ -197,7 +203,10 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, target_normals: n
             break
         q, n = tgt[idx], nrm[idx]
         r = np.einsum("ij,ij->i", moved - q, n)
-        J = np.concatenate([np.cross(moved, n), n], axis=1)          # d r / d (omega, t)
+        if axis is None:
+            J = np.concatenate([np.cross(moved, n), n], axis=1)          # d r / d (omega, t)
+        else:
+            J = np.concatenate([(np.cross(moved, n) @ axis)[:, None], n], axis=1)   # d r / d (yaw, t)
         A = np.einsum("ki,kj->ij", J, J)
         b = -np.einsum("ki,k->i", J, r)
         try:
@@ -205,14 +214,52 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, target_normals: n
         except np.linalg.LinAlgError:
             break
         step = np.eye(4)
-        step[:3, :3] = _euler_zyx(x[0], x[1], x[2])
-        step[:3, 3] = x[3:]
+        if axis is None:
+            step[:3, :3] = _euler_zyx(x[0], x[1], x[2])
+            step[:3, 3] = x[3:]
+        else:
+            step[:3, :3] = axis_angle(axis, x[0])
+            step[:3, 3] = x[1:]
         T = step @ T
         prev_fit, prev_rmse = fit, rmse
         moved, idx, fit, rmse = correspond(T)
         if abs(prev_fit - fit) < relative_fitness and abs(prev_rmse - rmse) < relative_rmse:
             break
     return IcpResult(T, fit, rmse, it)
+
+
+def unit_vector(v, name: str = "axis") -> np.ndarray:
+    """`v` as a unit float64 3-vector; ValueError naming `name` when it is not one (None,
+    zero, non-finite, wrong shape)."""
+    if v is None:
+        raise ValueError(f"{name} is missing (None)")
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    norm = float(np.linalg.norm(a)) if a.shape == (3,) and np.isfinite(a).all() else 0.0
+    if norm < 1e-12:
+        raise ValueError(f"{name} must be a finite, non-zero 3-vector, got {v!r}")
+    return a / norm
+
+
+def axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation by `angle` (radians) about the unit vector `axis` (Rodrigues)."""
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a onto unit vector b (a half turn about an axis
+    perpendicular to a when they are opposite)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        return axis_angle(perp, np.pi)
+    return axis_angle(v, float(np.arctan2(np.linalg.norm(v), c)))
 
 
 def _euler_zyx(a: float, b: float, c: float) -> np.ndarray:

@@ -15,7 +15,10 @@ Voxel sizes: `voxel_mode: fixed` uses the registrars' (or `voxel_sizes`) values 
 (0.04 -> 4 cm for a 1 m chair, 8 cm for a 2 m bed), clipped to [min_voxel, max_voxel], so
 every object is registered at about the same number of points: small objects keep their
 detail, large ones stop costing RANSAC seconds.
-Every hypothesis is judged by the pair's `verify.PairJudge` (the shared `Scorer`'s scale).
+Every hypothesis is judged by the pair's `verify.PairJudge` (the shared `Scorer`'s scale), and
+every registration is handed the judge's up axes (`up_map`: the map's floor, `up_ref`: the
+reference's declared `up`): a registrar with `gravity: auto` registers with 4 degrees of freedom
+when both are known.
 """
 
 from __future__ import annotations
@@ -179,8 +182,8 @@ class Strategy:
                 seed = attempt_seed(base_seed, *pair_key, k, retry)
                 att = previous.get((reg.name, reg.voxel_size, retry))
                 if att is None:
-                    att, impossible = self._attempt(reg, retry, seed, reg.register(reference, observed, seed=seed),
-                                                    judge)
+                    att, impossible = self._attempt(reg, retry, seed, reg.register(
+                        reference, observed, seed=seed, up_map=judge.up, up_ref=judge.ref_up), judge)
                 else:
                     impossible = not att.result.converged and bool(att.result.info.get("reason"))
                 out.attempts.append(att)
@@ -223,7 +226,8 @@ class Strategy:
         if reg is None:
             return
         for T_alt in judge.alternates(best.result.transformation):
-            res = reg.register(reference, observed, init=judge.recentre(T_alt), seed=best.seed)
+            res = reg.register(reference, observed, init=judge.recentre(T_alt), seed=best.seed,
+                               up_map=judge.up, up_ref=judge.ref_up)
             att, _ = self._attempt(reg, -1, best.seed, res, judge)
             out.attempts.append(att)
         out.alternates_of = (best.seed, best.result.transformation)

@@ -61,7 +61,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import transform_points
+from .geometry import axis_angle, rotation_between, transform_points
 from .registration.base import Score, Tolerances
 
 MODES = ("adaptive", "threshold")
@@ -160,14 +160,16 @@ class Verifier:
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
-              strict: bool = False, members: tuple[int, ...] = ()) -> "PairJudge":
+              strict: bool = False, members: tuple[int, ...] = (), map_up=None) -> "PairJudge":
         """`up`: the reference's declared up axis (model frame), or None. `split`: the observed
         segment is larger than the reference and is judged on the part the model explains.
         `strict`: no words for this pair (rule 4'). `members`: a group candidate's map objects
-        (its own points for support and collisions)."""
+        (its own points for support and collisions). `map_up`: the map's up axis for a pair
+        judged without a `context` (a lone pair whose vertical is known); with a context, its
+        floor's."""
         own = set(members) | {own_index}
         return PairJudge(self, scorer, reference, observed, context, own_index,
-                         set(exempt or ()) | own, supported, up, split, strict, frozenset(own))
+                         set(exempt or ()) | own, supported, up, split, strict, frozenset(own), map_up)
 
     # -- stage-level rules ----------------------------------------------------------------
     def ambiguous(self, best: Evidence, rival: Evidence | None) -> bool:
@@ -199,8 +201,10 @@ class PairJudge:
     """Verdicts for hypotheses of one (reference, observed object) pair."""
 
     def __init__(self, verifier: Verifier, scorer, reference, observed, context, own_index, exempt, supported,
-                 ref_up=None, split: bool = False, strict: bool = False, own: frozenset = frozenset()):
+                 ref_up=None, split: bool = False, strict: bool = False, own: frozenset = frozenset(),
+                 map_up=None):
         self.v = verifier
+        self.map_up = None if map_up is None else np.asarray(map_up, dtype=np.float64) / np.linalg.norm(map_up)
         self.ref_up = None if ref_up is None else np.asarray(ref_up, dtype=np.float64) / np.linalg.norm(ref_up)
         self.scorer = scorer
         self.reference = reference
@@ -224,7 +228,8 @@ class PairJudge:
 
     @property
     def up(self):
-        return None if self.context is None else self.context.up
+        """The map's up axis: its floor's (`context`), else the one given (`map_up`), else None."""
+        return self.map_up if self.context is None else self.context.up
 
     def placed(self, T: np.ndarray) -> np.ndarray:
         return transform_points(np.asarray(T, dtype=np.float64), self.sample)
@@ -407,13 +412,13 @@ class PairJudge:
         if up is None:
             _, _, vt = np.linalg.svd(placed - centres[0], full_matrices=False)
             for c in centres:
-                out += [_about(c, _axis_angle(axis, np.pi)) @ T for axis in vt]
+                out += [_about(c, axis_angle(axis, np.pi)) @ T for axis in vt]
             return out
         for c in centres:
             start, ks = T, range(1, turns)
             if self.ref_up is not None:
-                start, ks = _about(c, _align(T[:3, :3] @ self.ref_up, up)) @ T, range(turns)
-            out += [_about(c, _axis_angle(up, 2.0 * np.pi * k / turns)) @ start for k in ks]
+                start, ks = _about(c, rotation_between(T[:3, :3] @ self.ref_up, up)) @ T, range(turns)
+            out += [_about(c, axis_angle(up, 2.0 * np.pi * k / turns)) @ start for k in ks]
         return out
 
 
@@ -441,26 +446,6 @@ class PairJudge:
                 break
         T[:3, 3] = t
         return T
-
-
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
-
-
-def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking unit vector a onto unit vector b."""
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    v, c = np.cross(a, b), float(a @ b)
-    if np.linalg.norm(v) < 1e-9:
-        if c > 0:
-            return np.eye(3)
-        perp = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(perp) < 1e-6:
-            perp = np.cross(a, [0.0, 1.0, 0.0])
-        return _axis_angle(perp, np.pi)
-    return _axis_angle(v, float(np.arctan2(np.linalg.norm(v), c)))
 
 
 def _about(centre: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -123,7 +123,7 @@ def test_the_floor_plane_supports_a_model_where_no_floor_was_seen():
 
 
 def _upright(kind, seed, at, yaw, **variant):
-    from conceptgraphs_refobj.verify import _axis_angle
+    from conceptgraphs_refobj.geometry import axis_angle as _axis_angle
 
     mesh = shapes.build(kind, **variant)
     ref = sample_mesh(mesh, 20000, seed=2 * seed + 1, with_color=False)[0]
@@ -191,7 +191,7 @@ def test_icp_is_deterministic_and_finds_the_pose():
     tgt = _pts("chair", 6000, 1)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
-    from conceptgraphs_refobj.verify import _axis_angle
+    from conceptgraphs_refobj.geometry import axis_angle as _axis_angle
 
     T_true = rigid(_axis_angle(np.array([0.2, 0.1, 1.0]), 0.08), np.array([0.03, -0.02, 0.01]))
     src = transform_points(np.linalg.inv(T_true), tgt[rng.permutation(len(tgt))[:3000]])

@@ -24,7 +24,7 @@ def _split_chair(seed=0):
     from conceptgraphs_refobj.geometry import rigid
     from conceptgraphs_refobj.synth import shapes
     from conceptgraphs_refobj.synth.partial import observe_partial, sample_mesh
-    from conceptgraphs_refobj.verify import _axis_angle
+    from conceptgraphs_refobj.geometry import axis_angle as _axis_angle
 
     rng = np.random.default_rng(100 + seed)
     mesh = shapes.chair()

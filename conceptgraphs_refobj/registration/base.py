@@ -46,7 +46,8 @@ class Registrar(Protocol):
     voxel_size: float
 
     def register(self, reference: np.ndarray, observed: np.ndarray, *, init: np.ndarray | None = None,
-                 seed: int = 0) -> RegistrationResult: ...
+                 seed: int = 0, up_map: np.ndarray | None = None,
+                 up_ref: np.ndarray | None = None) -> RegistrationResult: ...
 
     def with_voxel_size(self, voxel_size: float) -> "Registrar": ...
 

@@ -24,6 +24,7 @@ class FPFHRegistrar(CorrespondenceRegistrar):
     RANSAC inlier distance `ransac_distance_factor * voxel`. `cache: false` and
     `icp_mode: full` give the naive recipe (features recomputed on every attempt, one ICP on
     the full clouds). `store`: where reference features persist (injected; see `skeleton.py`).
+    `gravity`: off | auto | on, 6-DoF or 4-DoF when both up axes are known (`skeleton.py`).
     """
 
     name = "fpfh"
@@ -35,9 +36,9 @@ class FPFHRegistrar(CorrespondenceRegistrar):
                  edge_length_threshold: float = 0.9, mutual_filter: bool = False,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30,
                  min_points: int = 20, cache: bool = True, store=None,
-                 icp_mode: str = "coarse_to_fine"):
+                 icp_mode: str = "coarse_to_fine", gravity: str = "off"):
         self._init_shared(voxel_size, ransac_distance_factor, ransac_max_iteration, ransac_confidence,
-                          edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store)
+                          edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store, gravity)
         self.normal_radius_factor = normal_radius_factor
         self.feature_radius_factor = feature_radius_factor
         self.max_nn_normal = max_nn_normal
@@ -130,8 +131,8 @@ class FPFHRegistrar(CorrespondenceRegistrar):
         pairs = prepared.correspondences(np.asarray(obs_fpfh.data).T, mutual=self.mutual_filter)
         return Correspondences(np.asarray(obs_pcd.points), prepared, pairs, self.ransac_max_iteration)
 
-    def _icp(self, reference, observed, T_ref_obs):
+    def _icp(self, reference, observed, T_ref_obs, up=None):
         if self.icp_mode == "full":   # one ICP on the full-resolution clouds (the naive recipe)
             return refine_icp(reference, observed, T_ref_obs, self.voxel_size, 0.0, self.icp_max_iteration,
-                              stages=[(0.0, self.ransac_distance_factor * self.voxel_size)])
-        return super()._icp(reference, observed, T_ref_obs)
+                              stages=[(0.0, self.ransac_distance_factor * self.voxel_size)], up=up)
+        return super()._icp(reference, observed, T_ref_obs, up=up)

@@ -50,12 +50,14 @@ def reference_cloud(points: np.ndarray, voxel: float, normals_radius: float, sto
 
 def refine_icp(reference: np.ndarray, observed: np.ndarray, init: np.ndarray, voxel_size: float,
                fine_voxel: float, max_iteration: int = 30, reference_cache: dict | None = None,
-               stages: list[tuple[float, float]] | None = None, store=None):
+               stages: list[tuple[float, float]] | None = None, store=None, up=None):
     """Align `observed` onto `reference` from `init` (T_ref_obs); returns (T_ref_obs, o3d result).
 
     `reference_cache`: a dict keeping the reference's downsampled clouds between calls;
     `store`: where they persist (`cache.DiskCache`). `stages`: explicit (voxel, max distance)
-    pairs instead of the coarse-to-fine schedule; voxel 0 means the full-resolution cloud."""
+    pairs instead of the coarse-to-fine schedule; voxel 0 means the full-resolution cloud.
+    `up` (the reference's up axis; `init` must map the observation's up onto it): the upright
+    ICP, yaw about `up` and translation only."""
     from scipy.spatial import cKDTree
 
     from ..geometry import point_to_plane_icp
@@ -75,6 +77,6 @@ def refine_icp(reference: np.ndarray, observed: np.ndarray, init: np.ndarray, vo
         obs = np.asarray(make_cloud(observed, vox).points) if vox > 0 else np.asarray(observed, dtype=np.float64)
         if len(obs) < 3 or len(ref_pts) < 3:
             continue
-        result = point_to_plane_icp(obs, ref_pts, ref_nrm, T, dist, max_iteration, tree=tree)
+        result = point_to_plane_icp(obs, ref_pts, ref_nrm, T, dist, max_iteration, tree=tree, up=up)
         T = result.transformation
     return T, result

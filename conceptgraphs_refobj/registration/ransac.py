@@ -108,19 +108,41 @@ class Target:
         return corr
 
 
+def _prepare(source, target, corr, distance):
+    if not isinstance(target, Target) or abs(target.distance - distance) > 1e-12:
+        target = Target(np.asarray(target.points if isinstance(target, Target) else target), distance)
+    return (np.asarray(source, dtype=np.float64), target,
+            np.asarray(corr, dtype=np.int64).reshape(-1, 2))
+
+
 def ransac(source: np.ndarray, target, corr: np.ndarray, distance: float, seed: int,
            max_iteration: int = 30000, confidence: float = 0.999, edge_similarity: float = 0.9,
            batch: int = 4000, rescore: int = 10) -> RansacResult:
     """Best rigid T_target_source from correspondences `corr` (n, 2: source index, target index).
 
     `target`: points, or a `Target` prepared at this `distance` (reused across attempts)."""
-    if not isinstance(target, Target) or abs(target.distance - distance) > 1e-12:
-        target = Target(np.asarray(target.points if isinstance(target, Target) else target), distance)
-    src = np.asarray(source, dtype=np.float64)
+    src, target, corr = _prepare(source, target, corr, distance)
+
+    def propose(ps, pt):
+        """Triplets whose edge lengths agree, by Kabsch: (T, kept rows)."""
+        es = np.linalg.norm(ps[:, [0, 1, 2]] - ps[:, [1, 2, 0]], axis=2)
+        et = np.linalg.norm(pt[:, [0, 1, 2]] - pt[:, [1, 2, 0]], axis=2)
+        lo, hi = np.minimum(es, et), np.maximum(es, et)
+        ok = np.all(lo >= edge_similarity * hi, axis=1) & np.all(hi > 1e-9, axis=1)
+        sel = np.flatnonzero(ok)
+        return (kabsch(ps[sel], pt[sel]) if len(sel) else None), sel
+
+    return _search(src, target, corr, distance, seed, 3, propose, max_iteration, confidence, batch, rescore)
+
+
+def _search(src: np.ndarray, target: Target, corr: np.ndarray, distance: float, seed: int, k: int, propose,
+            max_iteration: int, confidence: float, batch: int, rescore: int) -> RansacResult:
+    """The sampling loop shared by the 6-DoF (`ransac`, triplets) and the 4-DoF
+    (`gravity.ransac_upright`, pairs) solvers: `k` correspondences per sample;
+    `propose(ps, pt)` turns a batch of samples (b, k, 3) into hypotheses (T, rows kept)."""
     tgt = target.points
-    corr = np.asarray(corr, dtype=np.int64).reshape(-1, 2)
     n = len(corr)
-    if n < 3 or not len(src) or not len(tgt):
+    if n < k or not len(src) or not len(tgt):
         return RansacResult(np.eye(4), 0.0, float("inf"), 0, 0)
     rng = np.random.default_rng(int(seed))
     cs, ct = src[corr[:, 0]], tgt[corr[:, 1]]
@@ -130,18 +152,13 @@ def ransac(source: np.ndarray, target, corr: np.ndarray, distance: float, seed: 
     log_miss = np.log(max(1e-12, 1.0 - confidence))
     while done < min(needed, max_iteration):
         b = int(min(batch, max_iteration - done))
-        idx = rng.integers(0, n, size=(b, 3))
+        idx = rng.integers(0, n, size=(b, k))
         ps, pt = cs[idx], ct[idx]
-        es = np.linalg.norm(ps[:, [0, 1, 2]] - ps[:, [1, 2, 0]], axis=2)
-        et = np.linalg.norm(pt[:, [0, 1, 2]] - pt[:, [1, 2, 0]], axis=2)
-        lo, hi = np.minimum(es, et), np.maximum(es, et)
-        ok = np.all(lo >= edge_similarity * hi, axis=1) & np.all(hi > 1e-9, axis=1)
         first = done
         done += b
-        if not ok.any():
+        T, sel = propose(ps, pt)
+        if not len(sel):
             continue
-        sel = np.flatnonzero(ok)
-        T = kabsch(ps[sel], pt[sel])
         moved = np.einsum("bij,bkj->bki", T[:, :3, :3], ps[sel]) + T[:, None, :3, 3]
         close = np.all(np.linalg.norm(moved - pt[sel], axis=2) <= distance, axis=1)
         if not close.any():
@@ -160,7 +177,7 @@ def ransac(source: np.ndarray, target, corr: np.ndarray, distance: float, seed: 
         Tb = best[0][2]
         w = float((np.linalg.norm(cs @ Tb[:3, :3].T + Tb[:3, 3] - ct, axis=1) <= distance).mean())
         if w > 0:
-            p = w ** 3
+            p = w ** k
             needed = int(np.ceil(log_miss / np.log(1.0 - p))) if p < 1.0 else 0
     if not best:
         return RansacResult(np.eye(4), 0.0, float("inf"), 0, done)

@@ -11,6 +11,13 @@ point has a true counterpart on a complete model, while most of the model has no
 partial observation); the result is inverted, so `register(reference, observed)` returns
 `T_map_ref` like every registrar. Arguments are always reference first.
 
+Gravity (`gravity`: off | auto | on): with the map's up (`up_map`, from its floor) and the
+reference's up (`up_ref`, declared in refs.yaml) both known, `auto` registers with 4 degrees of
+freedom: the 2-point RANSAC of `gravity.py` and an upright ICP (`geometry.point_to_plane_icp`
+with `up`: yaw and translation only), so the placed model's up is exactly the map's; a pose
+given as `init` is first stood upright. `auto` without both axes, and `off` always, is the
+6-DoF path. `on` refuses a pair without both axes (ValueError naming the missing one).
+
 Storage: a registrar never opens a file. Its reference preprocessing may be kept in a
 `store` (`cache.DiskCache`, or anything with `get`/`put`) that the caller injects
 (`config.build_registrars` makes one from `cache_dir`); without one it is kept in memory only.
@@ -19,14 +26,27 @@ Storage: a registrar never opens a file. Its reference preprocessing may be kept
 from __future__ import annotations
 
 import time
+from functools import partial
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import points_digest
+from ..geometry import points_digest, unit_vector
 from .base import RegistrationResult
+from .gravity import make_upright, ransac_upright
 from .icp import refine_icp
 from .ransac import ransac as run_ransac
+
+GRAVITY_MODES = ("off", "auto", "on")
+
+
+def gravity_mode(value) -> str:
+    """A `gravity` setting as one of `GRAVITY_MODES` (YAML reads a bare off / on as a boolean)."""
+    if isinstance(value, bool):
+        value = "on" if value else "off"
+    if value not in GRAVITY_MODES:
+        raise ValueError(f"gravity must be one of {', '.join(GRAVITY_MODES)}, got {value!r}")
+    return value
 
 
 @dataclass
@@ -47,7 +67,8 @@ class CorrespondenceRegistrar:
     name = ""
 
     def _init_shared(self, voxel_size, ransac_distance_factor, ransac_max_iteration, ransac_confidence,
-                     edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store) -> None:
+                     edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store,
+                     gravity="off") -> None:
         if isinstance(voxel_size, (list, tuple)):
             raise TypeError(f"{type(self).__name__} takes one voxel_size; build one registrar per voxel size")
         if voxel_size <= 0:
@@ -63,6 +84,7 @@ class CorrespondenceRegistrar:
         self.icp_max_iteration = int(icp_max_iteration)
         self.min_points = int(min_points)
         self.store = store
+        self.gravity = gravity_mode(gravity)
         self._cache: dict[str, dict] = {}
 
     def with_voxel_size(self, voxel_size: float):
@@ -88,10 +110,25 @@ class CorrespondenceRegistrar:
         """This reference's in-memory cache entry (None: nothing is cached)."""
         return self._cache.setdefault(points_digest(reference), {})
 
-    def _icp(self, reference: np.ndarray, observed: np.ndarray, T_ref_obs: np.ndarray):
-        """Coarse-to-fine ICP of the observation onto the reference: (T_ref_obs, o3d result)."""
+    def _icp(self, reference: np.ndarray, observed: np.ndarray, T_ref_obs: np.ndarray, up=None):
+        """Coarse-to-fine ICP of the observation onto the reference: (T_ref_obs, ICP result);
+        `up` (the reference's up axis): the upright ICP (yaw and translation only)."""
         return refine_icp(reference, observed, T_ref_obs, self.voxel_size, self.icp_fine_voxel,
-                          self.icp_max_iteration, reference_cache=self._entry(reference), store=self.store)
+                          self.icp_max_iteration, reference_cache=self._entry(reference), store=self.store, up=up)
+
+    def axes(self, up_map=None, up_ref=None) -> tuple[np.ndarray, np.ndarray] | None:
+        """(map up, reference up) as unit vectors when this registration is 4-DoF, else None."""
+        if self.gravity == "off":
+            return None
+        missing = [what for what, v in (("up_map (the map's up axis: the map has no floor)", up_map),
+                                        ("up_ref (the reference's up axis: declare `up` in refs.yaml)", up_ref))
+                   if v is None]
+        if missing:
+            if self.gravity == "on":
+                raise ValueError(f"{type(self).__name__} with gravity 'on' registers with 4 degrees of freedom "
+                                 f"and needs both up axes: {' and '.join(missing)} missing")
+            return None
+        return unit_vector(up_map, "up_map"), unit_vector(up_ref, "up_ref")
 
     # -- the shared flow --------------------------------------------------------------
     def failure(self, reason: str, t0: float) -> RegistrationResult:
@@ -102,24 +139,30 @@ class CorrespondenceRegistrar:
         return f"fewer than {self.min_points} points at voxel {self.voxel_size:g} m"
 
     def register(self, reference: np.ndarray, observed: np.ndarray, *, init: np.ndarray | None = None,
-                 seed: int = 0) -> RegistrationResult:
+                 seed: int = 0, up_map=None, up_ref=None) -> RegistrationResult:
         """Align `reference` to `observed`; `.transformation` is T_map_ref. With `init`
-        (a T_map_ref guess) only the ICP tail runs."""
+        (a T_map_ref guess) only the ICP tail runs. `up_map` / `up_ref`: the map's and the
+        reference's up axes, when known (4-DoF with `gravity` auto or on; see the module)."""
         t0 = time.perf_counter()
+        axes = self.axes(up_map, up_ref)
         if init is None:
             found = self._correspondences(reference, observed, seed)
             if isinstance(found, str):
                 return self.failure(found, t0)
-            ransac = run_ransac(found.observed, found.reference, found.pairs,
-                                self.ransac_distance_factor * self.voxel_size, seed,
-                                max_iteration=found.max_iteration, confidence=self.ransac_confidence,
-                                edge_similarity=self.edge_length_threshold)
+            solve = run_ransac if axes is None else partial(ransac_upright, up_source=axes[0], up_target=axes[1])
+            ransac = solve(found.observed, found.reference, found.pairs, self.ransac_distance_factor * self.voxel_size,
+                           seed, max_iteration=found.max_iteration, confidence=self.ransac_confidence,
+                           edge_similarity=self.edge_length_threshold)
             T_ref_obs = np.asarray(ransac.transformation)
             info = {"ransac_fitness": float(ransac.fitness), **found.info}
         else:
             T_ref_obs = np.linalg.inv(np.asarray(init, dtype=np.float64))
+            if axes is not None:          # stood upright about the observation's centre
+                T_ref_obs = make_upright(T_ref_obs, axes[0], axes[1], about=np.asarray(observed).mean(axis=0))
             info = {"ransac_fitness": float("nan")}
-        T_ref_obs, icp = self._icp(reference, observed, T_ref_obs)
+        if axes is not None:
+            info["dof"] = 4
+        T_ref_obs, icp = self._icp(reference, observed, T_ref_obs, up=None if axes is None else axes[1])
         fitness = float(icp.fitness) if icp is not None else 0.0
         rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
         # the ICP is deterministic (geometry.point_to_plane_icp); rounding to 1e-10 keeps the

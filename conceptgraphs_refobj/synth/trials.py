@@ -29,14 +29,17 @@ class Trial:
 
 def make_trial(kind: str, seed: int, keep_fraction: float = 0.5, noise: float = 0.005,
                map_voxel: float = 0.01, reference_points: int = 20000, variant: dict | None = None,
-               observed_kind: str | None = None, observed_variant: dict | None = None) -> Trial:
-    """A trial; `observed_kind/variant` make the observation a *different* model (a distractor)."""
+               observed_kind: str | None = None, observed_variant: dict | None = None,
+               upright: bool = False) -> Trial:
+    """A trial; `observed_kind/variant` make the observation a *different* model (a distractor).
+    `upright`: the object stands in the map as furniture does (model z onto map z, a random yaw)
+    instead of a uniformly random rotation, so both up axes are known: +z."""
     rng = np.random.default_rng(10_000 + seed)
     ref_mesh = shapes.build(kind, **(variant or {}))
     obs_mesh = shapes.build(observed_kind or kind, **(observed_variant if observed_variant is not None else (variant or {})))
     reference, _ = sample_mesh(ref_mesh, reference_points, seed=2 * seed + 1, with_color=False)
     full, _ = sample_mesh(obs_mesh, 2 * reference_points, seed=2 * seed + 2, with_color=False)
-    R = random_rotation(rng)
+    R = yaw_rotation(rng.uniform(0.0, 2.0 * np.pi)) if upright else random_rotation(rng)
     T = rigid(R, rng.uniform(-3.0, 3.0, 3))
     # seen from a random azimuth, 20-50 degrees above the horizon (model z is up)
     az, el = rng.uniform(0, 2 * np.pi), rng.uniform(np.radians(20), np.radians(50))
@@ -45,6 +48,11 @@ def make_trial(kind: str, seed: int, keep_fraction: float = 0.5, noise: float = 
     observed, _ = observe_partial(world, None, rng, keep_fraction=keep_fraction, noise=noise,
                                   voxel=map_voxel, direction=R @ view)
     return Trial(kind, seed, reference, observed, T, world)
+
+
+def yaw_rotation(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def pose_error(T_est: np.ndarray, T_true: np.ndarray, reference: np.ndarray) -> tuple[float, float]:

@@ -16,3 +16,5 @@ min_points: 20
 icp_mode: coarse_to_fine      # or full: one ICP on full-resolution clouds (the naive recipe)
 cache: true                   # reuse reference features across pairs and retries (false: recompute every attempt)
 cache_dir: null               # null: the stage's cache_dir (reference features kept on disk there)
+gravity: "off"                # off: 6-DoF | auto: 4-DoF (yaw + translation) when the map has a floor and the
+                              # reference declares `up` | on: 4-DoF, refuse a pair without both up axes

@@ -25,3 +25,5 @@ icp_max_iteration: 30
 min_points: 20
 device: cpu
 threads: 1                    # torch threads for the forward pass (restored after); null: torch default
+gravity: "off"                # off: 6-DoF | auto: 4-DoF (yaw + translation) when the map has a floor and the
+                              # reference declares `up` | on: 4-DoF, refuse a pair without both up axes

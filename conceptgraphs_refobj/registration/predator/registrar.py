@@ -62,6 +62,8 @@ class PredatorRegistrar(CorrespondenceRegistrar):
         are, after scaling) or "auto" (skipped when it would keep >= 90 % of the points).
     neighbor_limits: per-level neighbour limits; None = the model's (ours) or calibrated on the
         pair the official way (official).
+    gravity: off | auto | on: 6-DoF, or 4-DoF (2-point RANSAC on the network's matches, upright
+        ICP) when the map's and the reference's up axes are both known (`skeleton.py`).
     """
 
     name = "predator"
@@ -72,7 +74,7 @@ class PredatorRegistrar(CorrespondenceRegistrar):
                  ransac_confidence: float | None = None, edge_length_threshold: float | None = None,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30, min_points: int = 20,
                  device: str = "cpu", threads: int | None = 1, network=None, recipe: str = "auto",
-                 subsample=None, neighbor_limits=None, store=None):
+                 subsample=None, neighbor_limits=None, store=None, gravity: str = "off"):
         if recipe not in RECIPES:
             raise ValueError(f"recipe must be one of {', '.join(RECIPES)}, got '{recipe}'")
         if recipe == "auto":
@@ -89,7 +91,8 @@ class PredatorRegistrar(CorrespondenceRegistrar):
         self.subsample = v["subsample"]
         self.neighbor_limits = None if v["neighbor_limits"] is None else tuple(int(x) for x in v["neighbor_limits"])
         self._init_shared(voxel_size, v["ransac_distance_factor"], v["ransac_max_iteration"], v["ransac_confidence"],
-                          v["edge_length_threshold"], icp_fine_voxel, icp_max_iteration, min_points, store)
+                          v["edge_length_threshold"], icp_fine_voxel, icp_max_iteration, min_points, store,
+                          gravity)
         self.weights = Path(weights).expanduser() if weights else SHIPPED_WEIGHTS
         if network is None and not self.weights.is_file():
             from .checkpoint import CheckpointError
