@@ -54,6 +54,8 @@ def test_upright_ransac_and_a_gravity_on_registrar_refuse_without_an_up_axis():
         reg.register(trial.reference, trial.observed, up_ref=Z)
     with pytest.raises(ValueError, match="gravity must be one of"):
         FPFHRegistrar(gravity="sometimes")
+    with pytest.raises(ValueError, match="gravity_max_tilt"):
+        FPFHRegistrar(gravity="auto", gravity_max_tilt=-1)
     # auto without the reference's up: the 6-DoF path, as with gravity off
     auto = FPFHRegistrar(voxel_size=0.04, gravity="auto").register(trial.reference, trial.observed, up_map=Z)
     off = FPFHRegistrar(voxel_size=0.04).register(trial.reference, trial.observed, up_map=Z, up_ref=Z)
@@ -92,15 +94,20 @@ def test_tilted_reference_with_declared_up_is_registered_upright():
     reference = trial.reference @ R_file.T                     # the model as its file holds it
     up_ref = R_file @ Z
     T_true = trial.T_map_ref @ rigid(R_file.T, np.zeros(3))
-    res = FPFHRegistrar(voxel_size=0.04, gravity="auto").register(reference, trial.observed, seed=0,
-                                                                  up_map=Z, up_ref=up_ref)
-    assert res.info.get("dof") == 4
+    strict = FPFHRegistrar(voxel_size=0.04, gravity="auto", gravity_max_tilt=0.0)   # no final free ICP
+    res = strict.register(reference, trial.observed, seed=0, up_map=Z, up_ref=up_ref)
+    assert res.info.get("dof") == 4 and "free_icp_tilt" not in res.info
     T = res.transformation
     assert np.allclose(T[:3, :3] @ up_ref, Z, atol=1e-8)          # upright (the poses are rounded to 1e-10)
     rot, trans = pose_error(T, T_true, reference)
     assert rot < 2.0 and trans < 0.02, (rot, trans)
+    # by default a final free ICP is kept within 5 degrees of upright
+    free = FPFHRegistrar(voxel_size=0.04, gravity="auto").register(reference, trial.observed, seed=0,
+                                                                   up_map=Z, up_ref=up_ref)
+    tilt = np.degrees(np.arccos(np.clip((free.transformation[:3, :3] @ up_ref) @ Z, -1, 1)))
+    assert free.info["free_icp_tilt"] <= 5.0 and tilt <= 5.0 + 1e-6
+    assert max(pose_error(free.transformation, T_true, reference)[0] - 2.0, 0) == 0
     # an `init` is stood upright before the (upright) ICP
     start = trial.T_map_ref @ rigid(_tilt(8.0), np.zeros(3)) @ rigid(R_file.T, np.zeros(3))
-    fixed = FPFHRegistrar(voxel_size=0.04, gravity="auto").register(reference, trial.observed, init=start,
-                                                                    up_map=Z, up_ref=up_ref).transformation
+    fixed = strict.register(reference, trial.observed, init=start, up_map=Z, up_ref=up_ref).transformation
     assert np.allclose(fixed[:3, :3] @ up_ref, Z, atol=1e-8)

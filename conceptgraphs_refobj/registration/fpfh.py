@@ -24,7 +24,8 @@ class FPFHRegistrar(CorrespondenceRegistrar):
     RANSAC inlier distance `ransac_distance_factor * voxel`. `cache: false` and
     `icp_mode: full` give the naive recipe (features recomputed on every attempt, one ICP on
     the full clouds). `store`: where reference features persist (injected; see `skeleton.py`).
-    `gravity`: off | auto | on, 6-DoF or 4-DoF when both up axes are known (`skeleton.py`).
+    `gravity`: off | auto | on, 6-DoF or 4-DoF when both up axes are known, and
+    `gravity_max_tilt`: the final free ICP's tilt bound (`skeleton.py`).
     """
 
     name = "fpfh"
@@ -36,9 +37,10 @@ class FPFHRegistrar(CorrespondenceRegistrar):
                  edge_length_threshold: float = 0.9, mutual_filter: bool = False,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30,
                  min_points: int = 20, cache: bool = True, store=None,
-                 icp_mode: str = "coarse_to_fine", gravity: str = "off"):
+                 icp_mode: str = "coarse_to_fine", gravity: str = "off", gravity_max_tilt: float = 5.0):
         self._init_shared(voxel_size, ransac_distance_factor, ransac_max_iteration, ransac_confidence,
-                          edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store, gravity)
+                          edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store, gravity,
+                          gravity_max_tilt)
         self.normal_radius_factor = normal_radius_factor
         self.feature_radius_factor = feature_radius_factor
         self.max_nn_normal = max_nn_normal

@@ -15,8 +15,11 @@ Gravity (`gravity`: off | auto | on): with the map's up (`up_map`, from its floo
 reference's up (`up_ref`, declared in refs.yaml) both known, `auto` registers with 4 degrees of
 freedom: the 2-point RANSAC of `gravity.py` and an upright ICP (`geometry.point_to_plane_icp`
 with `up`: yaw and translation only), so the placed model's up is exactly the map's; a pose
-given as `init` is first stood upright. `auto` without both axes, and `off` always, is the
-6-DoF path. `on` refuses a pair without both axes (ValueError naming the missing one).
+given as `init` is first stood upright. Then a final free (6-DoF) ICP from the upright pose is
+kept when it leaves the model within `gravity_max_tilt` degrees of upright (0: never; the pose
+stays exactly upright): two scans' verticals, and a fitted floor, differ by a degree or two, and
+the free ICP takes up that difference once the 4-DoF search has found the placement. `auto`
+without both axes, and `off` always, is the 6-DoF path. `on` refuses a pair without both axes (ValueError naming the missing one).
 
 Storage: a registrar never opens a file. Its reference preprocessing may be kept in a
 `store` (`cache.DiskCache`, or anything with `get`/`put`) that the caller injects
@@ -68,7 +71,7 @@ class CorrespondenceRegistrar:
 
     def _init_shared(self, voxel_size, ransac_distance_factor, ransac_max_iteration, ransac_confidence,
                      edge_length_threshold, icp_fine_voxel, icp_max_iteration, min_points, store,
-                     gravity="off") -> None:
+                     gravity="off", gravity_max_tilt=5.0) -> None:
         if isinstance(voxel_size, (list, tuple)):
             raise TypeError(f"{type(self).__name__} takes one voxel_size; build one registrar per voxel size")
         if voxel_size <= 0:
@@ -85,6 +88,9 @@ class CorrespondenceRegistrar:
         self.min_points = int(min_points)
         self.store = store
         self.gravity = gravity_mode(gravity)
+        if not 0 <= gravity_max_tilt < 90:
+            raise ValueError(f"gravity_max_tilt must be in [0, 90) degrees, got {gravity_max_tilt}")
+        self.gravity_max_tilt = float(gravity_max_tilt)
         self._cache: dict[str, dict] = {}
 
     def with_voxel_size(self, voxel_size: float):
@@ -160,9 +166,16 @@ class CorrespondenceRegistrar:
             if axes is not None:          # stood upright about the observation's centre
                 T_ref_obs = make_upright(T_ref_obs, axes[0], axes[1], about=np.asarray(observed).mean(axis=0))
             info = {"ransac_fitness": float("nan")}
+        T_ref_obs, icp = self._icp(reference, observed, T_ref_obs, up=None if axes is None else axes[1])
         if axes is not None:
             info["dof"] = 4
-        T_ref_obs, icp = self._icp(reference, observed, T_ref_obs, up=None if axes is None else axes[1])
+            if self.gravity_max_tilt > 0 and icp is not None:
+                T_free, free = self._icp(reference, observed, T_ref_obs)
+                # the tilt between the observation's up carried into the model frame and the model's up
+                tilt = float(np.degrees(np.arccos(np.clip((T_free[:3, :3] @ axes[0]) @ axes[1], -1.0, 1.0))))
+                info["free_icp_tilt"] = round(tilt, 3)
+                if free is not None and tilt <= self.gravity_max_tilt:
+                    T_ref_obs, icp = T_free, free
         fitness = float(icp.fitness) if icp is not None else 0.0
         rmse = float(icp.inlier_rmse) if icp is not None else float("inf")
         # the ICP is deterministic (geometry.point_to_plane_icp); rounding to 1e-10 keeps the

@@ -18,3 +18,4 @@ cache: true                   # reuse reference features across pairs and retrie
 cache_dir: null               # null: the stage's cache_dir (reference features kept on disk there)
 gravity: "off"                # off: 6-DoF | auto: 4-DoF (yaw + translation) when the map has a floor and the
                               # reference declares `up` | on: 4-DoF, refuse a pair without both up axes
+gravity_max_tilt: 5.0         # 4-DoF: a final free ICP is kept when it stays this close to upright (deg; 0: never)

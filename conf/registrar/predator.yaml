@@ -27,3 +27,4 @@ device: cpu
 threads: 1                    # torch threads for the forward pass (restored after); null: torch default
 gravity: "off"                # off: 6-DoF | auto: 4-DoF (yaw + translation) when the map has a floor and the
                               # reference declares `up` | on: 4-DoF, refuse a pair without both up axes
+gravity_max_tilt: 5.0         # 4-DoF: a final free ICP is kept when it stays this close to upright (deg; 0: never)

@@ -63,7 +63,8 @@ class PredatorRegistrar(CorrespondenceRegistrar):
     neighbor_limits: per-level neighbour limits; None = the model's (ours) or calibrated on the
         pair the official way (official).
     gravity: off | auto | on: 6-DoF, or 4-DoF (2-point RANSAC on the network's matches, upright
-        ICP) when the map's and the reference's up axes are both known (`skeleton.py`).
+        ICP) when the map's and the reference's up axes are both known (`skeleton.py`);
+    gravity_max_tilt: a final free ICP is kept when it stays within this many degrees of upright.
     """
 
     name = "predator"
@@ -74,7 +75,8 @@ class PredatorRegistrar(CorrespondenceRegistrar):
                  ransac_confidence: float | None = None, edge_length_threshold: float | None = None,
                  icp_fine_voxel: float = 0.01, icp_max_iteration: int = 30, min_points: int = 20,
                  device: str = "cpu", threads: int | None = 1, network=None, recipe: str = "auto",
-                 subsample=None, neighbor_limits=None, store=None, gravity: str = "off"):
+                 subsample=None, neighbor_limits=None, store=None, gravity: str = "off",
+                 gravity_max_tilt: float = 5.0):
         if recipe not in RECIPES:
             raise ValueError(f"recipe must be one of {', '.join(RECIPES)}, got '{recipe}'")
         if recipe == "auto":
@@ -92,7 +94,7 @@ class PredatorRegistrar(CorrespondenceRegistrar):
         self.neighbor_limits = None if v["neighbor_limits"] is None else tuple(int(x) for x in v["neighbor_limits"])
         self._init_shared(voxel_size, v["ransac_distance_factor"], v["ransac_max_iteration"], v["ransac_confidence"],
                           v["edge_length_threshold"], icp_fine_voxel, icp_max_iteration, min_points, store,
-                          gravity)
+                          gravity, gravity_max_tilt)
         self.weights = Path(weights).expanduser() if weights else SHIPPED_WEIGHTS
         if network is None and not self.weights.is_file():
             from .checkpoint import CheckpointError
