@@ -1,6 +1,6 @@
 """Pose accuracy, acceptance and cost of registration strategies, side by side in one run.
 
-    python bench/pose_accuracy.py [--seeds 8] [--strategies default,paper]
+    python bench/pose_accuracy.py [--seeds 8] [--strategies default,paper] [--upright] [overrides ...]
 
 For each strategy (composed from conf/ with real Hydra), every trial of
 `synth.trials` (reference and an independent half view with 5 mm noise, random
@@ -10,6 +10,12 @@ adaptive rules: plausible and not ambiguous). The distractor set measures false 
 the reference's own instance and a look-alike chair (arms, lower back, higher seat) seen
 side by side in one map, the exact reference given, geometry-only matching; the look-alike
 must stay free. Times are per candidate pair on this machine (median); peak RSS for the process.
+
+`--upright`: the trials stand as furniture does (a random yaw about z instead of a uniformly
+random rotation; `make_trial(upright=True)`), and both up axes are known (+z: the model's
+up, and the map's, as a floor would give it), so the judge knows the vertical and a registrar
+with `registrar.gravity=auto` registers with 4 degrees of freedom; compare with and without
+that override. The distractor maps have no floor: their references have no up (6-DoF either way).
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ from conceptgraphs_refobj.synth.trials import ASYMMETRIC, distractor_scene, make
 
 LOOKALIKE = dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5)
 EXTRA: list[str] = []
+UPRIGHT = {"on": False}
+Z = (0.0, 0.0, 1.0)
 
 
 def compose(strategy: str):
@@ -48,9 +56,10 @@ def evaluate(strategy: str, seeds: int) -> dict:
     n = 0
     for kind in ASYMMETRIC:
         for s in range(seeds):
-            trial = make_trial(kind, s)
+            up = Z if UPRIGHT["on"] else None
+            trial = make_trial(kind, s, upright=UPRIGHT["on"])
             t0 = time.perf_counter()
-            judge = verifier.judge(scorer, trial.reference, trial.observed)
+            judge = verifier.judge(scorer, trial.reference, trial.observed, up=up, map_up=up)
             out = strat.run(regs, trial.reference, trial.observed, judge, 0, (0, s))
             times.append(time.perf_counter() - t0)
             rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
@@ -77,14 +86,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--strategies", default="default,paper")
+    ap.add_argument("--upright", action="store_true", help="upright trials, both up axes known (+z)")
     ap.add_argument("overrides", nargs="*", help="stage overrides applied to every strategy, e.g. strategy.stop_quality=0.95")
     args = ap.parse_args()
     EXTRA.extend(args.overrides)
+    UPRIGHT["on"] = args.upright
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     rows = [evaluate(s, args.seeds) for s in args.strategies.split(",")]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"cores: {os.cpu_count()}  shapes: {', '.join(ASYMMETRIC)}  seeds: {args.seeds}  "
-          f"peak RSS: {peak_mb:.0f} MB")
+          f"peak RSS: {peak_mb:.0f} MB  trials: {'upright, up known' if args.upright else 'any rotation'}  "
+          f"overrides: {' '.join(args.overrides) or '-'}")
     head = f"{'strategy':10s} {'trials':>6s} {'<2deg/2cm':>10s} {'accepted':>9s} {'wrong acc.':>10s} " \
            f"{'distractor placed':>18s} {'attempts':>9s} {'median s/pair':>14s} {'time ratio':>11s}"
     print(head)

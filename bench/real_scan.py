@@ -1,7 +1,7 @@
 """The stage on a real scan with known truth: ScanNet scene0470_00 with Scan2CAD's CAD models.
 
     python bench/real_scan.py [--data ../shared/data/scan2cad_scene0470_00] [--seeds 0,1,2]
-                              [--kinds approximate,exact] [overrides ...]
+                              [--kinds approximate,exact] [--declare-up] [overrides ...]
 
 Two data kinds from the one real scan:
 * `approximate`: the shared case as it is, the 7 Scan2CAD CAD models as references (category
@@ -9,6 +9,11 @@ Two data kinds from the one real scan:
 * `exact`: references cut from the scan itself (`eval.scan2cad.exact_variant`: each annotated
   object's real points, resampled, moved to a frame of its own, labelled as a user would
   type it: "dining chair", "waste bin"), the map keeping one partial segment per object.
+
+`--declare-up`: every reference declares its `up` axis (the CAD models: +y, ShapeNet's up; the
+exact references: the scan's +z in their own frame), as a user may in refs.yaml; then the
+verifier's tilt check and upright alternates apply, and a registrar with `gravity: auto`
+(`registrar.gravity=auto`) registers with 4 degrees of freedom (yaw and translation).
 
 Runs `python -m conceptgraphs_refobj.refine` as a user would (the default config, composed
 by Hydra; extra arguments are overrides, e.g. `seed=3` or `matcher.feature=none`), then
@@ -54,6 +59,26 @@ def run_case(data: Path, overrides: list[str], out: Path) -> tuple[dict, float]:
     t0 = time.perf_counter()
     rec = run(cfg)
     return rec, time.perf_counter() - t0
+
+
+def with_declared_up(data: Path, out: Path, up=(0, 1, 0)) -> Path:
+    """The case with every reference declaring `up` (a folder of links beside a new refs.yaml)."""
+    import yaml
+
+    (out / "refs").mkdir(parents=True, exist_ok=True)
+    for name in ("map.pkl.gz", "truth.json", "gt.npz"):
+        (out / name).symlink_to((data / name).resolve())
+    manifest = yaml.safe_load((data / "refs" / "refs.yaml").read_text())
+    for entry in manifest["references"]:
+        entry["up"] = list(up)
+        (out / "refs" / entry["file"]).symlink_to((data / "refs" / entry["file"]).resolve())
+    (out / "refs" / "refs.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    return out
+
+
+def attempts(rec: dict) -> int:
+    """Registration attempts of the run (every pair's, placed or not)."""
+    return sum(int(p.get("attempts", 0)) for p in rec.get("placements", []) + rec.get("rejected", []))
 
 
 def score_case(data: Path, rec: dict, refined: Path) -> dict:
@@ -104,6 +129,7 @@ def main() -> int:
     ap.add_argument("--seeds", default="0", help="comma-separated stage seeds")
     ap.add_argument("--kinds", default="approximate,exact")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--declare-up", action="store_true", help="references declare their up axis")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     if not (args.data / "truth.json").exists():
@@ -116,9 +142,10 @@ def main() -> int:
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     summary, dump = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        cases = {"approximate": args.data}
+        cases = {"approximate": with_declared_up(args.data, Path(tmp) / "approximate") if args.declare_up
+                 else args.data}
         if "exact" in args.kinds:
-            cases["exact"] = exact_variant(args.data, Path(tmp) / "exact", seed=0)
+            cases["exact"] = exact_variant(args.data, Path(tmp) / "exact", seed=0, declare_up=args.declare_up)
         for kind in args.kinds.split(","):
             for seed in [int(s) for s in args.seeds.split(",")]:
                 out = Path(tmp) / f"refined_{kind}_{seed}.pkl.gz"
@@ -126,19 +153,21 @@ def main() -> int:
                 res = score_case(cases[kind], rec, out)
                 print(f"\n== {kind} references, seed {seed} ==")
                 print_report(res, seconds)
+                res["attempts"] = attempts(rec)
                 summary.append((kind, seed, res, seconds))
                 dump.append({"kind": kind, "seed": seed, **res, "seconds": seconds})
     print("\nper reference on its own object: right placed | not placed (of which the refused pose was right /"
           " wrong / no pose) | wrong pose placed; placements on another object")
     print(f"{'kind':12s} {'seed':>4s} {'right placed':>13s} {'not placed':>11s} {'(right/wrong)':>14s} {'wrong pose':>11s} "
-          f"{'other object':>13s} {'<=20deg/20cm':>13s} {'<=10deg/10cm':>13s} {'gIoU before':>12s} {'after':>6s} {'s':>6s}")
+          f"{'other object':>13s} {'<=20deg/20cm':>13s} {'<=10deg/10cm':>13s} {'gIoU before':>12s} {'after':>6s} {'s':>6s}"
+          f" {'attempts':>8s}")
     for kind, seed, res, seconds in summary:
         c = confusion(res)
         rw = f"{c['right pose refused']}/{c['wrong pose refused']}"
         print(f"{kind:12s} {seed:4d} {c['right placed']:>10d}/{res['n']:<2d} {c['not placed']:>11d} {rw:>14s} "
               f"{c['wrong pose placed']:>11d} {c['on another object']:>13d} {res['within_20']:>10d}/{res['n']:<2d} "
               f"{res['within_10']:>10d}/{res['n']:<2d} {res['before']['giou']:12.3f} {res['after']['giou']:6.3f} "
-              f"{seconds:6.1f}")
+              f"{seconds:6.1f} {res['attempts']:8d}")
     if args.json:
         args.json.write_text(json.dumps(dump, indent=1, default=float))
     return 0

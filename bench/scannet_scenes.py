@@ -271,22 +271,24 @@ def main() -> int:
             before = metrics(folder / "map.pkl.gz", folder / "gt.npz", Path(tmp))
             after = metrics(refined, folder / "gt.npz", Path(tmp))
             print_case(name, info, res, before, after, seconds, build_s)
+            n_attempts = sum(int(p.get("attempts", 0)) for p in rec.get("placements", []) + rec.get("rejected", []))
             results.append({"case": name, "seed": seed, "key": info["key"], "edits": info["edits"],
                             **{k: v for k, v in res.items()}, "before": before, "after": after,
-                            "seconds": seconds, "build_seconds": build_s})
+                            "seconds": seconds, "build_seconds": build_s, "attempts": n_attempts})
     print(f"\nsummary (right: placed within {args.rot_tol:g} deg / {args.trans_tol * 100:g} cm on a piece of its "
           f"instance or of an identical copy; wrong: placements)")
     print(f"{'case':11s} {'seed':>4s} {'seg':9s} {'refs':>4s} {'right':>5s} {'wrong':>5s} {'(same cls)':>10s} "
           f"{'missed':>6s} {'gIoU':>13s} {'gIoU folded':>13s} {'mIoU':>13s} {'gIoU@5cm':>13s} {'folded@5cm':>13s} "
-          f"{'s':>5s}")
+          f"{'s':>5s} {'attempts':>8s}")
     ba = lambda r, k: f"{r['before'][k]:6.3f}>{r['after'][k]:6.3f}"  # noqa: E731
     for r in results:
         print(f"{r['case']:11s} {r['seed']:4d} {r['key']['segmentation']:9s} {r['n']:4d} {r['right']:5d} "
               f"{r['wrong']:5d} {r['wrong_same_class']:10d} {r['missed']:6d} {ba(r, 'giou')} {ba(r, 'giou_folded')} "
-              f"{ba(r, 'miou')} {ba(r, 'giou@5cm')} {ba(r, 'giou_folded@5cm')} {r['seconds']:5.1f}")
-    tot = {k: sum(r[k] for r in results) for k in ("n", "right", "wrong", "wrong_same_class", "missed")}
+              f"{ba(r, 'miou')} {ba(r, 'giou@5cm')} {ba(r, 'giou_folded@5cm')} {r['seconds']:5.1f} {r['attempts']:8d}")
+    tot = {k: sum(r[k] for r in results) for k in ("n", "right", "wrong", "wrong_same_class", "missed", "attempts")}
     print(f"{'total':11s} {'':4s} {'':9s} {tot['n']:4d} {tot['right']:5d} {tot['wrong']:5d} {tot['wrong_same_class']:10d} "
-          f"{tot['missed']:6d}   ({time.perf_counter() - t_all:.0f} s in all)")
+          f"{tot['missed']:6d}   attempts {tot['attempts']}, refine {sum(r['seconds'] for r in results):.0f} s "
+          f"({time.perf_counter() - t_all:.0f} s in all)")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=1, default=float))
     print(f"results: {args.json.relative_to(ROOT) if args.json.is_relative_to(ROOT) else args.json}")

@@ -78,7 +78,7 @@ def score_case(data: Path, rec: dict, refined: Path) -> dict:
 EXACT_LABELS = {"chair": "dining chair", "table": "dining table", "trash can": "waste bin"}
 
 
-def exact_variant(data: Path, out: Path, seed: int = 0, keep: float = 0.6) -> Path:
+def exact_variant(data: Path, out: Path, seed: int = 0, keep: float = 0.6, declare_up: bool = False) -> Path:
     """A second data kind from the same real scan: *exact* references cut from it.
 
     Each Scan2CAD-annotated object of the scan (its map segments joined: the scan splits some
@@ -87,7 +87,9 @@ def exact_variant(data: Path, out: Path, seed: int = 0, keep: float = 0.6) -> Pa
     user would type (`EXACT_LABELS`: "dining chair", "waste bin"). The map keeps one segment per
     object: what a short camera sweep sees of it (the points facing a camera 2.5 m away at a
     random azimuth, `keep` of them nearest to it). Writes `out/{map.pkl.gz, refs/, truth.json,
-    gt.npz}` in the layout of the approximate case, so `score_case` scores it."""
+    gt.npz}` in the layout of the approximate case, so `score_case` scores it. `declare_up`: each
+    reference declares its `up` (the scan's +z in the reference's frame: a user knows which way
+    up the object they scanned stood); the draws, and so the case, are otherwise the same."""
     import open3d as o3d
     import yaml
 
@@ -139,6 +141,8 @@ def exact_variant(data: Path, out: Path, seed: int = 0, keep: float = 0.6) -> Pa
         o3d.io.write_point_cloud(str(out / "refs" / f"{rid}.ply"), pcd)
         cat = truth[rid]["category"]
         entry = {"id": rid, "label": EXACT_LABELS.get(cat, cat), "file": f"{rid}.ply"}
+        if declare_up:
+            entry["up"] = [round(float(x), 9) for x in R @ np.array([0.0, 0.0, 1.0])]
         floor = [np.asarray(o["pcd_np"]) for o in objs if o.get("class_name") == "floor"]
         if floor and pts[:, 2].min() > np.median(np.concatenate(floor)[:, 2]) + 0.15:
             entry["supported"] = False    # the scan kept no legs (a table top): it rests on nothing seen
