@@ -52,6 +52,10 @@ class TrainConfig:
     lr_step: int = 1000
     weight_decay: float = 1e-6
     p_generic: float = 0.4         # share of pairs from the generic shapes
+    real_pairs: str = ""           # real cross-scan object pairs (`python -m conceptgraphs_refobj.training.pairs`)
+    p_real: float = 0.0            # share of iterations on a real pair (when real_pairs is given)
+    rotation: str = "any"          # poses of the pairs: any rotation, or yaw (upright, `tilt_deg` of tilt noise)
+    tilt_deg: float = 3.0
     val_every: int = 500
     val_pairs: int = 24
     save_every: int = 100
@@ -238,7 +242,7 @@ def _train(cfg: TrainConfig) -> dict:
     from ..registration.predator.model import Predator, preset
     from ..registration.predator.neighbors import build_pyramid, to_torch_batch
     from ..registration.predator.registrar import PredatorRegistrar
-    from .pairs import PairRecipe, generic_shape, make_pair
+    from .pairs import HELD_OUT_ROOMS, PairRecipe, augment_real, generic_shape, load_real_pairs, make_pair
 
     if not cfg.out:
         raise UsageError("missing out=DIR (where the checkpoints and the log go)")
@@ -256,7 +260,12 @@ def _train(cfg: TrainConfig) -> dict:
         model.train()
     else:
         model = Predator(preset(cfg.preset))
-    recipe = PairRecipe(dl=model.cfg.first_subsampling_dl, max_points=int(cfg.pair_points))
+    recipe = PairRecipe(dl=model.cfg.first_subsampling_dl, max_points=int(cfg.pair_points), rotation=cfg.rotation,
+                        tilt_deg=float(cfg.tilt_deg))
+    real = load_real_pairs(cfg.real_pairs) if cfg.real_pairs else []
+    leaked = sorted({p["room"] for p in real} & set(HELD_OUT_ROOMS))
+    if leaked:
+        raise UsageError(f"real_pairs holds pairs of the held-out rooms {', '.join(leaked)} (validation only)")
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_decay)
     start, best, elapsed = 0, -1.0, 0.0
@@ -270,7 +279,8 @@ def _train(cfg: TrainConfig) -> dict:
         print(f"resuming {last} at iteration {start}")
     trials = validation_trials(cfg.val_pairs, cfg.seed)
     log = open(out / "log.jsonl", "a")
-    meta = {"train": asdict(cfg), "library": names, "generic_kinds": "synth.shapes (all)"}
+    meta = {"train": asdict(cfg), "library": names, "generic_kinds": "synth.shapes (all)",
+            "real_rooms": sorted({p["room"] for p in real})}
 
     def save_last(it):
         checkpoint.save(last, model, meta, {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
@@ -300,8 +310,11 @@ def _train(cfg: TrainConfig) -> dict:
     for it in bar:
         t0 = time.perf_counter()
         rng = np.random.default_rng([cfg.seed, it])
-        mesh = generic_shape(rng) if (rng.random() < cfg.p_generic or not names) else library[names[rng.integers(len(names))]]
-        pair = make_pair(mesh, rng, recipe)
+        if real and rng.random() < cfg.p_real:           # (no draw without real pairs: the old stream)
+            pair = augment_real(real[int(rng.integers(len(real)))], rng, recipe)
+        else:
+            mesh = generic_shape(rng) if (rng.random() < cfg.p_generic or not names) else library[names[rng.integers(len(names))]]
+            pair = make_pair(mesh, rng, recipe)
         mc = model.cfg
         batch = to_torch_batch(build_pyramid(pair["source"], pair["target"], mc.num_layers,
                                              mc.first_subsampling_dl, mc.conv_radius, mc.neighbor_limits))
