@@ -1,6 +1,7 @@
 """PREDATOR (shipped small model) against FPFH + RANSAC + ICP on the same object-to-partial pairs.
 
     python bench/predator_vs_fpfh.py [--seeds 4] [--weights PATH] [--skip-forward]
+                                     [--new-weights PATH] [--real-only | --no-real]
 
 Pairs (`synth.trials.make_trial`): a reference sampled from the model and an
 independent partial view (a plane cut keeping `keep` of the surface, Gaussian
@@ -11,6 +12,17 @@ in its own child process so that its peak RSS (getrusage) is its own; the
 reported time is wall time per pair (including PREDATOR's network).
 Also times one forward pass of the indoor preset on 5k + 5k points (random
 weights) and of the small preset on 1k + 1k points, one torch thread.
+
+**Real low-overlap pairs** (when `../shared/data/scannet_scenes` is there): one physical object
+in two real scans of a room *held out of training* (`training.pairs.HELD_OUT_ROOMS`: scene0005,
+scene0010), each side as a short camera sweep of its own scan sees it, the true relative pose
+from the tight ICP fit of the full instances (`training.pairs.real_pairs`, seed 0, cached in
+`bench/.cache/`); the reference side moved to a frame of its own (random yaw and offset, z up,
+as the ScanNet cases' references), the map side in its scan's frame. Binned by overlap (20-40 %,
+40-60 %, > 60 %); success = rotation < 10 deg and centroid translation < 10 cm (the objects'
+symmetries are not discounted: a table turned 180 degrees counts as a failure). Registrars: FPFH
+6-DoF and 4-DoF (`gravity: on`, both up axes +z), the shipped PREDATOR 6-DoF and 4-DoF, and,
+with `--new-weights`, a newly trained model (6-DoF and 4-DoF).
 """
 
 from __future__ import annotations
@@ -23,6 +35,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -40,23 +53,114 @@ def pairs(seeds: int):
     return out
 
 
+ROOT = Path(__file__).resolve().parents[1]
+SCANS = ROOT.parent / "shared" / "data" / "scannet_scenes"
+REAL_CACHE = ROOT / "bench" / ".cache" / "real_pairs_held_out_s0.npz"
+BINS = ((0.2, 0.4, "20-40 %"), (0.4, 0.6, "40-60 %"), (0.6, 1.01, "> 60 %"))
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def registrar(method: str, weights: str | None):
+    """`fpfh`, `predator` (`weights`: None = shipped), `-4dof` suffixed: gravity on."""
+    base, _, dof = method.partition("-")
+    gravity = "on" if dof == "4dof" else "off"
+    if base in ("predator", "new"):
+        import torch
+
+        torch.set_num_threads(1)
+        from conceptgraphs_refobj.registration.predator.registrar import PredatorRegistrar
+
+        return PredatorRegistrar(voxel_size=0.025, weights=weights, gravity=gravity)
+    from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
+
+    return FPFHRegistrar(voxel_size=0.04, gravity=gravity)   # the first voxel of conf/registrar/fpfh.yaml
+
+
+def real_pairs() -> list:
+    """The held-out rooms' real pairs, the reference side posed in a frame of its own (seeded)."""
+    from conceptgraphs_refobj.geometry import rigid, transform_points
+    from conceptgraphs_refobj.training.pairs import (HELD_OUT_ROOMS, load_real_pairs, real_pairs as build,
+                                                     save_real_pairs)
+    from conceptgraphs_refobj.synth.trials import yaw_rotation
+
+    if not REAL_CACHE.exists():
+        REAL_CACHE.parent.mkdir(parents=True, exist_ok=True)
+        save_real_pairs(build(SCANS, rooms=HELD_OUT_ROOMS, seed=0), REAL_CACHE)
+    rng = np.random.default_rng(0)
+    out = []
+    for p in load_real_pairs(REAL_CACHE):
+        c = p["source"].mean(0)
+        T_ref_src = rigid(yaw_rotation(rng.uniform(0, 2 * np.pi)), rng.uniform(-0.3, 0.3, 3)) @ rigid(np.eye(3), -c)
+        out.append({"reference": transform_points(T_ref_src, p["source"]), "observed": p["target"],
+                    "T_map_ref": np.asarray(p["T"]) @ np.linalg.inv(T_ref_src), "overlap": p["overlap"],
+                    "nyu40": p["nyu40"], "room": p["room"]})
+    return out
+
+
+def real_child(method: str, weights: str | None) -> None:
+    import open3d as o3d
+
+    from conceptgraphs_refobj.synth.trials import pose_error
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    reg = registrar(method, weights)
+    rows = []
+    for k, p in enumerate(real_pairs()):
+        t0 = time.perf_counter()
+        res = reg.register(p["reference"], p["observed"], seed=k, up_map=Z, up_ref=Z)
+        dt = time.perf_counter() - t0
+        rot, trans = pose_error(res.transformation, p["T_map_ref"], p["reference"])
+        rows.append({"overlap": p["overlap"], "nyu40": p["nyu40"], "room": p["room"], "rot": rot, "trans": trans,
+                     "time": dt})
+    print(json.dumps({"rows": rows}))
+
+
+def real_table(a) -> int:
+    methods = ["fpfh", "fpfh-4dof", "predator", "predator-4dof"]
+    if a.new_weights:
+        methods += ["new", "new-4dof"]
+    results = {}
+    for method in methods:
+        cmd = [sys.executable, __file__, "--real-child", method]
+        if method.startswith("new"):
+            cmd += ["--weights", a.new_weights]
+        elif a.weights and method.startswith("predator"):
+            cmd += ["--weights", a.weights]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode:
+            print(p.stderr, file=sys.stderr)
+            return 1
+        results[method] = json.loads(p.stdout.strip().splitlines()[-1])["rows"]
+    rows = results["fpfh"]
+    rooms = sorted({r["room"] for r in rows})
+    counts = [sum(lo <= r["overlap"] < hi for r in rows) for lo, hi, _ in BINS]
+    print(f"\nreal cross-scan object pairs, rooms held out of training ({', '.join(rooms)}): {len(rows)} pairs "
+          f"({', '.join(f'{name} {n}' for (_, _, name), n in zip(BINS, counts))}); success = rot < 10 deg and "
+          f"centroid < 10 cm; s = median seconds per pair")
+    print(f"{'registrar':16s}" + "".join(f"{name:>18s}" for _, _, name in BINS) + f"{'all':>14s}{'s/pair':>8s}")
+    names = {"fpfh": "FPFH 6-DoF", "fpfh-4dof": "FPFH 4-DoF", "predator": "PREDATOR shipped",
+             "predator-4dof": "PREDATOR shp 4DoF", "new": "PREDATOR new", "new-4dof": "PREDATOR new 4DoF"}
+    for method in methods:
+        rs = results[method]
+        ok = lambda r: r["rot"] < 10 and r["trans"] < 0.10  # noqa: E731
+        cells = []
+        for lo, hi, _ in BINS:
+            sel = [r for r in rs if lo <= r["overlap"] < hi]
+            cells.append(f"{sum(map(ok, sel))}/{len(sel)}")
+        print(f"{names[method]:16s}" + "".join(f"{c:>18s}" for c in cells)
+              + f"{sum(map(ok, rs)):>10d}/{len(rs):<3d}{statistics.median(r['time'] for r in rs):8.2f}")
+    if not a.new_weights:
+        print("PREDATOR new: no model given (--new-weights PATH; the training run on these pairs has not been made)")
+    return 0
+
+
 def child(method: str, seeds: int, weights: str | None) -> None:
     import open3d as o3d
 
     from conceptgraphs_refobj.synth.trials import make_trial, pose_error
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    if method == "predator":
-        import torch
-
-        torch.set_num_threads(1)
-        from conceptgraphs_refobj.registration.predator.registrar import PredatorRegistrar
-
-        reg = PredatorRegistrar(voxel_size=0.025, weights=weights)
-    else:
-        from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
-
-        reg = FPFHRegistrar(voxel_size=0.04)   # the first voxel of conf/registrar/fpfh.yaml
+    reg = registrar(method, weights)
     rows = []
     for group, kind, seed, keep, noise in pairs(seeds):
         trial = make_trial(kind, seed, keep_fraction=keep, noise=noise)
@@ -119,11 +223,23 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--weights", default=None)
     ap.add_argument("--skip-forward", action="store_true")
+    ap.add_argument("--new-weights", default=None, help="a newly trained model, for the real pairs' table")
+    ap.add_argument("--real-only", action="store_true", help="only the real cross-scan pairs")
+    ap.add_argument("--no-real", action="store_true", help="only the synthetic pairs")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--real-child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
         child(a.child, a.seeds, a.weights)
         return 0
+    if a.real_child:
+        real_child(a.real_child, a.weights)
+        return 0
+    if a.real_only:
+        if not (SCANS / "nyu40.json").exists():
+            print(f"skipped: {SCANS} not found (the shared ScanNet scans are not part of a user's checkout)")
+            return 0
+        return real_table(a)
     results = {}
     for method in ("fpfh", "predator"):
         cmd = [sys.executable, __file__, "--child", method, "--seeds", str(a.seeds)]
@@ -152,6 +268,8 @@ def main() -> int:
     if not a.skip_forward:
         for line in forward_timing():
             print(line)
+    if not a.no_real and (SCANS / "nyu40.json").exists():
+        return real_table(a)
     return 0
 
 
