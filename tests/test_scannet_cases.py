@@ -182,36 +182,50 @@ def _strip_timing(x):
     return x
 
 
+_THREE_IN_ONE = """
+import json, sys
+from hydra import compose, initialize_config_module
+from conceptgraphs_refobj.refine import run
+args, out = json.loads(sys.argv[1]), sys.argv[2]
+records = []
+for k in range(3):
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        cfg = compose(config_name="refine_app", overrides=[*args, f"out={out}/in{k}.pkl.gz", f"hydra.run.dir={out}"])
+    records.append(run(cfg))
+json.dump(records, open(f"{out}/records.json", "w"))
+"""
+
+
 def test_a_real_case_refines_the_same_every_time(case, tmp_path):
-    """Three refine sessions in one process and two in fresh processes give the same
+    """Three refine sessions in one (fresh) process and two more fresh processes give the same
     placements and the same rejections, to the last digit (a realistic real map: pieces,
-    generic names, several candidates per reference; Open3D's parallel ICP once made this differ)."""
+    generic names, several candidates per reference; Open3D's parallel ICP once made this differ).
+    The one process is a fresh interpreter, not the test runner's: what other tests left in a
+    runner's process is not this map's configuration."""
     import os
     import subprocess
     import sys
 
-    from hydra import compose, initialize_config_module
-
     from conceptgraphs_refobj.io.mapfile import load_map
-    from conceptgraphs_refobj.refine import run
 
     out_dir, _ = case
     args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={out_dir / 'refs'}", "progress=false", "overwrite=true"]
-    records = []
-    for k in range(3):
-        with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-            cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp_path / f'in{k}.pkl.gz'}",
-                                                               f"hydra.run.dir={tmp_path}"])
-        records.append(_strip_timing(run(cfg)))
     env = {**os.environ, "PYTHONHASHSEED": "random"}
+    subprocess.run([sys.executable, "-c", _THREE_IN_ONE, json.dumps(args), str(tmp_path)], check=True, env=env,
+                   cwd=tmp_path, capture_output=True)
+    records = [_strip_timing(r) for r in json.loads((tmp_path / "records.json").read_text())]
     for k in range(2):
         out = tmp_path / f"sub{k}.pkl.gz"
         subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
                         f"hydra.run.dir={tmp_path / f'run{k}'}", "hydra.output_subdir=null"],
                        check=True, env=env, cwd=tmp_path, capture_output=True)
-        records.append(_strip_timing(load_map(out).data["refobj"]))
+        records.append(_strip_timing(json.loads(json.dumps(load_map(out).data["refobj"]))))
     first = records[0]
     assert first["placements"], "the case places nothing: the comparison would prove little"
     for k, rec in enumerate(records[1:], 1):
         for key in ("placements", "rejected"):
+            for a, b in zip(rec[key], first[key]):
+                diff = sorted(f for f in set(a) | set(b) if a.get(f) != b.get(f))
+                assert not diff, f"run {k}: {key} of {a['ref_id']} on {a['object_index']} differ in {diff}: " \
+                                 f"{[(a.get(f), b.get(f)) for f in diff if f != 'T_map_ref'][:3]}"
             assert rec[key] == first[key], f"run {k}: {key} differ"
