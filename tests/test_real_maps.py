@@ -200,3 +200,32 @@ def test_icp_is_deterministic_and_finds_the_pose():
     assert len(runs) == 1
     T = np.frombuffer(runs.pop()).reshape(4, 4)
     assert np.abs(T - T_true).max() < 1e-3
+
+
+def test_a_table_fused_with_a_chair_is_placed_and_the_chair_split_off(embedder):
+    """One segment named "table" holds a table and the chair pushed up to it, a few centimetres
+    apart (a real mask fused them): the table reference is placed on the part it explains, in its
+    true pose, and the chair's points are split off as an object of their own. (A chair that
+    *touches* the table continues the claimed part and the pair is refused: README, Limits.)"""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
+
+    rng = np.random.default_rng(3)
+    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
+    _, c_world, _ = _upright("chair", 2, (1.0 + 1.0 * np.cos(0.3), 0.5 + 1.0 * np.sin(0.3), 0.0), 0.3 + np.pi)
+    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
+    table_seen, chair_seen = _seen(t_world, view, rng, keep=0.7), _seen(c_world, view, rng, keep=0.7)
+    fused = np.concatenate([table_seen, chair_seen])
+    floor = SceneObject(1, "f", "floor", [], _floor(rng), None, None, is_background=True)
+    objs = [SceneObject(0, "a", "table", [], fused, None, None), floor]
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    report = stage.run(objs, [Reference("t", "dining table", None, t_ref)], map_voxel=0.01)
+    [p] = report.placements
+    err = placement_error(p.T_map_ref, T_t, t_ref, shape_symmetries(t_ref), 5.0, 0.05)
+    assert not err["wrong"], err
+    assert p.split is not None and p.split["new_object_points"] > 0.5 * len(chair_seen), p.split
+    rest = fused[p.rest_index]
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(chair_seen).query(rest)
+    assert np.mean(d < 0.01) > 0.9, "the split-off rest is the chair"
