@@ -59,17 +59,11 @@ def build(case: str, seed: int, data: Path) -> tuple[Path, dict]:
 
 
 def run_case(folder: Path, overrides: list[str], out: Path) -> tuple[dict, float]:
-    """The refine job on the case, composed like the command line; (refobj record, seconds)."""
-    from hydra import compose, initialize_config_module
+    """The refine job on the case, composed like the command line (`real_scan.run_case`: a case
+    folder holds `map.pkl.gz` and `refs/`); (refobj record, seconds)."""
+    from real_scan import run_case as run_folder     # bench/ is this script's folder on sys.path
 
-    from conceptgraphs_refobj.refine import run
-
-    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        cfg = compose(config_name="refine_app", overrides=[f"map={folder / 'map.pkl.gz'}", f"refs={folder / 'refs'}",
-                                                           f"out={out}", "progress=false", *overrides])
-    t0 = time.perf_counter()
-    rec = run(cfg)
-    return rec, time.perf_counter() - t0
+    return run_folder(folder, overrides, out)
 
 
 def folded(map_path: Path, gt_path: Path, out: Path) -> Path:
