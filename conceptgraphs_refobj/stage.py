@@ -449,7 +449,7 @@ class RefineStage:
             if key[0] in placed_refs and not decisions[key].reason:
                 d = decisions[key]
                 if self.verifier.mode == "adaptive":
-                    why = self._poor_copy(d, best_placed[d.ref.id], jobs[key], context)
+                    why = self._poor_copy(d, best_placed[d.ref.id])
                     if why:
                         d.reason = why
                         continue
@@ -468,11 +468,10 @@ class RefineStage:
                 d.reason = "the assignment placed this reference elsewhere or not at all"
         return accepted
 
-    def _poor_copy(self, d: Decision, placed: Decision, pair: "Pair", context) -> str:
+    def _poor_copy(self, d: Decision, placed: Decision) -> str:
         """Rule 9's copies: a second object of a placed reference is identical furniture, so it
         is explained about as well as the placement (`verify.poor_copy`), with at least half its
-        coverage, and (maps with a floor) seen across most of the model's width: a neighbour
-        of the same kind but another size or shape is not a copy."""
+        coverage: a neighbour of the same kind but another shape is not a copy."""
         v = self.verifier
         if v.poor_copy(d.quality, placed.quality):
             return (f"not a copy: leaves {1 - d.quality:.0%} unexplained, the placement of '{d.ref.id}' on object "
@@ -480,14 +479,6 @@ class RefineStage:
         need = max(v.strict_min_coverage, 0.5 * (placed.coverage or 0.0))
         if (d.coverage or 0.0) < need:
             return f"not a copy: model coverage {d.coverage:.2f} < {need:.2f} (half the placement's)"
-        if context is not None and context.up is not None and not pair.oversize:
-            from .verify import width_share
-
-            placed_pts = transform_points(d.T_map_ref, self.scorer.model_sample(d.ref.points))
-            share = width_share(placed_pts, pair.obj.points, context.up)
-            if share < v.copy_min_width:
-                return (f"not a copy: the observation spans {share:.0%} of the model's width "
-                        f"(< {v.copy_min_width:.0%})")
         return ""
 
     def _piece_of(self, obj: SceneObject, ref: Reference, accepted: list, observed: dict) -> str:

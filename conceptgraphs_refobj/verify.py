@@ -49,8 +49,7 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    weight is quality x explained points x height fit (the placed model's top against the
    observation's: one mesh at two scales goes where its height fits); a copy (a second object
    of a placed reference) explains its object about as well as the placement
-   (`copy_ratio`), with at least half its coverage, seen across `copy_min_width` of the model's
-   width (maps with a floor), and is no piece next to it.
+   (`copy_ratio`), with at least half its coverage, and is no piece next to it.
 
 `mode: threshold` is the paper's rule: fitness >= `strategy.fitness_threshold` and coverage
 >= `strategy.min_coverage`, with the collision check; nothing else.
@@ -120,7 +119,7 @@ class Verifier:
                  exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1,
                  strict_min_coverage: float = 0.25, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
-                 copy_ratio: float = 1.2, copy_min_width: float = 0.85, reserve_min_coverage: float = 0.4):
+                 copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4):
         if mode not in MODES:
             raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
@@ -159,10 +158,8 @@ class Verifier:
         if copy_ratio < 1:
             raise ValueError(f"verify.copy_ratio must be >= 1, got {copy_ratio}")
         self.copy_ratio = float(copy_ratio)
-        for name, v in (("copy_min_width", copy_min_width), ("reserve_min_coverage", reserve_min_coverage)):
-            if not 0.0 <= float(v) <= 1.0:
-                raise ValueError(f"verify.{name} must be in [0, 1], got {v}")
-        self.copy_min_width = float(copy_min_width)
+        if not 0.0 <= float(reserve_min_coverage) <= 1.0:
+            raise ValueError(f"verify.reserve_min_coverage must be in [0, 1], got {reserve_min_coverage}")
         self.reserve_min_coverage = float(reserve_min_coverage)
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,

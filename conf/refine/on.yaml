@@ -82,5 +82,5 @@ verify:
   strict_min_extent: 0.6      # ... the observation spans this share of the placed model's width (maps with a floor) ...
   strict_exact_ratio: 1.5     # ... and explains its object about as well as the reference's best (1.5x unexplained)
   copy_ratio: 1.2             # a copy leaves at most 1.2x (+ ambiguity_margin) the unexplained share of the placement it copies,
-  copy_min_width: 0.85        # ... is seen across this share of the model's width (maps with a floor), with half its coverage
+                              # ... with at least half its coverage
   reserve_min_coverage: 0.4   # a reserve pair (the words name another kind) covers at least this much of the model
