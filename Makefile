@@ -23,7 +23,7 @@ test:
 # the inner loop (about a minute): input handling, matching, repair, metrics, the stage's rules
 QUICK_TESTS = tests/test_layers.py tests/test_cli.py tests/test_mapfile.py tests/test_hostile_input.py tests/test_fuzz.py \
 	tests/test_metrics.py tests/test_geometry.py tests/test_references.py tests/test_match.py \
-	tests/test_repair.py tests/test_crash_safety.py tests/test_stage.py
+	tests/test_repair.py tests/test_crash_safety.py tests/test_stage.py tests/test_real_maps.py
 test-quick:
 	$(PYTHON) -m pytest -q $(QUICK_TESTS)
 
