@@ -197,11 +197,11 @@ json.dump(records, open(f"{out}/records.json", "w"))
 
 
 def test_a_real_case_refines_the_same_every_time(case, tmp_path):
-    """Three refine sessions in one (fresh) process and two more fresh processes give the same
-    placements and the same rejections, to the last digit (a realistic real map: pieces,
-    generic names, several candidates per reference; Open3D's parallel ICP once made this differ).
-    The one process is a fresh interpreter, not the test runner's: what other tests left in a
-    runner's process is not this map's configuration."""
+    """Three refine sessions in one fresh process, two more fresh processes and one run in the
+    test runner's own process give the same placements and the same rejections, to the last
+    digit (a realistic real map: pieces, generic names, several candidates per reference;
+    Open3D's parallel ICP once made this differ, and so did the torch thread setting a trainer
+    left in the process)."""
     import os
     import subprocess
     import sys
@@ -214,6 +214,16 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
     subprocess.run([sys.executable, "-c", _THREE_IN_ONE, json.dumps(args), str(tmp_path)], check=True, env=env,
                    cwd=tmp_path, capture_output=True)
     records = [_strip_timing(r) for r in json.loads((tmp_path / "records.json").read_text())]
+    # and once in this test runner's process, whatever the tests before it left (a trainer's
+    # torch thread setting once changed the text similarities in the 7th digit)
+    from hydra import compose, initialize_config_module
+
+    from conceptgraphs_refobj.refine import run
+
+    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+        cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp_path / 'here.pkl.gz'}",
+                                                           f"hydra.run.dir={tmp_path}"])
+    records.append(_strip_timing(json.loads(json.dumps(run(cfg)))))
     for k in range(2):
         out = tmp_path / f"sub{k}.pkl.gz"
         subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
@@ -229,3 +239,28 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
                 assert not diff, f"run {k}: {key} of {a['ref_id']} on {a['object_index']} differ in {diff}: " \
                                  f"{[(a.get(f), b.get(f)) for f in diff if f != 'T_map_ref'][:3]}"
             assert rec[key] == first[key], f"run {k}: {key} differ"
+
+
+def test_text_embeddings_do_not_depend_on_the_thread_setting(case):
+    """The real case's labels and class names, embedded in one padded batch with torch set to
+    1 and to 2 threads, give the same bits (they differed by 1.5e-7 before the embedder fixed
+    its own thread count)."""
+    import torch
+
+    from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
+    from conceptgraphs_refobj.io.mapfile import load_map
+
+    out_dir, _ = case
+    labels = [r["label"] for r in yaml.safe_load((out_dir / "refs" / "refs.yaml").read_text())["references"]]
+    names = [t for o in load_map(out_dir / "map.pkl.gz").scene_objects() for t in [o.class_name, *o.captions[:5]] if t]
+    texts = list(dict.fromkeys([*labels, *names]))
+    previous = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            outs.append(SentenceEmbedder().embed_texts(texts))
+        assert torch.get_num_threads() == 2, "the embedder restores the process's setting"
+    finally:
+        torch.set_num_threads(previous)
+    assert np.array_equal(outs[0], outs[1])

@@ -58,6 +58,17 @@ class SentenceEmbedder(Embedder):
         return self._model
 
     def _encode(self, texts):
+        """One thread, whatever the process's torch setting: the matrix products of a padded
+        batch round differently with 1 and 2 threads (1.5e-7 on a real map's class names), and
+        a host or a trainer in the same process may have changed the setting; the same texts
+        then give the same bits in every process."""
+        import torch
+
         model = self._load()
-        return model.encode(texts, batch_size=self.batch_size, normalize_embeddings=True,
-                            show_progress_bar=False, convert_to_numpy=True)
+        previous = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return model.encode(texts, batch_size=self.batch_size, normalize_embeddings=True,
+                                show_progress_bar=False, convert_to_numpy=True)
+        finally:
+            torch.set_num_threads(previous)
