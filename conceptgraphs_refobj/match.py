@@ -408,13 +408,13 @@ class Matcher:
                 per_ref.setdefault(i, []).append((fit, g))
         index = {}
         base = len(objects)
+        prior_of = {(c.ref_index, c.object_index): c.prior for c in result.candidates}
         for i in sorted(per_ref):
             for fit, g in sorted(per_ref[i])[: self.groups_per_ref]:
                 if g not in index:
                     index[g] = base + len(result.groups)
                     result.groups.append(Group(index[g], g))
-                priors = [next((c.prior for c in result.candidates if (c.ref_index, c.object_index) == (i, m)),
-                               "unknown") for m in g]
+                priors = [prior_of.get((i, m), "unknown") for m in g]
                 prior = min(priors, key=PRIORS.index) if result.rule != "none" else "unknown"
                 if prior not in ok_words:
                     prior = "unknown"

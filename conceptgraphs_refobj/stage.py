@@ -198,7 +198,7 @@ class RefineStage:
         for c in sorted(match.candidates + match.reserve, key=lambda c: (c.ref_index, c.object_index)):
             jobs[(c.ref_index, c.object_index)] = Pair(refs[c.ref_index], every[c.object_index],
                                                        same_label.get(labels[c.ref_index], set()), c.oversize,
-                                                       c.strict or match.rule == "none", c.members, c.prior,
+                                                       c.strict, c.members, c.prior,
                                                        c.similarity)
         payload = {"strategy": self.strategy, "registrars": self.registrars, "scorer": self.scorer,
                    "verifier": self.verifier, "context": context, "seed": self.seed}

@@ -3,6 +3,8 @@ evaluation), background (never a reference's candidate, a support surface) and f
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 #: removed from the GT (and, by name, from the prediction) before evaluation: the paper removes
 #: walls, floor, ceiling, doors, windows and vents; Replica adds its other structural labels
 STRUCTURAL_CLASSES: tuple[str, ...] = (
@@ -96,6 +98,7 @@ def is_generic(name: str) -> bool:
     return n in GENERIC_NAMES or n.replace(" ", "") in GENERIC_NAMES
 
 
+@lru_cache(maxsize=4096)
 def concepts_of(text: str) -> frozenset[str]:
     """The concepts a label or class name names: the concepts of the longest word of
     `CONCEPTS` the text equals or ends with ("bedside table" -> night stand, not table; "red
