@@ -81,7 +81,7 @@ class Evidence:
     tilt: float | None = None          # degrees between the model's declared up and the map's
     claimed: float | None = None       # split (oversize segment): share of its points in the model's box
     attached: float | None = None      # ... share of the rest that continues the claimed part
-    extent: float | None = None        # strict pairs: observed span / placed model's span (worst axis)
+    extent: float | None = None        # strict pairs: observed span / placed model's width (`width_share`)
 
     def record(self) -> dict:
         out = {"quality": round(self.score.quality, 4), "coverage": round(self.score.coverage, 4),
@@ -313,12 +313,8 @@ class PairJudge:
         if self.ref_up is not None and ctx.up is not None:
             cos = float(np.clip((np.asarray(T)[:3, :3] @ self.ref_up) @ ctx.up, -1.0, 1.0))
             tilt = float(np.degrees(np.arccos(cos)))
-        extent = self.extent_share(placed) if self.strict and ctx.up is not None else None
+        extent = width_share(placed, self.observed, ctx.up) if self.strict and ctx.up is not None else None
         return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent)
-
-    def extent_share(self, placed: np.ndarray) -> float:
-        """`width_share` of this pair's observation under the placed model."""
-        return width_share(placed, self.observed, self.up)
 
     def with_free_space(self, T: np.ndarray, ev: Evidence) -> Evidence:
         if self.context is None or self.context.views is None:
