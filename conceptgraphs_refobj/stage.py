@@ -454,6 +454,8 @@ class RefineStage:
                         d.reason = why
                         continue
                 place(key, copy=True)
+        if self.verifier.mode == "adaptive":
+            self._copies_against_best(accepted, holder)
         for key in ranked:
             d = decisions[key]
             if d.accepted or d.reason:
@@ -468,11 +470,45 @@ class RefineStage:
                 d.reason = "the assignment placed this reference elsewhere or not at all"
         return accepted
 
+    def _copies_against_best(self, accepted: list, holder: dict) -> None:
+        """Rule 9 once more, against the reference's best placement: the assignment's placement
+        of a reference is the one that explains the most map points, which is not always the
+        one it explains best (a chair model on a large partial sofa); every placement of a
+        reference placed more than once must pass `_poor_copy` against its best (the highest
+        quality; within `ambiguity_margin` of it, the highest coverage), else it is withdrawn
+        and its object stays as it was."""
+        margin = self.verifier.ambiguity_margin
+        by_ref: dict[str, list[Decision]] = {}
+        for d in accepted:
+            by_ref.setdefault(d.ref.id, []).append(d)
+        for group in by_ref.values():
+            if len(group) < 2:
+                continue
+            top = max(d.quality for d in group)
+            best = max((d for d in group if d.quality >= top - margin),
+                       key=lambda d: (d.coverage or 0.0, d.quality, -d.object_index))
+            for d in group:
+                why = "" if d is best else self._poor_copy(d, best)
+                if not why:
+                    continue
+                d.accepted, d.copy, d.points, d.colors, d.split, d.rest_index = False, False, None, None, None, None
+                d.reason = f"{why} (its best placement)"
+                accepted.remove(d)
+                for m, h in list(holder.items()):
+                    if h is d:
+                        del holder[m]
+            for d in group:
+                if d.accepted:
+                    d.copy = d is not best       # the best is the placement, the rest its copies
+
     def _poor_copy(self, d: Decision, placed: Decision) -> str:
         """Rule 9's copies: a second object of a placed reference is identical furniture, so it
         is explained about as well as the placement (`verify.poor_copy`), with at least half its
         coverage: a neighbour of the same kind but another shape is not a copy."""
         v = self.verifier
+        if (placed.quality or 0.0) < v.copy_min_quality:
+            return (f"not a copy: the placement of '{d.ref.id}' on object {placed.object_index} explains it only "
+                    f"{placed.quality:.0%} (< {v.copy_min_quality:.0%}): a look-alike, so no copies")
         if v.poor_copy(d.quality, placed.quality):
             return (f"not a copy: leaves {1 - d.quality:.0%} unexplained, the placement of '{d.ref.id}' on object "
                     f"{placed.object_index} {1 - placed.quality:.0%}")

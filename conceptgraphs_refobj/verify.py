@@ -16,8 +16,11 @@ Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible*
 1. Q >= `min_quality` (most of the observation is explained at the loose tolerance),
 2. coverage >= `min_coverage`,
 3. it is **supported** (when the map has a floor and the reference is `supported`): the lowest
-   band of the model rests on a horizontal surface of another object: furniture turned on
-   its side or upside down floats above the floor or sinks into it,
+   band of the model rests on a horizontal surface of another object or on the fitted floor
+   plane: furniture turned on its side or upside down floats above the floor or sinks into it;
+   an upright model (declared `up`, within `max_tilt`) whose base lies where the base of its
+   observation lies (`base_height_gap` within the contact tolerance) is supported as well as
+   what was seen: real scans miss thin legs, in a reference and in a map alike,
 4. it sinks no more than `max_below_floor` of its points under the floor, and, when the
    reference declares its `up` axis, it stands within `max_tilt` degrees of upright,
 5. it collides with other solid objects on no more than `collision_max` of its points,
@@ -49,7 +52,9 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    weight is quality x explained points x height fit (the placed model's top against the
    observation's: one mesh at two scales goes where its height fits); a copy (a second object
    of a placed reference) explains its object about as well as the placement
-   (`copy_ratio`), with at least half its coverage, and is no piece next to it.
+   (`copy_ratio`), with at least half its coverage, and is no piece next to it; a reference
+   that explains its best object less than `copy_min_quality` is a look-alike of it, and a
+   look-alike has no copies.
 
 `mode: threshold` is the paper's rule: fitness >= `strategy.fitness_threshold` and coverage
 >= `strategy.min_coverage`, with the collision check; nothing else.
@@ -82,6 +87,7 @@ class Evidence:
     claimed: float | None = None       # split (oversize segment): share of its points in the model's box
     attached: float | None = None      # ... share of the rest that continues the claimed part
     extent: float | None = None        # strict pairs: observed span / placed model's width (`width_share`)
+    base_gap: float | None = None      # unsupported upright models: base height above the observation's base (m)
 
     def record(self) -> dict:
         out = {"quality": round(self.score.quality, 4), "coverage": round(self.score.coverage, 4),
@@ -90,7 +96,7 @@ class Evidence:
         for k in ("support", "below_floor", "free_space", "tilt"):
             v = getattr(self, k)
             out[k] = None if v is None else round(float(v), 4)
-        for k in ("claimed", "attached", "extent"):
+        for k in ("claimed", "attached", "extent", "base_gap"):
             v = getattr(self, k)
             if v is not None:
                 out[k] = round(float(v), 4)
@@ -118,8 +124,8 @@ class Verifier:
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
                  exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1,
-                 strict_min_coverage: float = 0.25, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
-                 copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4):
+                 strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
+                 copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7):
         if mode not in MODES:
             raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
@@ -127,7 +133,7 @@ class Verifier:
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
                         ("fitness_threshold", fitness_threshold), ("split_min_claim", split_min_claim),
                         ("split_attached_max", split_attached_max), ("strict_min_coverage", strict_min_coverage),
-                        ("strict_min_extent", strict_min_extent)):
+                        ("strict_min_extent", strict_min_extent), ("copy_min_quality", copy_min_quality)):
             if not 0.0 <= float(v) <= 1.0:
                 raise ValueError(f"verify.{name} must be in [0, 1], got {v}")
         if ambiguity_margin < 0 or exact_ratio < 1 or ambiguity_ratio < 1:
@@ -158,6 +164,7 @@ class Verifier:
         if copy_ratio < 1:
             raise ValueError(f"verify.copy_ratio must be >= 1, got {copy_ratio}")
         self.copy_ratio = float(copy_ratio)
+        self.copy_min_quality = float(copy_min_quality)
         if not 0.0 <= float(reserve_min_coverage) <= 1.0:
             raise ValueError(f"verify.reserve_min_coverage must be in [0, 1], got {reserve_min_coverage}")
         self.reserve_min_coverage = float(reserve_min_coverage)
@@ -190,9 +197,11 @@ class Verifier:
 
     def poor_copy(self, quality: float, placed_quality: float) -> bool:
         """Rule 9's copies: a second object of a reference must be explained about as well as
-        the placement it copies: ``1 - Q <= copy_ratio * (1 - Q_placed) + ambiguity_margin``
-        (identical furniture does; a neighbour of the same kind leaves more unexplained)."""
-        return (1.0 - quality) > self.copy_ratio * (1.0 - placed_quality) + self.ambiguity_margin
+        the placement it copies: ``1 - Q <= max(copy_ratio * (1 - Q_placed) + ambiguity_margin,
+        exact_floor)`` (identical furniture does, seen from another side; a neighbour of the same
+        kind leaves more unexplained)."""
+        return (1.0 - quality) > max(self.copy_ratio * (1.0 - placed_quality) + self.ambiguity_margin,
+                                     self.exact_floor)
 
     def beyond_best(self, quality: float, best_quality: float, strict: bool = False) -> bool:
         """Rule 8: this pair leaves far more unexplained than the reference's best pair. A pair
@@ -314,7 +323,11 @@ class PairJudge:
             cos = float(np.clip((np.asarray(T)[:3, :3] @ self.ref_up) @ ctx.up, -1.0, 1.0))
             tilt = float(np.degrees(np.arccos(cos)))
         extent = width_share(placed, self.observed, ctx.up) if self.strict and ctx.up is not None else None
-        return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent)
+        base_gap = None
+        if support is not None and support < self.v.min_support and tilt is not None:
+            base_gap = base_height_gap(placed, self.observed, ctx.up, band)
+        return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent,
+                        base_gap)
 
     def with_free_space(self, T: np.ndarray, ev: Evidence) -> Evidence:
         if self.context is None or self.context.views is None:
@@ -353,7 +366,8 @@ class PairJudge:
         if ev.attached is not None and ev.attached > v.split_attached_max:
             return Verdict(ev, False, f"{ev.attached:.0%} of the segment outside the model continues it "
                                       f"(> {v.split_attached_max:.0%}): not a separable part")
-        if v.support and ev.support is not None and ev.support < v.min_support:
+        if v.support and ev.support is not None and ev.support < v.min_support and not (
+                ev.base_gap is not None and ev.base_gap <= max(self.tol.loose, 3.0 * self.context.voxel)):
             return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "
                                       f"(< {v.min_support:.0%}; turned over, or floating)")
         if ev.tilt is not None and ev.tilt > v.max_tilt:
@@ -443,6 +457,15 @@ class PairJudge:
                 break
         T[:3, 3] = t
         return T
+
+
+def base_height_gap(placed: np.ndarray, observed: np.ndarray, up: np.ndarray, band: float) -> float:
+    """How far (m, along `up`) the placed model's base lies above the base of its observation:
+    the lowest `band` of each. A real scan misses thin legs, in the reference and in the map
+    alike: an upright model whose base is where the observed object's base is does not float
+    above the evidence, even where nothing under it was seen (rule 3's exception)."""
+    h_model, h_obs = placed @ up, observed @ up
+    return float(np.median(h_model[h_model <= h_model.min() + band]) - np.median(h_obs[h_obs <= h_obs.min() + band]))
 
 
 def width_share(placed: np.ndarray, observed: np.ndarray, up: np.ndarray) -> float:

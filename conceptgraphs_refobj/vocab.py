@@ -87,14 +87,22 @@ RELATED_CONCEPTS: tuple[frozenset[str], ...] = (
 )
 
 
+ARTICLES = ("a", "an", "the", "some", "one")
+
+
 def _normalise(text: str) -> str:
     out = str(text).strip().lower().replace("_", " ").replace("-", " ")
     return " ".join(out.split())
 
 
 def is_generic(name: str) -> bool:
-    """A name that says nothing about the object's kind ("object", "furniture", empty)."""
+    """A name that says nothing about the object's kind ("object", "furniture", empty), with or
+    without an article ("a furniture": a captioner's wording)."""
     n = _normalise(name)
+    for article in ARTICLES:
+        if n.startswith(article + " "):
+            n = n[len(article) + 1:]
+            break
     return n in GENERIC_NAMES or n.replace(" ", "") in GENERIC_NAMES
 
 

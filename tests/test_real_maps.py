@@ -229,3 +229,99 @@ def test_a_table_fused_with_a_chair_is_placed_and_the_chair_split_off(embedder):
 
     d, _ = cKDTree(chair_seen).query(rest)
     assert np.mean(d < 0.01) > 0.9, "the split-off rest is the chair"
+
+
+def test_a_captioners_article_does_not_hide_a_generic_name(embedder):
+    """ "a furniture", "an object": a caption with its article is as generic as the bare name,
+    so an object named only that way is a candidate of unknown kind, not ranked out."""
+    assert is_generic("a furniture") and is_generic("An object") and is_generic("the thing")
+    assert not is_generic("a chair") and relation("desk", "a furniture") == "unknown"
+    assert relation("desk", "a desk") == "same"
+    pts = _pts("table", 1500, 3)
+    objs = [SceneObject(0, "a", "furniture", ["a furniture"], pts, None, None),
+            SceneObject(1, "b", "desk", ["a desk"], pts + [3.0, 0, 0], None, None)]
+    res = Matcher().match(objs, [Reference("r", "desk", None, _pts("table", 3000, 1))], embedder)
+    priors = {c.object_index: c.prior for c in res.candidates}
+    assert priors == {0: "unknown", 1: "words"}, priors
+
+
+def test_unknown_candidates_are_the_best_sized_few(embedder):
+    """Twelve objects named "object" (a map's otherprop): a reference registers against the
+    `unknown_k` of them closest to its size, not against all twelve."""
+    rng = np.random.default_rng(0)
+    ref = _pts("chair", 3000, 1)
+    objs = []
+    for k in range(12):
+        scale = 0.5 + 0.05 * k              # object 10 is the chair's size (scale 1.0)
+        objs.append(SceneObject(k, str(k), "object", [], ref[rng.choice(len(ref), 800)] * scale + [2.0 * k, 0, 0],
+                                None, None))
+    res = Matcher(unknown_k=4).match(objs, [Reference("r", "chair", None, ref)], embedder)
+    kept = sorted(c.object_index for c in res.candidates)
+    assert len(kept) == 4 and 10 in kept, kept
+    dropped = {r.object_index for r in res.rejected if "objects fit the reference's size better" in r.reason}
+    assert dropped and not dropped & set(kept)
+    with pytest.raises(ValueError):
+        Matcher(unknown_k=0)
+
+
+def _legless_chair(rng):
+    """A chair as a real scan has it: seat and back, the thin legs never reconstructed."""
+    pts = _pts("chair", 20000, 7)
+    return pts[pts[:, 2] > 0.4]
+
+
+def test_a_model_without_legs_rests_where_its_observation_rests():
+    """Reference and map both miss a chair's legs (real scans do): upright at its observed
+    height it is supported (its base is where the observation's base is); lifted 30 cm above
+    what was seen, it floats and is refused."""
+    from conceptgraphs_refobj.context import SceneContext
+    from conceptgraphs_refobj.registration.base import Scorer
+    from conceptgraphs_refobj.verify import Verifier
+
+    rng = np.random.default_rng(2)
+    ref = _legless_chair(rng)
+    T = rigid(np.eye(3), [1.0, 0.5, 0.0])
+    seen = _seen(transform_points(T, ref), np.array([1.0, 0.2, 0.6]), rng, keep=0.7)
+    floor = SceneObject(1, "f", "floor", [], _floor(rng), None, None, is_background=True)
+    ctx = SceneContext([SceneObject(0, "a", "chair", [], seen, None, None), floor], 0.01)
+    judge = Verifier().judge(Scorer(), ref, seen, ctx, 0, up=np.array([0.0, 0.0, 1.0]))
+    v = judge(T)
+    assert v.evidence.support == 0.0 and v.evidence.base_gap is not None and abs(v.evidence.base_gap) < 0.03
+    assert v.passed, v.reason
+    lifted = rigid(np.eye(3), [1.0, 0.5, 0.3])
+    judge_up = Verifier().judge(Scorer(), ref, seen + [0, 0, 0.3], ctx, 0, up=np.array([0.0, 0.0, 1.0]))
+    assert judge_up(lifted).passed, "the same pair 30 cm up, observation and all, is as supported as what was seen"
+    v_float = judge(lifted)
+    assert not v_float.passed
+    # without a declared up axis (a turned model could explain a floating observation) the
+    # exception does not apply
+    judge_free = Verifier().judge(Scorer(), ref, seen, ctx, 0)
+    assert not judge_free(T).passed and "not supported" in judge_free(T).reason
+
+
+def _decision(ref, index, quality, coverage):
+    from conceptgraphs_refobj.stage import Decision
+
+    return Decision(index, str(index), ref, 0.9, True, quality=quality, coverage=coverage)
+
+
+def test_every_placement_of_a_reference_is_judged_against_its_best(embedder):
+    """The assignment places a reference where it explains the most points (a chair model on a
+    large, partly explained sofa); its own chair, explained far better, came second as a copy.
+    Judged against the best placement, the sofa is no copy of it and is withdrawn; a copy
+    explained about as well stays. A reference that explains its best object only as a
+    look-alike (quality < copy_min_quality) keeps one placement."""
+    from conceptgraphs_refobj.config import build_stage
+
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    ref = Reference("c", "chair", None, _pts("chair", 500, 1))
+    sofa, own, twin = _decision(ref, 0, 0.63, 0.55), _decision(ref, 1, 0.95, 0.8), _decision(ref, 2, 0.93, 0.7)
+    accepted = [sofa, own, twin]
+    holder = {0: sofa, 1: own, 2: twin}
+    stage._copies_against_best(accepted, holder)
+    assert accepted == [own, twin] and not sofa.accepted and 0 not in holder
+    assert "not a copy" in sofa.reason and "best placement" in sofa.reason
+    assert not own.copy and twin.copy
+    # a look-alike has no copies
+    look = _decision(ref, 3, 0.65, 0.7)
+    assert "look-alike" in stage._poor_copy(_decision(ref, 4, 0.64, 0.7), look)

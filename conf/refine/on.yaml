@@ -49,6 +49,7 @@ matcher:
   split_max_ratio: 2.0        # oversize segments up to this x the reference's extents are split candidates
   words: true                 # words as a prior: synonyms (vocab.CONCEPTS) and detector confusions are candidates,
                               # generic names ("object", "furniture") are of unknown kind (judged strictly)
+  unknown_k: 8                # objects no words name (generic names, geometry-only): the best-sized few per reference
   reserve_k: 4                # objects the words name otherwise: the best-sized few, tried for a reference nothing explains
   group_max: 3                # adjacent pieces (up to this many) registered as one object (1: no groups)
   group_gap: 0.25             # ... pieces within this of each other (m; real pieces part where nobody saw: a seat's underside)
@@ -78,9 +79,10 @@ verify:
   exact_floor: 0.1            # ... or this: exact references do not sit on look-alikes
   split_min_claim: 0.4        # split: the model's box must hold at least this share of the segment ...
   split_attached_max: 0.1     # ... and at most this share of the rest may continue the claimed part
-  strict_min_coverage: 0.25   # pairs without words (generic names, reserve, geometry-only): coverage at least this ...
+  strict_min_coverage: 0.4    # pairs without words (generic names, reserve, geometry-only): coverage at least this ...
   strict_min_extent: 0.6      # ... the observation spans this share of the placed model's width (maps with a floor) ...
   strict_exact_ratio: 1.5     # ... and explains its object about as well as the reference's best (1.5x unexplained)
   copy_ratio: 1.2             # a copy leaves at most 1.2x (+ ambiguity_margin) the unexplained share of the placement it copies,
                               # ... with at least half its coverage
+  copy_min_quality: 0.7       # ... and only of a placement that explains its object at least this well (else a look-alike)
   reserve_min_coverage: 0.4   # a reserve pair (the words name another kind) covers at least this much of the model
