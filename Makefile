@@ -20,12 +20,10 @@ install:
 test:
 	$(PYTHON) -m pytest -q -n auto --dist loadfile
 
-# the inner loop (about a minute): input handling, matching, repair, metrics, the stage's rules
-QUICK_TESTS = tests/test_layers.py tests/test_cli.py tests/test_mapfile.py tests/test_hostile_input.py tests/test_fuzz.py \
-	tests/test_metrics.py tests/test_geometry.py tests/test_references.py tests/test_match.py \
-	tests/test_repair.py tests/test_crash_safety.py tests/test_stage.py tests/test_real_maps.py
+# the inner loop (about a minute): input handling, matching, repair, metrics, the stage's rules;
+# a test file joins it with `pytestmark = pytest.mark.quick`
 test-quick:
-	$(PYTHON) -m pytest -q $(QUICK_TESTS)
+	$(PYTHON) -m pytest -q -m quick
 
 # the property-based fuzz suite with many more examples and fresh randomness (make test runs 20
 # derandomised examples of each property)

@@ -7,6 +7,8 @@ import pytest
 
 from conceptgraphs_refobj.cli import UsageError, as_bool, parse_kv
 
+pytestmark = pytest.mark.quick
+
 
 def test_parse_kv_refuses_unknown_repeated_bare_and_missing():
     known = {"out": None, "seed": 0}

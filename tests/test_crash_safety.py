@@ -17,6 +17,8 @@ import pytest
 
 from conceptgraphs_refobj.io.mapfile import load_map
 
+pytestmark = pytest.mark.quick
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # writes maps of ~5 MB to argv[1] in a loop, each tagged with its writer and a counter

@@ -28,6 +28,8 @@ from hypothesis.extra import numpy as hnp
 from conceptgraphs_refobj.errors import RefobjError
 from conftest import make_object
 
+pytestmark = pytest.mark.quick
+
 EXAMPLES = int(os.environ.get("REFOBJ_FUZZ_EXAMPLES", "20"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=os.environ.get("REFOBJ_FUZZ_RANDOM") != "1",
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,

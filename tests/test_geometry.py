@@ -9,6 +9,8 @@ from conceptgraphs_refobj.geometry import (as_points, bbox_is_axis_aligned, box_
                                            random_rotation, rotation_angle_deg, voxel_downsample)
 from conceptgraphs_refobj.registration.base import Scorer
 
+pytestmark = pytest.mark.quick
+
 
 def test_voxel_downsample_averages_per_voxel():
     pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.03, 0.03], [0.15, 0.0, 0.0]])

@@ -24,6 +24,8 @@ from conceptgraphs_refobj.io.references import load_library
 from conftest import write_map
 from test_config import compose_app
 
+pytestmark = pytest.mark.quick
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]      # this checkout (its code is what subprocesses run)
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.quick
+
 PKG = Path(__file__).resolve().parents[1] / "conceptgraphs_refobj"
 
 FOUNDATION = {"errors", "vocab", "geometry", "domain", "cli", "edits"}

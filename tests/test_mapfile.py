@@ -15,6 +15,8 @@ from conceptgraphs_refobj.errors import InputError, UnsafeMapError
 from conceptgraphs_refobj.io.mapfile import load_map, save_map
 from conftest import write_map
 
+pytestmark = pytest.mark.quick
+
 
 def assert_same(a, b, where="root"):
     assert type(a) is type(b), f"{where}: {type(a)} != {type(b)}"

@@ -12,6 +12,8 @@ from conceptgraphs_refobj.match import Matcher
 from conceptgraphs_refobj.synth import shapes
 from conceptgraphs_refobj.synth.partial import sample_mesh
 
+pytestmark = pytest.mark.quick
+
 
 def _ref(rid, label, kind, **variant):
     pts, _ = sample_mesh(shapes.build(kind, **variant), 3000, seed=0, with_color=False)

@@ -7,6 +7,8 @@ import pytest
 
 from conceptgraphs_refobj.eval.metrics import evaluate_segments, is_structural
 
+pytestmark = pytest.mark.quick
+
 V = 0.1
 
 

@@ -18,6 +18,8 @@ from conceptgraphs_refobj.synth.partial import sample_mesh
 from conceptgraphs_refobj.vocab import concepts_of, is_generic, relation
 from test_config import compose_app
 
+pytestmark = pytest.mark.quick
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scannet_scenes"
 
 # (what a person types, the class name a map or a detector gives); British and American

@@ -11,6 +11,8 @@ from conceptgraphs_refobj.errors import InputError
 from conceptgraphs_refobj.io.references import load_library
 from conceptgraphs_refobj.synth import shapes
 
+pytestmark = pytest.mark.quick
+
 
 def _manifest(root, entries):
     (root / "refs.yaml").write_text(yaml.safe_dump({"references": entries}))

@@ -15,6 +15,8 @@ from conceptgraphs_refobj.synth.trials import make_trial
 from conftest import make_object, write_map
 from test_config import compose_app
 
+pytestmark = pytest.mark.quick
+
 
 def _split_chair(seed=0):
     """An upright chair on a floor, seen from the front and above, its segment split into the

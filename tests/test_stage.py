@@ -12,6 +12,8 @@ from conceptgraphs_refobj.domain import Reference
 from conceptgraphs_refobj.synth.trials import make_trial
 from test_config import compose_app
 
+pytestmark = pytest.mark.quick
+
 
 @pytest.fixture(scope="module")
 def stage(embedder):
