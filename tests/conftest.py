@@ -1,13 +1,10 @@
-"""Shared fixtures: real files on disk, the real offline embedder, the real example scene."""
+"""Shared fixtures: real files on disk, the real offline embedder, the real example scene (the plain
+helpers they are built from are in support.py)."""
 
 from __future__ import annotations
 
-import gzip
 import os
-import pickle
 import shutil
-import stat
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -15,37 +12,12 @@ import open3d as o3d
 import pytest
 from omegaconf import OmegaConf
 
+from support import SHARED, make_object, tree_changes, tree_snapshot
+
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
-SHARED_DATA = SHARED / "data"
 # the folder the session checks stays unchanged (../shared; a test of the check points it elsewhere)
 READ_ONLY = Path(os.environ.get("REFOBJ_TEST_READ_ONLY_DIR", str(SHARED)))
-
-
-def tree_snapshot(root: Path) -> dict[str, tuple]:
-    """(kind, size, mtime, link target) of `root` and everything under it, by a stat walk that
-    never follows a symlink: cheap, and it sees a file changed, added, removed or replaced by a link."""
-    def entry(path: str) -> tuple:
-        st = os.lstat(path)
-        link = os.readlink(path) if stat.S_ISLNK(st.st_mode) else None
-        return stat.S_IFMT(st.st_mode), st.st_size, st.st_mtime_ns, link
-
-    out = {".": entry(str(root))}
-    for dirpath, dirnames, filenames in os.walk(root):
-        for name in dirnames + filenames:
-            path = os.path.join(dirpath, name)
-            out[os.path.relpath(path, root)] = entry(path)
-    return out
-
-
-def tree_changes(before: dict, after: dict) -> list[str]:
-    """What differs between two `tree_snapshot`s, one line per path."""
-    out = [f"added {p}" for p in sorted(set(after) - set(before))]
-    out += [f"removed {p}" for p in sorted(set(before) - set(after))]
-    out += [f"changed {p}" for p in sorted(set(before) & set(after)) if before[p] != after[p]]
-    return out
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -105,30 +77,6 @@ def refined_example(example_dir, tmp_path_factory):
     sha = hashlib.sha256((ex / "map.pkl.gz").read_bytes()).hexdigest()
     return SimpleNamespace(dir=ex, record=record, out=out, obj_json=obj_json, input_sha=sha,
                            source_sha=hashlib.sha256((example_dir / "map.pkl.gz").read_bytes()).hexdigest())
-
-
-def write_map(path: Path, data: dict) -> Path:
-    with gzip.open(path, "wb") as fh:
-        pickle.dump(data, fh, protocol=4)
-    return path
-
-
-def make_object(points, cls="chair", rng=None, **extra) -> dict:
-    rng = rng or np.random.default_rng(0)
-    pts = np.asarray(points, float)
-    obj = {
-        "id": uuid.UUID(int=int(rng.integers(0, 2**62)), version=4), "class_name": cls, "class_id": [1],
-        "num_detections": 4, "n_points": len(pts), "num_obj_in_class": 1, "curr_obj_num": 0, "new_counter": 0,
-        "image_idx": [3, 7], "mask_idx": [0, 1], "color_path": [Path("results/frame000003.jpg")],
-        "mask": [np.zeros((4, 4), bool)], "xyxy": [np.array([1.0, 2.0, 3.0, 4.0])], "conf": [0.8],
-        "captions": ["a wooden chair"], "inst_color": np.array([0.1, 0.2, 0.3]), "is_background": False,
-        "pcd_np": pts, "pcd_color_np": np.full((len(pts), 3), 0.5),
-        "bbox_np": np.asarray(o3d.geometry.AxisAlignedBoundingBox.create_from_points(
-            o3d.utility.Vector3dVector(pts)).get_box_points()),
-        "clip_ft": (v := rng.normal(size=1024).astype(np.float32)) / np.linalg.norm(v),
-    }
-    obj.update(extra)
-    return obj
 
 
 @pytest.fixture()

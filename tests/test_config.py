@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
 
 from conceptgraphs_refobj.config import build_registrars, build_stage, build_strategy, stage_node
@@ -14,6 +13,7 @@ from conceptgraphs_refobj.errors import ConfigError
 from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
 from conceptgraphs_refobj.registration.predator.registrar import PredatorRegistrar
 from conceptgraphs_refobj.strategy import Strategy
+from support import compose_app
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 REGISTRAR_TYPES = {"fpfh": FPFHRegistrar, "predator": PredatorRegistrar, "predator_official": PredatorRegistrar,
@@ -22,11 +22,6 @@ REGISTRAR_TYPES = {"fpfh": FPFHRegistrar, "predator": PredatorRegistrar, "predat
 
 def options(group: str) -> list[str]:
     return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
-
-
-def compose_app(overrides=()):
-    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        return compose(config_name="refine_app", overrides=list(overrides))
 
 
 def test_groups_are_not_empty():

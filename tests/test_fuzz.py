@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from conceptgraphs_refobj.errors import RefobjError
-from conftest import make_object
+from support import make_object
 
 pytestmark = pytest.mark.quick
 
@@ -298,7 +298,7 @@ CLI_VALUES = st.one_of(st.integers(-10**12, 10**12), st.floats(allow_nan=True, a
 @given(key_i=st.integers(0, 100), value=CLI_VALUES)
 def test_fuzz_command_line_values(tmp_path, key_i, value):
     from conceptgraphs_refobj.config import build_stage, load_stage_library
-    from test_config import compose_app
+    from support import compose_app
 
     key = CLI_KEYS[key_i % len(CLI_KEYS)]
     text = f"'{value}'" if isinstance(value, str) else repr(value).replace("nan", "nan").replace("inf", "inf")
@@ -329,7 +329,7 @@ def test_fuzz_stage_on_degenerate_geometry(tmp_path, embedder, n, kind, seed):
     from conceptgraphs_refobj.config import build_stage
     from conceptgraphs_refobj.domain import SceneObject
     from conceptgraphs_refobj.domain import Reference
-    from test_config import compose_app
+    from support import compose_app
 
     rng = np.random.default_rng(seed)
     base = rng.uniform(0, 1, (n, 3))

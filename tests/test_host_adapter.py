@@ -11,7 +11,7 @@ from conceptgraphs_refobj.config import stage_node
 from conceptgraphs_refobj.errors import ConfigError
 from conceptgraphs_refobj.host import refine_objects
 from conceptgraphs_refobj.io.mapfile import load_map
-from test_searchpath_plugin import host_cfg
+from support import chair_with_floor_and_blob, floor_grid, host_cfg, make_object, write_chair_refs
 
 
 def live_objects(serialised):
@@ -85,14 +85,11 @@ def test_a_split_segment_rest_is_appended_to_the_live_list(tmp_path):
     """The host path runs the same under-segmentation repair: the placed chair replaces its
     part of the segment, the separate cluster it carried is appended as a new live object
     (no index moves, so the host's edge map stays valid)."""
-    from test_repair import _chair_with_floor_and_blob, _floor, _refs
-    from conftest import make_object
-
-    t, patch, blob = _chair_with_floor_and_blob()
-    refs = _refs(tmp_path, t.reference)
+    t, patch, blob = chair_with_floor_and_blob()
+    refs = write_chair_refs(tmp_path, t.reference)
     rng = np.random.default_rng(4)
     objects = live_objects([make_object(np.concatenate([t.observed, patch, blob]), "chair", rng),
-                            make_object(_floor(rng), "floor", rng, is_background=True)])
+                            make_object(floor_grid(rng), "floor", rng, is_background=True)])
     cfg = host_cfg(["+refine=on", f"refine.refs={refs}", "refine.progress=false", "refine.matcher.feature=none"])
     report = refine_objects(objects, stage_node(cfg), map_voxel=0.01)
     [d] = report.placements

@@ -9,7 +9,7 @@ fails if we ever add a per-object key.
 from __future__ import annotations
 
 from conceptgraphs_refobj.io.mapfile import load_map
-from test_refine_job import job
+from support import refine_job
 
 UPSTREAM_EXTEND = {"image_idx", "mask_idx", "color_path", "class_id", "mask", "xyxy", "conf", "contain_number", "captions"}
 UPSTREAM_ADD = {"num_detections", "num_obj_in_class"}
@@ -30,7 +30,7 @@ UPSTREAM_CAPTIONED = {"consolidated_caption"}
 
 
 def test_refined_objects_only_carry_keys_upstream_merging_handles(example_copy):
-    record, out = job(example_copy)
+    record, out = refine_job(example_copy)
     handled = UPSTREAM_EXTEND | UPSTREAM_ADD | UPSTREAM_SKIP | UPSTREAM_CUSTOM
     refined = load_map(out)
     source = load_map(example_copy / "map.pkl.gz")
@@ -44,6 +44,6 @@ def test_refined_objects_only_carry_keys_upstream_merging_handles(example_copy):
 
 
 def test_object_order_and_count_are_kept_so_edges_stay_valid(example_copy):
-    _, out = job(example_copy)
+    _, out = refine_job(example_copy)
     src, dst = load_map(example_copy / "map.pkl.gz"), load_map(out)
     assert [o["id"] for o in src.objects] == [o["id"] for o in dst.objects]

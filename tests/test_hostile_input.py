@@ -21,8 +21,7 @@ from omegaconf import OmegaConf
 from conceptgraphs_refobj.errors import ConfigError, InputError, UnsafeMapError
 from conceptgraphs_refobj.io.mapfile import load_map
 from conceptgraphs_refobj.io.references import load_library
-from conftest import write_map
-from test_config import compose_app
+from support import compose_app, write_map
 
 pytestmark = pytest.mark.quick
 
@@ -534,7 +533,7 @@ def test_evaluate_refuses_a_garbage_record(tmp_path, alidev_map_data, record):
 
 # -- ../shared is read-only: the session check itself ----------------------------------------------
 def test_the_read_only_check_sees_every_change(tmp_path):
-    from conftest import tree_changes, tree_snapshot
+    from support import tree_changes, tree_snapshot
 
     d = tmp_path / "shared"
     (d / "sub").mkdir(parents=True)

@@ -109,3 +109,43 @@ def test_the_rule_catches_an_upward_import(tmp_path):
 @pytest.mark.parametrize("core", ["io", "registration", "match", "strategy", "stage"])
 def test_core_never_sees_synthetic_data_mapping_or_evaluation(core):
     assert not {"synth", "mapping", "eval", "training"} & ALLOWED[core]
+
+
+# -- the tests' own layering: shared helpers live in tests/support.py ------------------------------
+TESTS = Path(__file__).resolve().parent
+
+
+def _test_file_imports(tests: Path = TESTS):
+    """'file:line imports module' for every import, module level or inside a function, of a test
+    module (`test_*`, also as `tests.test_*`) or of conftest (pytest's, not a helper module) by a
+    Python file directly in `tests`."""
+    out = []
+    for path in sorted(tests.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+                if node.module in (None, "tests"):                   # from tests import test_x
+                    names += [a.name for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            for name in names:
+                last = name.removeprefix("tests.").split(".")[0]
+                if last.startswith("test_") or last == "conftest":
+                    out.append(f"{path.name}:{node.lineno} imports {name}")
+    return out
+
+
+def test_no_test_file_imports_another_test_file():
+    bad = _test_file_imports()
+    assert not bad, "move the shared helper into tests/support.py: " + "; ".join(bad)
+
+
+def test_the_test_import_rule_catches_a_test_module_import(tmp_path):
+    (tmp_path / "test_a.py").write_text("from test_b import helper\n")
+    (tmp_path / "test_c.py").write_text("def f():\n    import tests.test_b\n    from conftest import x\n")
+    (tmp_path / "test_d.py").write_text("from support import helper\nimport testing_tools\n")
+    (tmp_path / "test_e.py").write_text("from tests import test_b\n")
+    assert _test_file_imports(tmp_path) == ["test_a.py:1 imports test_b", "test_c.py:2 imports tests.test_b",
+                                            "test_c.py:3 imports conftest", "test_e.py:1 imports test_b"]

@@ -13,7 +13,7 @@ from omegaconf import DictConfig
 
 from conceptgraphs_refobj.errors import InputError, UnsafeMapError
 from conceptgraphs_refobj.io.mapfile import load_map, save_map
-from conftest import write_map
+from support import write_map
 
 pytestmark = pytest.mark.quick
 

@@ -269,7 +269,7 @@ def test_refine_job_runs_with_predator(example_copy, tmp_path, capsys):
     the process boundary, are what is tested here)."""
     from conceptgraphs_refobj.io.mapfile import load_map
     from conceptgraphs_refobj.refine import run
-    from test_config import compose_app
+    from support import compose_app
 
     out = tmp_path / "refined.pkl.gz"
     record = run(compose_app([f"map={example_copy / 'map.pkl.gz'}", f"refs={example_copy / 'refs'}", f"out={out}",

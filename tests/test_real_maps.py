@@ -16,7 +16,7 @@ from conceptgraphs_refobj.match import Matcher
 from conceptgraphs_refobj.synth import shapes
 from conceptgraphs_refobj.synth.partial import sample_mesh
 from conceptgraphs_refobj.vocab import concepts_of, is_generic, relation
-from test_config import compose_app
+from support import compose_app
 
 pytestmark = pytest.mark.quick
 

@@ -8,8 +8,7 @@ import json
 
 import pytest
 
-from conftest import SHARED_DATA
-from test_config import compose_app
+from support import SHARED_DATA, compose_app
 
 CASE = SHARED_DATA / "scan2cad_scene0470_00"
 

@@ -15,10 +15,8 @@ import yaml
 from omegaconf import DictConfig
 
 from conceptgraphs_refobj.io.mapfile import load_map
-from conceptgraphs_refobj.refine import run
 from conceptgraphs_refobj.synth.trials import pose_error
-from conftest import write_map
-from test_config import compose_app
+from support import refine_job, write_map
 
 RECORD_FIELDS = {"object_index", "object_id", "ref_id", "ref_label", "T_map_ref", "fitness", "inlier_rmse",
                  "registrar", "voxel_size", "attempts"}
@@ -26,12 +24,6 @@ RECORD_FIELDS = {"object_index", "object_id", "ref_id", "ref_label", "T_map_ref"
 
 def sha(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def job(ex: Path, out_name="out.pkl.gz", extra=()):
-    cfg = compose_app([f"map={ex / 'map.pkl.gz'}", f"refs={ex / 'refs'}", f"out={ex / out_name}",
-                       "progress=false", *extra])
-    return run(cfg), ex / out_name
 
 
 def test_places_the_references_where_they_belong(refined_example):
@@ -76,7 +68,7 @@ def test_output_map_layout_and_untouched_objects(refined_example):
 def test_same_config_same_map(refined_example, example_copy):
     """A second run of the same config, in another folder and later in the same process, writes
     the same bytes (the shared run also wrote an obj_json, which does not touch the map)."""
-    _, again = job(example_copy, "again.pkl.gz")
+    _, again = refine_job(example_copy, "again.pkl.gz")
     assert sha(again) == sha(refined_example.out)
 
 
@@ -86,7 +78,7 @@ def test_main_layout_survives_the_job(tmp_path, example_dir, main_map_data):
     path = write_map(tmp_path / "map.pkl.gz", main_map_data)
     before = sha(path)
     (tmp_path / "refs").symlink_to(example_dir / "refs")
-    record, out = job(tmp_path)
+    record, out = refine_job(tmp_path)
     dst = load_map(out)
     assert dst.layout == "main" and isinstance(dst.data["cfg"], DictConfig)
     assert set(dst.data["bg_objects"]) == {"wall", "floor"}
@@ -99,7 +91,7 @@ def test_nan_object_is_skipped_and_the_rest_refined(tmp_path, example_dir):
     data["objects"][0]["pcd_np"][3, 0] = np.nan
     write_map(tmp_path / "map.pkl.gz", data)
     (tmp_path / "refs").symlink_to(example_dir / "refs")
-    record, out = job(tmp_path)
+    record, out = refine_job(tmp_path)
     placed = {p["object_index"] for p in record["placements"]}
     assert 0 not in placed and {1, 3, 4} <= placed
     assert np.isnan(load_map(out).objects[0]["pcd_np"]).any(), "a skipped object is written back untouched"
@@ -108,9 +100,9 @@ def test_nan_object_is_skipped_and_the_rest_refined(tmp_path, example_dir):
 def test_empty_map_and_refine_off(tmp_path, example_dir, example_copy):
     write_map(tmp_path / "map.pkl.gz", {"objects": [], "cfg": {}, "class_names": [], "class_colors": {}, "edges": None})
     (tmp_path / "refs").symlink_to(example_dir / "refs")
-    record, out = job(tmp_path)
+    record, out = refine_job(tmp_path)
     assert record["placements"] == [] and load_map(out).objects == []
-    record, out = job(example_copy, out_name="off.pkl.gz", extra=["enabled=false"])
+    record, out = refine_job(example_copy, out_name="off.pkl.gz", extra=["enabled=false"])
     assert record == {} and "refobj" not in load_map(out).data
     assert load_map(out).objects[0]["pcd_np"].shape == load_map(example_copy / "map.pkl.gz").objects[0]["pcd_np"].shape
 
@@ -236,7 +228,7 @@ def test_obj_json_on_a_map_with_oriented_boxes(example_copy):
         o["bbox_np"] = np.asarray(box.get_box_points())
         o["curr_obj_num"] = int(rng.integers(1, 100))
     save_map(mf, example_copy / "map.pkl.gz")
-    _, out = job(example_copy, extra=[f"obj_json={example_copy / 'obj.json'}"])
+    _, out = refine_job(example_copy, extra=[f"obj_json={example_copy / 'obj.json'}"])
     import json
 
     graph = json.loads((example_copy / "obj.json").read_text())

@@ -17,7 +17,7 @@ from conceptgraphs_refobj.config import build_registrars, build_scorer, build_st
 from conceptgraphs_refobj.geometry import random_rotation, rigid, transform_points
 from conceptgraphs_refobj.synth.partial import observe_partial, sample_mesh
 from conceptgraphs_refobj.synth.trials import ASYMMETRIC, distractor_scene, make_trial, pose_error, surface_error
-from test_config import compose_app
+from support import compose_app
 
 SEEDS = range(5)      # bench/pose_accuracy.py runs 8 and more
 

@@ -8,55 +8,13 @@ import pickle
 import numpy as np
 import pytest
 
-from conceptgraphs_refobj.geometry import transform_points
 from conceptgraphs_refobj.io.mapfile import load_map
 from conceptgraphs_refobj.domain import Reference
 from conceptgraphs_refobj.synth.trials import make_trial
-from conftest import make_object, write_map
-from test_config import compose_app
+from support import (chair_with_floor_and_blob, compose_app, floor_grid, make_object, split_chair, write_chair_refs,
+                     write_map)
 
 pytestmark = pytest.mark.quick
-
-
-def _split_chair(seed=0):
-    """An upright chair on a floor, seen from the front and above, its segment split into the
-    upper part and the legs (as the real scan's segmentation does); the reference model."""
-    from types import SimpleNamespace
-
-    from conceptgraphs_refobj.geometry import rigid
-    from conceptgraphs_refobj.synth import shapes
-    from conceptgraphs_refobj.synth.partial import observe_partial, sample_mesh
-    from conceptgraphs_refobj.geometry import axis_angle as _axis_angle
-
-    rng = np.random.default_rng(100 + seed)
-    mesh = shapes.chair()
-    reference, _ = sample_mesh(mesh, 20000, seed=2 * seed + 1, with_color=False)
-    full, _ = sample_mesh(mesh, 40000, seed=2 * seed + 2, with_color=False)
-    yaw = rng.uniform(0, 2 * np.pi)
-    T = rigid(_axis_angle(np.array([0.0, 0.0, 1.0]), yaw), np.array([1.0, 0.5, 0.0]))
-    world = transform_points(T, full)
-    view = np.array([np.cos(yaw + 0.3), np.sin(yaw + 0.3), 0.6])
-    observed, _ = observe_partial(world, None, rng, keep_fraction=0.6, noise=0.004, voxel=0.01, direction=view)
-    z = observed[:, 2]
-    legs, upper = observed[z < 0.2], observed[z >= 0.2]
-    return SimpleNamespace(reference=reference, T_map_ref=T, observed=observed), upper, legs
-
-
-def _floor(rng):
-    fx, fy = np.meshgrid(np.arange(-1.5, 3.5, 0.02), np.arange(-1.5, 2.5, 0.02))
-    return np.c_[fx.ravel(), fy.ravel(), rng.normal(0, 0.002, fx.size)]
-
-
-def _refs(tmp_path, points) -> object:
-    import open3d as o3d
-    import yaml
-
-    d = tmp_path / "refs"
-    d.mkdir()
-    o3d.io.write_point_cloud(str(d / "chair.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
-    (d / "refs.yaml").write_text(yaml.safe_dump({"references": [{"id": "chair_ref", "label": "chair",
-                                                                  "file": "chair.ply"}]}))
-    return d
 
 
 def _run(tmp_path, data, *extra):
@@ -71,13 +29,13 @@ def _run(tmp_path, data, *extra):
 
 @pytest.fixture()
 def split_map(tmp_path):
-    t, upper, legs = _split_chair()
-    _refs(tmp_path, t.reference)
+    t, upper, legs = split_chair()
+    write_chair_refs(tmp_path, t.reference)
     rng = np.random.default_rng(5)
     lamp = rng.uniform(0, 0.3, (300, 3)) + t.observed.mean(axis=0) + np.array([3.0, 0.0, 0.0])
     objs = [make_object(lamp, "lamp", rng), make_object(upper, "chair", rng), make_object(legs, "chair", rng),
             make_object(lamp + np.array([0.0, 3.0, 0.0]), "lamp", rng),
-            make_object(_floor(rng), "floor", rng, is_background=True)]
+            make_object(floor_grid(rng), "floor", rng, is_background=True)]
     edges = [{"obj1_index": 2, "obj2_index": 0, "rel_type": "next to", "num_detections": 2},
              {"obj1_index": 1, "obj2_index": 0, "rel_type": "next to", "num_detections": 3},
              {"obj1_index": 3, "obj2_index": 0, "rel_type": "next to", "num_detections": 1},
@@ -120,7 +78,7 @@ def test_absorb_off_keeps_every_object(tmp_path, split_map):
 
 def test_a_duplicated_table_is_one_object(tmp_path):
     t = make_trial("table", 1)
-    _refs(tmp_path, t.reference)
+    write_chair_refs(tmp_path, t.reference)
     rng = np.random.default_rng(2)
     twin = t.observed + rng.normal(scale=0.003, size=t.observed.shape)
     objs = [make_object(t.observed, "table", rng), make_object(twin, "table", rng)]
@@ -156,9 +114,9 @@ def test_the_stage_reports_absorbed_fragments_in_memory(embedder):
     from conceptgraphs_refobj.config import build_stage
     from conceptgraphs_refobj.domain import SceneObject
 
-    t, upper, legs = _split_chair(1)
+    t, upper, legs = split_chair(1)
     stage = build_stage(compose_app(["progress=false", "matcher.feature=none"]), embedder=embedder)
-    floor = SceneObject(2, "f", "floor", [], _floor(np.random.default_rng(0)), None, None, is_background=True)
+    floor = SceneObject(2, "f", "floor", [], floor_grid(np.random.default_rng(0)), None, None, is_background=True)
     objs = [SceneObject(0, "a", "chair", [], upper, None, None), SceneObject(1, "b", "", [], legs, None, None), floor]
     report = stage.run(objs, [Reference("c", "chair", None, t.reference)], map_voxel=0.01)
     assert [d.object_index for d in report.placements] == [0] and report.absorbed == [(1, 0)]
@@ -182,27 +140,14 @@ def test_alidev_edge_mapping_copy_shows_the_refined_objects_without_absorption(t
 
 
 # -- under-segmentation: a segment larger than its reference -----------------------------------
-def _chair_with_floor_and_blob(seed=0):
-    """A chair segment that also carries a patch of the floor it stands on and a small separate
-    cluster beside it (masks that bled); the map has its own floor object."""
-    t, _, _ = _split_chair(seed)
-    rng = np.random.default_rng(30 + seed)
-    centre = t.T_map_ref[:3, 3]
-    g = np.arange(-0.4, 0.4, 0.015)
-    fx, fy = np.meshgrid(g, g)
-    patch = np.c_[fx.ravel() + centre[0], fy.ravel() + centre[1], rng.normal(0, 0.002, fx.size)]
-    blob = transform_points(t.T_map_ref, rng.uniform(-0.03, 0.03, (80, 3)) + np.array([0.37, 0.0, 0.3]))
-    return t, patch, blob
-
-
 def test_a_chair_segment_with_a_floor_patch_is_placed_on_the_chair_and_the_rest_split_off(tmp_path):
-    t, patch, blob = _chair_with_floor_and_blob()
-    _refs(tmp_path, t.reference)
+    t, patch, blob = chair_with_floor_and_blob()
+    write_chair_refs(tmp_path, t.reference)
     rng = np.random.default_rng(4)
     segment = np.concatenate([t.observed, patch, blob])
     lamp = rng.uniform(0, 0.3, (300, 3)) + np.array([4.0, 0.0, 0.0])
     objs = [make_object(lamp, "lamp", rng), make_object(segment, "chair", rng),
-            make_object(_floor(rng), "floor", rng, is_background=True)]
+            make_object(floor_grid(rng), "floor", rng, is_background=True)]
     data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair", "lamp"],
             "class_colors": {}, "edges": [{"obj1_index": 1, "obj2_index": 0, "rel_type": "next to",
                                            "num_detections": 2}]}
@@ -233,11 +178,11 @@ def test_a_chair_segment_with_a_floor_patch_is_placed_on_the_chair_and_the_rest_
 
 
 def test_split_off_refuses_the_oversize_segment(tmp_path):
-    t, patch, blob = _chair_with_floor_and_blob()
-    _refs(tmp_path, t.reference)
+    t, patch, blob = chair_with_floor_and_blob()
+    write_chair_refs(tmp_path, t.reference)
     rng = np.random.default_rng(4)
     objs = [make_object(np.concatenate([t.observed, patch, blob]), "chair", rng),
-            make_object(_floor(rng), "floor", rng, is_background=True)]
+            make_object(floor_grid(rng), "floor", rng, is_background=True)]
     data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair"], "class_colors": {},
             "edges": None}
     rec, out = _run(tmp_path, data, "split=false")
@@ -252,11 +197,11 @@ def test_a_pose_shifted_off_the_object_leaves_its_other_half_attached():
     from conceptgraphs_refobj.registration.base import Scorer
     from conceptgraphs_refobj.verify import Verifier
 
-    t, patch, _ = _chair_with_floor_and_blob(1)
+    t, patch, _ = chair_with_floor_and_blob(1)
     rng = np.random.default_rng(0)
     segment = np.concatenate([t.observed, patch])
     objs = [SceneObject(0, "c", "chair", [], segment, None, None),
-            SceneObject(1, "f", "floor", [], _floor(rng), None, None, is_background=True)]
+            SceneObject(1, "f", "floor", [], floor_grid(rng), None, None, is_background=True)]
     ctx = SceneContext(objs, 0.01)
     judge = Verifier().judge(Scorer(), t.reference, segment, ctx, 0, split=True)
     right = judge(t.T_map_ref)

@@ -4,21 +4,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 from conceptgraphs_refobj.config import build_stage, stage_node
 from conceptgraphs_refobj.errors import ConfigError
+from support import HOST_APP, host_cfg
 
-HOST = Path(__file__).resolve().parent / "host_app"
-
-
-def host_cfg(overrides):
-    with initialize_config_dir(config_dir=str(HOST / "conf"), version_base=None):
-        return compose(config_name="rerun_realtime_mapping", overrides=list(overrides))
 
 
 def test_plugin_is_discovered():
@@ -30,7 +23,7 @@ def test_plugin_is_discovered():
 
 
 def test_info_searchpath_lists_our_configs():
-    p = subprocess.run([sys.executable, str(HOST / "host.py"), "--info", "searchpath"], capture_output=True,
+    p = subprocess.run([sys.executable, str(HOST_APP / "host.py"), "--info", "searchpath"], capture_output=True,
                        text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "pkg://conceptgraphs_refobj.conf" in p.stdout

@@ -10,7 +10,7 @@ from conceptgraphs_refobj.geometry import transform_points, voxel_downsample
 from conceptgraphs_refobj.domain import SceneObject
 from conceptgraphs_refobj.domain import Reference
 from conceptgraphs_refobj.synth.trials import make_trial
-from test_config import compose_app
+from support import compose_app
 
 pytestmark = pytest.mark.quick
 

@@ -141,7 +141,7 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     import hashlib
 
     from conceptgraphs_refobj.refine import run as job
-    from test_config import compose_app
+    from support import compose_app
 
     ex = refined_example.dir
     out = tmp_path / "w2.pkl.gz"

@@ -104,7 +104,7 @@ def test_mapper_makes_partial_objects_that_refinement_completes(tiny_scene, tmp_
     large = [r for r in base["per_object"] if r["gt_voxels"] > 500]
     assert sum(r["segment"] is not None for r in large) >= 0.8 * len(large), "most large GT objects get a segment"
     assert sum(r["iou"] < 0.9 for r in large) >= 0.8 * len(large), "and they are partial"
-    from test_config import compose_app
+    from support import compose_app
     from conceptgraphs_refobj.refine import run
 
     cfg = compose_app([f"map={tmp_path / 'map.pkl.gz'}", f"refs={out / 'refs'}", f"out={tmp_path / 'ref.pkl.gz'}",

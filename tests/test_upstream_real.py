@@ -303,7 +303,7 @@ def test_upstreams_own_config_saves_a_map_we_load_and_writes_nothing_beside_the_
     """Issue: composed with repo_root at the snapshot, upstream's latest_pcd_filepath put a symlink
     to a temporary file into ../shared/upstream/concept-graphs-ali-dev/. With that path in tmp, the
     snapshot is untouched, and the map upstream's save_pointcloud writes from its own config loads."""
-    from conftest import tree_changes, tree_snapshot
+    from support import tree_changes, tree_snapshot
 
     from conceptgraphs_refobj.io.mapfile import load_map
 
