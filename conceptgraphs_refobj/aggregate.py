@@ -138,7 +138,8 @@ def figure8(rows: list[dict], out: Path) -> list[Path]:
 
 def _overlap_colours(pred_path: Path, gt_path: Path, voxel: float):
     """Points (N,3) and colours per predicted point, plus uncovered GT points."""
-    from .eval.metrics import STRUCTURAL_CLASSES, evaluate_segments, is_structural
+    from .eval.metrics import evaluate_segments
+    from .vocab import STRUCTURAL_CLASSES, is_structural
     from .io.gt import load_gt
     from .io.mapfile import load_map
 

@@ -8,17 +8,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def as_points(array, name: str = "points") -> np.ndarray:
-    """Return a float64 (N, 3) copy-free view; raise ValueError on a bad shape or NaN/inf."""
-    pts = np.asarray(array, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {pts.shape}")
-    if not np.isfinite(pts).all():
-        bad = int((~np.isfinite(pts)).any(axis=1).sum())
-        raise ValueError(f"{name} holds {bad} non-finite (NaN/inf) point(s)")
-    return pts
-
-
 _MEMO: dict[int, tuple] | None = None
 
 

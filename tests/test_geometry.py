@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conceptgraphs_refobj.geometry import (as_points, bbox_is_axis_aligned, box_corners, pca_extents,
+from conceptgraphs_refobj.geometry import (bbox_is_axis_aligned, box_corners, pca_extents,
                                            random_rotation, rotation_angle_deg, voxel_downsample)
 from conceptgraphs_refobj.registration.base import Scorer
 
@@ -39,13 +39,6 @@ def test_box_kind_is_preserved():
 def test_rotation_angle():
     Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], float)
     assert rotation_angle_deg(np.eye(3), Rz) == pytest.approx(90.0)
-
-
-def test_as_points_rejects_nan_and_bad_shapes():
-    with pytest.raises(ValueError, match="non-finite"):
-        as_points([[0, 0, np.nan]])
-    with pytest.raises(ValueError, match="shape"):
-        as_points([[0, 0]])
 
 
 def test_scorer_direction_is_observed_to_model():

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conceptgraphs_refobj.eval.metrics import evaluate_segments, is_structural
+from conceptgraphs_refobj.eval.metrics import evaluate_segments
+from conceptgraphs_refobj.vocab import is_structural
 
 pytestmark = pytest.mark.quick
 
@@ -65,15 +66,8 @@ def test_one_class_vocabulary_for_the_evaluate_command_the_grid_and_the_stage():
     from hydra import compose, initialize_config_module
 
     from conceptgraphs_refobj import vocab
-    from conceptgraphs_refobj.context import FLOOR_CLASSES
-    from conceptgraphs_refobj.eval import metrics
-    from conceptgraphs_refobj.io import mapfile
-    from conceptgraphs_refobj.mapping import mapper
 
     with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
         cfg = compose(config_name="evaluate_app", overrides=["pred=p", "gt=g"])
     assert cfg.exclude_classes is None                      # -> vocab.STRUCTURAL_CLASSES, as the grid
-    assert metrics.STRUCTURAL_CLASSES is vocab.STRUCTURAL_CLASSES
-    assert mapfile.SUPPORT_CLASSES is vocab.BACKGROUND_CLASSES and mapper.BACKGROUND is vocab.BACKGROUND_CLASSES
-    assert FLOOR_CLASSES is vocab.FLOOR_CLASSES
     assert vocab.is_structural("curtain-rod") and vocab.is_structural("Wall_Plug") and not vocab.is_structural("chair")

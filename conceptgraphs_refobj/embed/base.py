@@ -2,14 +2,12 @@
 
 An embedder maps texts to L2-normalised vectors in a named *space*
 (e.g. ``open_clip:ViT-H-14:laion2b_s32b_b79k`` or ``sentence:all-MiniLM-L6-v2``).
-Vectors from two spaces are never compared: `check_same_space` raises.
+Vectors from two spaces are never compared (the matcher refuses such a pair: `EmbeddingSpaceError`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from ..errors import EmbeddingSpaceError
 
 
 class Embedder:
@@ -41,8 +39,3 @@ class Embedder:
         """Labels wrapped in the embedder's prompt ("an image of {}" for CLIP)."""
         return self.embed_texts([self.prompt.format(label) for label in labels])
 
-
-def check_same_space(space_a: str, dim_a: int, space_b: str, dim_b: int) -> None:
-    if space_a != space_b or dim_a != dim_b:
-        raise EmbeddingSpaceError(
-            f"cannot compare embeddings of space '{space_a}' ({dim_a}-d) with '{space_b}' ({dim_b}-d)")

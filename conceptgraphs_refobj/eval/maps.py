@@ -15,7 +15,8 @@ def evaluate_map(pred_path: Path, gt_path: Path, voxel_size: float = 0.02, exclu
                  exclude_pred_background: bool = True, min_frame_overlap: float = 0.1, seed: int = 0) -> dict:
     from ..io.gt import load_gt
     from ..io.mapfile import load_map, placed_labels
-    from .metrics import STRUCTURAL_CLASSES, evaluate_segments, is_structural
+    from ..vocab import STRUCTURAL_CLASSES, is_structural
+    from .metrics import evaluate_segments
 
     exclude = tuple(exclude_classes) if exclude_classes is not None else STRUCTURAL_CLASSES
     mapfile = load_map(pred_path)

@@ -18,8 +18,6 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import linear_sum_assignment
 
-from ..vocab import STRUCTURAL_CLASSES, is_structural  # noqa: F401 - re-exported for callers
-
 
 @dataclass
 class EvalResult:

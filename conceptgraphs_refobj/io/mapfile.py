@@ -26,15 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from ..domain import SceneObject
-from ..errors import InputError, UnsafeMapError
+from ..errors import InputError
+from ..vocab import BACKGROUND_CLASSES
 from .atomic import atomic_write
 from .safe_pickle import safe_load
 
 log = logging.getLogger(__name__)
 
 PICKLE_PROTOCOL = 4
-# background classes: a placed model may touch them without that counting as a collision
-from ..vocab import BACKGROUND_CLASSES as SUPPORT_CLASSES  # noqa: E402
 
 
 @dataclass
@@ -170,7 +169,7 @@ def scene_object(index: int, obj: dict, path: Path | None, fault: str | None = N
     if len(pts) == 0:
         usable, reason = False, "object has no points"
         log.warning("%s: object %d (%s) skipped: %s", path, index, name or oid, reason)
-    background = _flag(obj.get("is_background")) or name.strip().lower() in SUPPORT_CLASSES
+    background = _flag(obj.get("is_background")) or name.strip().lower() in BACKGROUND_CLASSES
     return SceneObject(index, oid, name, captions, pts, cols, clip, background, usable, reason)
 
 

@@ -28,8 +28,7 @@ from scipy.spatial import cKDTree
 
 from ..geometry import box_corners, voxel_downsample
 from ..io.replica import ReplicaSequence
-
-from ..vocab import BACKGROUND_CLASSES as BACKGROUND  # noqa: E402
+from ..vocab import BACKGROUND_CLASSES
 
 
 @dataclass
@@ -282,7 +281,7 @@ class Mapper:
                 "image_idx": list(o.image_idx), "mask_idx": [0] * o.num_detections,
                 "color_path": [str(self.seq.color_paths[i].relative_to(self.seq.root)) for i in o.image_idx],
                 "mask": [], "xyxy": [], "conf": [1.0] * o.num_detections, "captions": [f"a {o.class_name}"],
-                "inst_color": rng.uniform(0, 1, 3), "is_background": o.class_name in BACKGROUND,
+                "inst_color": rng.uniform(0, 1, 3), "is_background": o.class_name in BACKGROUND_CLASSES,
                 "pcd_np": o.points, "pcd_color_np": o.colors, "bbox_np": box_corners(o.points, True),
                 "clip_ft": o.clip_ft.astype(np.float32),
             })

@@ -159,10 +159,6 @@ class Scorer:
         """The fixed subset of at most `coverage_points` model points (coverage, context checks)."""
         return self._model(reference).coverage_sample
 
-    def model_tree(self, reference: np.ndarray) -> cKDTree:
-        """A KD-tree over all the reference's points (built once per reference)."""
-        return self._model(reference).tree
-
     def model_extent(self, reference: np.ndarray) -> float:
         """The reference's largest principal extent, metres."""
         return self._model(reference).extent

@@ -195,9 +195,3 @@ def _search(src: np.ndarray, target: Target, corr: np.ndarray, distance: float, 
     inliers = int((np.linalg.norm(moved - ct, axis=1) <= distance).sum())
     return RansacResult(np.asarray(T), fit, -neg_rmse, inliers, done)
 
-
-def feature_correspondences(source_features: np.ndarray, target_features: np.ndarray,
-                            mutual: bool = False) -> np.ndarray:
-    """(n, 2) source->target nearest neighbours in feature space (features as rows); with
-    `mutual`, only pairs that are each other's nearest."""
-    return Target(np.zeros((0, 3)), 1.0, target_features).correspondences(source_features, mutual)
