@@ -1,7 +1,7 @@
 """The stage on real ScanNet scans: maps from one scan, references cut from another scan of the room.
 
     python bench/scannet_scenes.py [--cases 0001-real,0005-clean | all] [--quick] [--seeds 0,1]
-                                   [--rot-tol 10] [--trans-tol 0.10] [overrides ...]
+                                   [--rot-tol 10] [--trans-tol 0.10] [--no-anchor] [overrides ...]
 
 Each case (`synth.scannet.CASES`: 9 cases, 7 rooms; `--quick`: 3 of them) is built once by
 `synth.scannet.build_case` and cached in `bench/.cache/scannet/<case>-s<seed>/`:
@@ -28,6 +28,11 @@ candidate"), gIoU and mIoU before and after (`eval.maps.evaluate_map`, at 2 cm v
 ground-truth instance, so that splitting is not rewarded), the time (the refine job's own table
 goes to the case folder's `refine.log`); then a summary over the cases. Writes the results to
 `bench/.cache/scannet/results.json`. Exits 0; skips with a message when the scans are absent.
+
+The anchor (on unless `--no-anchor`): a plain FPFH pipeline (`bench/naive_fpfh.py`: candidates by
+class name, three voxels x three seeds of FPFH + RANSAC + point-to-plane ICP, the best fitness
+placed, no rejection rule) run in the same process on the same cases, judged by the same check
+(`score`), with its time: a row under each case in the summary.
 """
 
 from __future__ import annotations
@@ -189,6 +194,17 @@ def score(folder: Path, info: dict, rec: dict, rot_tol: float, trans_tol: float)
             "placements": len(rows)}
 
 
+def print_anchor(res: dict, seconds: float) -> None:
+    print(f"anchor, a plain FPFH pipeline (bench/naive_fpfh.py): right {res['right']}/{res['n']}   wrong placements "
+          f"{res['wrong']}   missed {res['missed']}   {seconds:.1f} s")
+    for r in res["references"]:
+        on = ",".join(str(p["object"]) for p in r["placements"]) or "-"
+        rot = ",".join("" if p["rot_deg"] is None else f"{p['rot_deg']:.1f}" for p in r["placements"])
+        tr = ",".join("" if p["trans_m"] is None else f"{p['trans_m'] * 100:.1f}" for p in r["placements"])
+        own = ",".join(map(str, r["objects"])) + (f" +{len(r['copies'])}c" if r["copies"] else "")
+        print(f"  {r['id']:16s} {r['label'][:16]:16s} {own:12s} {on:10s} {rot:>6s} {tr:>7s}  {r['status']}")
+
+
 def print_case(name: str, info: dict, res: dict, before: dict, after: dict, seconds: float, build_s: float) -> None:
     e = info["edits"]
     print(f"\n== {name}: map {info['key']['map_scan']}, references from {info['key']['ref_scan'] or 'the same scan'}, "
@@ -236,6 +252,8 @@ def main() -> int:
     ap.add_argument("--rot-tol", type=float, default=10.0, help="degrees")
     ap.add_argument("--trans-tol", type=float, default=0.10, help="metres")
     ap.add_argument("--json", type=Path, default=CACHE / "results.json")
+    ap.add_argument("--anchor", action=argparse.BooleanOptionalAction, default=True,
+                    help="also run the plain FPFH pipeline (bench/naive_fpfh.py) on every case")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     if not (args.data / "nyu40.json").exists():
@@ -269,6 +287,16 @@ def main() -> int:
             results.append({"case": name, "seed": seed, "key": info["key"], "edits": info["edits"],
                             **{k: v for k, v in res.items()}, "before": before, "after": after,
                             "seconds": seconds, "build_seconds": build_s, "attempts": n_attempts})
+            if args.anchor:
+                from naive_fpfh import place_case      # bench/ is this script's folder on sys.path
+
+                t0 = time.perf_counter()
+                anchor_rec = place_case(folder)
+                anchor_s = time.perf_counter() - t0
+                anchor = score(folder, info, anchor_rec, args.rot_tol, args.trans_tol)
+                print_anchor(anchor, anchor_s)
+                results[-1]["anchor"] = {**anchor, "seconds": anchor_s,
+                                         "attempts": sum(p["attempts"] for p in anchor_rec["placements"])}
     print(f"\nsummary (right: placed within {args.rot_tol:g} deg / {args.trans_tol * 100:g} cm on a piece of its "
           f"instance or of an identical copy; wrong: placements)")
     print(f"{'case':11s} {'seed':>4s} {'seg':9s} {'refs':>4s} {'right':>5s} {'wrong':>5s} {'(same cls)':>10s} "
@@ -279,10 +307,20 @@ def main() -> int:
         print(f"{r['case']:11s} {r['seed']:4d} {r['key']['segmentation']:9s} {r['n']:4d} {r['right']:5d} "
               f"{r['wrong']:5d} {r['wrong_same_class']:10d} {r['missed']:6d} {ba(r, 'giou')} {ba(r, 'giou_folded')} "
               f"{ba(r, 'miou')} {ba(r, 'giou@5cm')} {ba(r, 'giou_folded@5cm')} {r['seconds']:5.1f} {r['attempts']:8d}")
+        if "anchor" in r:
+            a = r["anchor"]
+            print(f"{'  anchor':11s} {'':4s} {'':9s} {a['n']:4d} {a['right']:5d} {a['wrong']:5d} {a['wrong_same_class']:10d} "
+                  f"{a['missed']:6d} {'-':>13s} {'-':>13s} {'-':>13s} {'-':>13s} {'-':>13s} {a['seconds']:5.1f} "
+                  f"{a['attempts']:8d}")
     tot = {k: sum(r[k] for r in results) for k in ("n", "right", "wrong", "wrong_same_class", "missed", "attempts")}
     print(f"{'total':11s} {'':4s} {'':9s} {tot['n']:4d} {tot['right']:5d} {tot['wrong']:5d} {tot['wrong_same_class']:10d} "
           f"{tot['missed']:6d}   attempts {tot['attempts']}, refine {sum(r['seconds'] for r in results):.0f} s "
           f"({time.perf_counter() - t_all:.0f} s in all)")
+    anchors = [r["anchor"] for r in results if "anchor" in r]
+    if anchors:
+        at = {k: sum(a[k] for a in anchors) for k in ("n", "right", "wrong", "wrong_same_class", "missed", "attempts")}
+        print(f"{'  anchor':11s} {'':4s} {'':9s} {at['n']:4d} {at['right']:5d} {at['wrong']:5d} {at['wrong_same_class']:10d} "
+              f"{at['missed']:6d}   attempts {at['attempts']}, plain FPFH {sum(a['seconds'] for a in anchors):.0f} s")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=1, default=float))
     print(f"results: {args.json.relative_to(ROOT) if args.json.is_relative_to(ROOT) else args.json}")
