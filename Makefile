@@ -5,7 +5,7 @@ DEMO_DIR ?= demo_out
 EXAMPLE_DIR ?= example_out
 METHODS ?= baseline,fpfh_0.02,fpfh_0.10,predator_0.025,predator_0.08,combined,ours
 
-.PHONY: install test test-quick fuzz demo demo-example bench experiments clean
+.PHONY: install test test-quick fuzz demo demo-example bench experiments clean train-predator-real
 
 install:
 	bash .ci/install_system_deps.sh
@@ -61,6 +61,22 @@ bench:
 	$(PYTHON) bench/scannet_scenes.py
 
 # the paper's grid on both synthetic scenes (cached in experiments/), then its tables and figures
+# PREDATOR on real cross-scan object pairs (issue: gravity-aware registration): the pairs of the
+# training rooms and of the held-out rooms (validation), then about 100 minutes of training on
+# one CPU core, fine-tuning the shipped model, yaw-only poses; then the real-pairs benchmark
+SCANS ?= ../shared/data/scannet_scenes
+TRAIN_DIR ?= runs/predator_real
+train-predator-real:
+	mkdir -p $(TRAIN_DIR)
+	$(PYTHON) -m conceptgraphs_refobj.training.pairs scans=$(SCANS) out=$(TRAIN_DIR)/real_train.npz rooms=train
+	$(PYTHON) -m conceptgraphs_refobj.training.pairs scans=$(SCANS) out=$(TRAIN_DIR)/real_heldout.npz rooms=held_out
+	$(PYTHON) -m conceptgraphs_refobj.training.predator out=$(TRAIN_DIR) \
+		init=conceptgraphs_refobj/registration/predator/weights/small_refobj.pt \
+		real_pairs=$(TRAIN_DIR)/real_train.npz p_real=0.6 rotation=yaw \
+		val_real=$(TRAIN_DIR)/real_heldout.npz val_pairs=54 iterations=9000 lr_step=3000 val_every=1000 \
+		log_every=100 threads=1 minutes=105 seed=0
+	$(PYTHON) bench/predator_vs_fpfh.py --real-only --new-weights $(TRAIN_DIR)/best.pt
+
 experiments:
 	$(PYTHON) -m conceptgraphs_refobj.experiment -m scene=room0_like,room2_like stride=1,4,8 method=$(METHODS) work_dir=experiments
 	$(PYTHON) -m conceptgraphs_refobj.aggregate work_dir=experiments

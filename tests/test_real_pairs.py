@@ -65,3 +65,26 @@ def test_real_pairs_map_one_side_onto_the_other_within_the_fit_tolerance(pairs, 
     assert len(back) == len(pairs)
     assert all(np.array_equal(x["source"], y["source"]) and np.array_equal(x["T"], y["T"])
                and x["overlap"] == y["overlap"] and x["scans"] == y["scans"] for x, y in zip(back, pairs))
+
+
+def test_validation_takes_held_out_rooms_only_and_poses_each_pair_truly(pairs, tmp_path):
+    """`val_real=`: the trainer validates on real pairs of the held-out rooms, each posed with a
+    truth that maps the reference side onto the observed side; a file holding a training room
+    is refused by name."""
+    from conceptgraphs_refobj.cli import UsageError
+    from conceptgraphs_refobj.training.predator import real_validation_trials
+
+    save_real_pairs(pairs, tmp_path / "held.npz")
+    trials = real_validation_trials(tmp_path / "held.npz", n=50, seed=0)
+    assert len(trials) == len(pairs)
+    for t in trials:
+        median, _ = _median_surface(t.reference, t.observed, t.T_map_ref)
+        assert median < TIGHT["max_median"]
+        assert abs(np.linalg.det(t.T_map_ref[:3, :3]) - 1) < 1e-9
+    again = real_validation_trials(tmp_path / "held.npz", n=50, seed=0)
+    assert all(np.array_equal(a.T_map_ref, b.T_map_ref) for a, b in zip(trials, again))
+    assert len(real_validation_trials(tmp_path / "held.npz", n=1, seed=0)) == 1
+    leaked = [dict(p, room="scene0001") for p in pairs[:1]]
+    save_real_pairs(leaked, tmp_path / "train.npz")
+    with pytest.raises(UsageError, match="scene0001"):
+        real_validation_trials(tmp_path / "train.npz", n=5)

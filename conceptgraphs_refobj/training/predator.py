@@ -19,7 +19,10 @@ correspondences, class-balanced BCE on the overlap score and on the matchability
 score (does the point's feature nearest neighbour land within
 `matchability_radius` of its true position).
 Validation: registration recall (rotation < 5 deg and centroid translation
-< 5 cm) of the full registrar on held-out views of the scene references.
+< 5 cm) of the full registrar on held-out views of the scene references; with
+`val_real=PAIRS.npz` (`python -m conceptgraphs_refobj.training.pairs rooms=held_out`),
+on those real cross-scan pairs of the held-out rooms instead, posed as the real-pairs
+benchmark poses them, at its bar (10 deg / 10 cm).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ class TrainConfig:
     p_real: float = 0.0            # share of iterations on a real pair (when real_pairs is given)
     rotation: str = "any"          # poses of the pairs: any rotation, or yaw (upright, `tilt_deg` of tilt noise)
     tilt_deg: float = 3.0
+    val_real: str = ""             # held-out real pairs (`training.pairs rooms=held_out`): validate on them
     val_every: int = 500
     val_pairs: int = 24
     save_every: int = 100
@@ -201,6 +205,33 @@ def validation_trials(n: int, seed: int = 0):
     return trials
 
 
+def real_validation_trials(path, n: int, seed: int = 0):
+    """Trials of the real cross-scan pairs in `path`, which must all be of held-out rooms, posed as
+    `bench/predator_vs_fpfh.py --real-only` poses them: the observed side where its scan has it, the
+    reference side at a random yaw about its centroid (seeded); `n` pairs spread evenly over the
+    file (all if fewer)."""
+    from ..cli import UsageError
+    from ..geometry import rigid
+    from ..synth.trials import Trial, yaw_rotation
+    from .pairs import HELD_OUT_ROOMS, load_real_pairs
+
+    pairs = load_real_pairs(path)
+    trained_on = sorted({p["room"] for p in pairs} - set(HELD_OUT_ROOMS))
+    if trained_on:
+        raise UsageError(f"val_real={path}: holds pairs of the training rooms {', '.join(trained_on)} "
+                         f"(validation takes the held-out rooms {', '.join(HELD_OUT_ROOMS)} only)")
+    pick = np.unique(np.linspace(0, len(pairs) - 1, min(n, len(pairs))).round().astype(int)) if n > 0 else []
+    rng = np.random.default_rng(seed)
+    trials = []
+    for k in pick:
+        p = pairs[int(k)]
+        T_ref_src = rigid(yaw_rotation(rng.uniform(0, 2 * np.pi)), rng.uniform(-0.3, 0.3, 3)) @ rigid(
+            np.eye(3), -p["source"].mean(0))
+        trials.append(Trial(p["nyu40"], int(k), transform_points(T_ref_src, p["source"]), p["target"],
+                            np.asarray(p["T"]) @ np.linalg.inv(T_ref_src), p["target"]))
+    return trials
+
+
 def registration_recall(registrar, trials, rot_deg: float = 5.0, trans_m: float = 0.05) -> tuple[float, list]:
     from ..synth.trials import pose_error
 
@@ -277,7 +308,9 @@ def _train(cfg: TrainConfig) -> dict:
         sched.load_state_dict(data["scheduler"])
         start, best, elapsed = int(data["iteration"]), float(data["best"]), float(data["elapsed_s"])
         print(f"resuming {last} at iteration {start}")
-    trials = validation_trials(cfg.val_pairs, cfg.seed)
+    trials = (real_validation_trials(cfg.val_real, cfg.val_pairs, cfg.seed) if cfg.val_real
+              else validation_trials(cfg.val_pairs, cfg.seed))
+    val_thresholds = (10.0, 0.10) if cfg.val_real else (5.0, 0.05)   # the real-pairs bench's bar: 10 deg / 10 cm
     log = open(out / "log.jsonl", "a")
     meta = {"train": asdict(cfg), "library": names, "generic_kinds": "synth.shapes (all)",
             "real_rooms": sorted({p["room"] for p in real})}
@@ -291,7 +324,8 @@ def _train(cfg: TrainConfig) -> dict:
         if not trials:   # val_pairs=0: no validation (best.pt is not written)
             return None
         model.eval()
-        rec, errs = registration_recall(PredatorRegistrar.from_model(model, model.cfg.first_subsampling_dl), trials)
+        rec, errs = registration_recall(PredatorRegistrar.from_model(model, model.cfg.first_subsampling_dl), trials,
+                                        *val_thresholds)
         model.train()
         row = {"iteration": it, "val_recall": rec, "val_median_rot": float(np.median([e[0] for e in errs])),
                "elapsed_s": round(elapsed, 1)}
