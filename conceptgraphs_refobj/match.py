@@ -276,7 +276,32 @@ class Matcher:
             rel = rel_desc if rel_desc != "open" else rel
         return rel
 
-    def match(self, objects, refs, embedder) -> MatchResult:
+    def off_floor(self, points: np.ndarray, floor) -> np.ndarray:
+        """A segment without the floor it bled into (`floor`: `context.Floor`, or None): its
+        points within the floor band *outside* the footprint of the rest (grown by 5 cm). A real
+        mask that took a patch of floor along is sized by the object, not by the patch; a
+        chair's feet, inside its own footprint (a box along its principal axes), stay. The points themselves when nothing bled."""
+        if floor is None or len(points) < 3:
+            return points
+        pts = np.asarray(points, dtype=np.float64)
+        low = pts @ floor.up - floor.height <= 0.03 + 3.0 * floor.noise
+        if not low.any() or (~low).sum() < max(self.min_points, 3):
+            return points
+        e1 = np.cross(floor.up, [1.0, 0.0, 0.0])
+        if np.linalg.norm(e1) < 0.1:
+            e1 = np.cross(floor.up, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        uv = np.stack([pts @ e1, pts @ np.cross(floor.up, e1)], axis=1)
+        above = uv[~low]
+        axes = np.linalg.svd(above - above.mean(axis=0), full_matrices=False)[2]   # the footprint's own axes
+        uv = uv @ axes.T
+        lo, hi = (above @ axes.T).min(axis=0) - 0.05, (above @ axes.T).max(axis=0) + 0.05
+        outside = low & ~np.all((uv >= lo) & (uv <= hi), axis=1)
+        return points[~outside] if outside.any() else points
+
+    def match(self, objects, refs, embedder, ground=None) -> MatchResult:
+        """Candidates, reserve and groups of every reference. `ground` (the map's floor, or None):
+        segments are sized without their points on the floor."""
         sims, rule = self.similarities(objects, refs, embedder)
         floor = self.clip_min_similarity if rule == "clip" else self.min_similarity
         window = self.clip_window if rule == "clip" else self.window
@@ -284,7 +309,8 @@ class Matcher:
         ref_ext = [pca_extents(r.points) for r in refs]
         result = MatchResult(rule=rule, similarity=sims)
         eligible = [j for j, o in enumerate(objects) if o.usable and not o.is_background]
-        obj_ext = {j: pca_extents(objects[j].points) if len(objects[j].points) >= 3 else np.zeros(3) for j in eligible}
+        shape = {j: self.off_floor(objects[j].points, ground) for j in eligible}
+        obj_ext = {j: pca_extents(shape[j]) if len(shape[j]) >= 3 else np.zeros(3) for j in eligible}
         relations: dict[tuple[int, int], str] = {}
         for i, ref in enumerate(refs):
             other = labels != labels[i]
@@ -322,8 +348,11 @@ class Matcher:
                         prior = "related"
                     else:
                         prior = "reserve"
-                size_why = self.size_check(o.points, ref_ext[i])
-                oversize = bool(size_why.startswith("larger") and self.oversize_ok(o.points, ref_ext[i]))
+                size_why = self.size_check(shape[j], ref_ext[i])
+                oversize = bool(size_why.startswith("larger") and self.oversize_ok(shape[j], ref_ext[i]))
+                # a segment that bled into the floor is judged like an oversize one: on the part
+                # the model claims, its floor points left to the floor
+                oversize |= bool(not size_why and self.split_max_ratio > 0 and len(shape[j]) < 0.9 * len(o.points))
                 cand = Candidate(i, j, s, rule, oversize=oversize, prior=prior,
                                  size_fit=self.size_fit(obj_ext[j], ref_ext[i]))
                 if prior == "reserve":
@@ -353,7 +382,7 @@ class Matcher:
             reserve.sort(key=lambda c: (c.oversize, c.size_fit, -c.similarity, c.object_index))
             result.reserve.extend(reserve[: self.reserve_k])
         if self.group_max > 1 and self.groups_per_ref > 0:
-            self._add_groups(result, objects, refs, eligible, obj_ext, ref_ext, relations)
+            self._add_groups(result, objects, refs, eligible, obj_ext, ref_ext, relations, shape)
         log.info("candidate matching by %s: %d candidate pair(s), %d in reserve, %d group(s)", rule,
                  len(result.candidates), len(result.reserve), len(result.groups))
         return result
@@ -381,7 +410,8 @@ class Matcher:
                     adj[b].add(a)
         return adj
 
-    def _add_groups(self, result: MatchResult, objects, refs, eligible, obj_ext, ref_ext, relations) -> None:
+    def _add_groups(self, result: MatchResult, objects, refs, eligible, obj_ext, ref_ext, relations,
+                    shape) -> None:
         adj = self.adjacency(objects, eligible)
         # connected sets of 2..group_max objects, each listed once (sorted members)
         sets: set[tuple[int, ...]] = set()
@@ -408,7 +438,7 @@ class Matcher:
                         for m in g):
                     continue
                 if g not in ext_cache:
-                    ext_cache[g] = pca_extents(np.concatenate([objects[m].points for m in g]))
+                    ext_cache[g] = pca_extents(np.concatenate([shape[m] for m in g]))
                 ext = ext_cache[g]
                 limit = ref_ext[i] * (1 + self.size_tolerance) + self.size_abs_tolerance
                 if np.any(ext > limit):

@@ -179,7 +179,11 @@ class RefineStage:
         t0 = time.perf_counter()
         refs = list(library)
         voxel = float(self.output_voxel_size or map_voxel)
-        match = self.matcher.match(objects, refs, self.embedder)
+        context = SceneContext(objects, voxel, views) if self.verifier.mode == "adaptive" else \
+            SceneContext(objects, voxel)
+        # ours sizes a segment without the floor it bled into; the paper's rule sizes it as it is
+        match = self.matcher.match(objects, refs, self.embedder,
+                                   ground=context.floor if self.verifier.mode == "adaptive" else None)
         if not (self.split and self.verifier.mode == "adaptive"):
             self._drop_oversize(match, objects, refs)
         if self.verifier.mode != "adaptive":       # the paper's rule: words gate, one object per candidate
@@ -187,8 +191,6 @@ class RefineStage:
             match.groups, match.reserve = [], []
         report = RefineReport(rule=match.rule, match=match,
                               skipped_objects=[(o.index, o.skip_reason) for o in objects if not o.usable])
-        context = SceneContext(objects, voxel, views) if self.verifier.mode == "adaptive" else \
-            SceneContext(objects, voxel)
         every = list(objects) + [_group_object(g, objects) for g in match.groups]
         labels = [r.label.strip().lower() for r in refs]
         same_label: dict[str, set[int]] = {}

@@ -327,3 +327,29 @@ def test_every_placement_of_a_reference_is_judged_against_its_best(embedder):
     # a look-alike has no copies
     look = _decision(ref, 3, 0.65, 0.7)
     assert "look-alike" in stage._poor_copy(_decision(ref, 4, 0.64, 0.7), look)
+
+
+def test_a_cabinet_bled_into_the_floor_is_placed_and_the_floor_stays_floor(embedder):
+    """A real mask bleeds into the floor: the cabinet's segment also holds a 1.6 x 1.2 m patch
+    of the floor around it. Sized without its floor points, the segment is the cabinet's size;
+    the reference is placed on the part it claims, in its true pose, and the floor points are
+    not made an object of their own."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
+
+    rng = np.random.default_rng(6)
+    c_ref, c_world, T = _upright("cabinet", 3, (1.0, 0.5, 0.0), 0.4)
+    seen = _seen(c_world, np.array([np.cos(0.6), np.sin(0.6), 0.7]), rng, keep=0.7)
+    floor_pts = _floor(rng)
+    near = (np.abs(floor_pts[:, 0] - 1.0) < 0.8) & (np.abs(floor_pts[:, 1] - 0.5) < 0.6)
+    segment = np.concatenate([seen, floor_pts[near]])
+    objs = [SceneObject(0, "a", "cabinet", [], segment, None, None),
+            SceneObject(1, "f", "floor", [], floor_pts[~near], None, None, is_background=True)]
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    report = stage.run(objs, [Reference("c", "cupboard", None, c_ref, up=np.array([0.0, 0.0, 1.0]))], map_voxel=0.01)
+    [p] = report.placements
+    err = placement_error(p.T_map_ref, T, c_ref, shape_symmetries(c_ref), 5.0, 0.05)
+    assert not err["wrong"], err
+    # the floor patch is left to the floor (what lies under the cabinet, inside its box, goes with it)
+    assert p.split is not None and p.split["elsewhere_points"] > 0.5 * near.sum(), p.split
+    assert p.split["new_object_points"] == 0, p.split
