@@ -314,16 +314,17 @@ def test_every_placement_of_a_reference_is_judged_against_its_best(embedder):
     explained about as well stays. A reference that explains its best object only as a
     look-alike (quality < copy_min_quality) keeps one placement."""
     from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.stage import copies_against_best, poor_copy
 
     stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
     ref = Reference("c", "chair", None, _pts("chair", 500, 1))
     sofa, own, twin = _decision(ref, 0, 0.63, 0.55), _decision(ref, 1, 0.95, 0.8), _decision(ref, 2, 0.93, 0.7)
     accepted = [sofa, own, twin]
     holder = {0: sofa, 1: own, 2: twin}
-    stage._copies_against_best(accepted, holder)
+    copies_against_best(stage.verifier, accepted, holder)
     assert accepted == [own, twin] and not sofa.accepted and 0 not in holder
     assert "not a copy" in sofa.reason and "best placement" in sofa.reason
     assert not own.copy and twin.copy
     # a look-alike has no copies
     look = _decision(ref, 3, 0.65, 0.7)
-    assert "look-alike" in stage._poor_copy(_decision(ref, 4, 0.64, 0.7), look)
+    assert "look-alike" in poor_copy(stage.verifier, _decision(ref, 4, 0.64, 0.7), look)

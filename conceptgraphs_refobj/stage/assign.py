@@ -1,0 +1,213 @@
+"""Step 4, assign (rule 4): one global assignment of the ranked pairs.
+
+1. one-to-one first (each reference is one physical object unless the map shows copies):
+   the matching of references to objects that explains the most observed points (Hungarian,
+   weight = quality x height fit x observed points);
+2. then copies: an object left over takes the reference that explains it best, if that
+   reference is already placed elsewhere (it passed rule 8 there: as good as its best), and
+   every placement of a reference placed more than once is judged against its best;
+3. in both rounds the best explanations are placed first, and a placement that duplicates an
+   earlier one (the same physical object: a fragment) is refused.
+
+A placement gets the reference resampled at the run's voxel and the observation's colours."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from ..domain import Reference, SceneObject
+from ..geometry import transform_points, voxel_downsample
+from ..strategy import Outcome
+from .report import Decision, Pair
+from .state import Run
+
+
+def assign(run: Run) -> None:
+    """Accepts the assigned decisions (`run.accepted`); every other ranked pair gets its reason."""
+    stage, jobs, outcomes, decisions, ranked = run.stage, run.jobs, run.outcomes, run.decisions, run.ranked
+    adaptive = stage.verifier.mode == "adaptive"
+    # qualities to 0.1 %: two references with the same geometry, registered from different
+    # seeds, differ in the 6th digit; finer differences mean nothing, so they tie and the earlier reference wins
+    weight = {k: round(outcomes[k].chosen.score.quality * height_fit(stage.scorer, outcomes[k], jobs[k], run.context),
+                       3) * explained_points(outcomes[k], jobs[k].obj) for k in ranked}
+    first = _one_to_one(ranked, weight)
+    holder: dict[int, Decision] = {}          # map object -> the placement on it
+    accepted: list[Decision] = []
+    observed: dict[int, np.ndarray] = {}     # id(decision) -> the observation it was placed on
+
+    def place(key, copy: bool) -> None:
+        d, pair = decisions[key], jobs[key]
+        ref, obj = pair.ref, pair.obj
+        held = [holder[m] for m in pair.own if m in holder]
+        if held:
+            d.reason = (f"object {held[0].object_index if not held[0].members else held[0].members} holds "
+                        f"reference '{held[0].ref.id}', the better explanation in the assignment "
+                        f"(quality {held[0].quality:.2f} vs {d.quality:.2f})")
+            return
+        if copy:
+            why = piece_of(stage.matcher.group_gap, obj, ref, accepted, observed)
+            if why:
+                d.reason = why
+                return
+        points, colors = voxel_downsample(transform_points(d.T_map_ref, ref.points), run.voxel, ref.colors)
+        why = duplicate(points, accepted, stage.scorer.model_extent(ref.points), run.voxel, stage.duplicate_max)
+        if why:
+            d.reason = why
+            return
+        d.accepted, d.points = True, points
+        d.colors = colors if colors is not None else transfer_colors(points, obj)
+        d.copy = copy
+        observed[id(d)] = obj.points
+        for m in pair.own:
+            holder[m] = d
+        accepted.append(d)
+
+    for key in sorted(first, key=lambda k: (-weight[k], k)):
+        place(key, copy=False)
+    placed_refs = {d_key[0] for d_key in first if decisions[d_key].accepted}
+    rest = [k for k in ranked if not any(m in holder for m in jobs[k].own) and not decisions[k].accepted]
+    best_for: dict[int, tuple] = {}
+    for k in sorted(rest, key=lambda k: (-round(outcomes[k].chosen.score.quality, 3), k)):
+        best_for.setdefault(k[1], k)
+    best_placed = {d.ref.id: d for d in accepted}
+    for key in sorted(best_for.values(), key=lambda k: (-weight[k], k)):
+        if key[0] in placed_refs and not decisions[key].reason:
+            d = decisions[key]
+            if adaptive:
+                why = poor_copy(stage.verifier, d, best_placed[d.ref.id])
+                if why:
+                    d.reason = why
+                    continue
+            place(key, copy=True)
+    if adaptive:
+        copies_against_best(stage.verifier, accepted, holder)
+    for key in ranked:
+        d = decisions[key]
+        if d.accepted or d.reason:
+            continue
+        h = holder.get(key[1])
+        if h is not None:
+            d.reason = (f"object holds reference '{h.ref.id}', the better explanation in the assignment "
+                        f"(quality {h.quality:.2f} vs {d.quality:.2f})")
+        elif key[0] in placed_refs:
+            d.reason = "the reference explains another object better and this one not as a copy"
+        else:
+            d.reason = "the assignment placed this reference elsewhere or not at all"
+    run.accepted = accepted
+
+
+def _one_to_one(ranked: list, weight: dict) -> list:
+    """The (ref, object) pairs of the Hungarian matching that explains the most points."""
+    if not ranked:
+        return []
+    refs_ix = sorted({k[0] for k in ranked})
+    objs_ix = sorted({k[1] for k in ranked})
+    W = np.zeros((len(refs_ix), len(objs_ix)))
+    for (ri, oi) in ranked:
+        W[refs_ix.index(ri), objs_ix.index(oi)] = weight[(ri, oi)]
+    rows, cols = linear_sum_assignment(-W)
+    return [(refs_ix[r], objs_ix[c]) for r, c in zip(rows, cols) if W[r, c] > 0]
+
+
+def copies_against_best(v, accepted: list, holder: dict) -> None:
+    """Rule 9 once more, against the reference's best placement: the assignment's placement
+    of a reference is the one that explains the most map points, which is not always the
+    one it explains best (a chair model on a large partial sofa); every placement of a
+    reference placed more than once must pass `poor_copy` against its best (the highest
+    quality; within `ambiguity_margin` of it, the highest coverage), else it is withdrawn
+    and its object stays as it was."""
+    margin = v.ambiguity_margin
+    by_ref: dict[str, list[Decision]] = {}
+    for d in accepted:
+        by_ref.setdefault(d.ref.id, []).append(d)
+    for group in by_ref.values():
+        if len(group) < 2:
+            continue
+        top = max(d.quality for d in group)
+        best = max((d for d in group if d.quality >= top - margin),
+                   key=lambda d: (d.coverage or 0.0, d.quality, -d.object_index))
+        for d in group:
+            why = "" if d is best else poor_copy(v, d, best)
+            if not why:
+                continue
+            d.withdraw(f"{why} (its best placement)")
+            accepted.remove(d)
+            for m, h in list(holder.items()):
+                if h is d:
+                    del holder[m]
+        for d in group:
+            if d.accepted:
+                d.copy = d is not best       # the best is the placement, the rest its copies
+
+
+def poor_copy(v, d: Decision, placed: Decision) -> str:
+    """Rule 9's copies: a second object of a placed reference is identical furniture, so it
+    is explained about as well as the placement (`verify.poor_copy`), with at least half its
+    coverage: a neighbour of the same kind but another shape is not a copy."""
+    if (placed.quality or 0.0) < v.copy_min_quality:
+        return (f"not a copy: the placement of '{d.ref.id}' on object {placed.object_index} explains it only "
+                f"{placed.quality:.0%} (< {v.copy_min_quality:.0%}): a look-alike, so no copies")
+    if v.poor_copy(d.quality, placed.quality):
+        return (f"not a copy: leaves {1 - d.quality:.0%} unexplained, the placement of '{d.ref.id}' on object "
+                f"{placed.object_index} {1 - placed.quality:.0%}")
+    need = max(v.strict_min_coverage, 0.5 * (placed.coverage or 0.0))
+    if (d.coverage or 0.0) < need:
+        return f"not a copy: model coverage {d.coverage:.2f} < {need:.2f} (half the placement's)"
+    return ""
+
+
+def piece_of(gap: float, obj: SceneObject, ref: Reference, accepted: list, observed: dict) -> str:
+    """A copy whose observation lies within `gap` (`matcher.group_gap`) of an observation the
+    same reference is already placed on is a piece of that object (a chair's legs under its
+    seat), not a second one."""
+    for other in accepted:
+        if other.ref.id != ref.id or id(other) not in observed:
+            continue
+        d, _ = cKDTree(observed[id(other)]).query(obj.points, k=1, distance_upper_bound=gap)
+        if np.isfinite(d).any():
+            return (f"a piece next to the placement of '{ref.id}' on object {other.object_index} (within "
+                    f"{gap:g} m): one object, not a copy")
+    return ""
+
+
+def duplicate(placed: np.ndarray, accepted: list[Decision], extent: float, voxel: float, duplicate_max: float) -> str:
+    """The same physical object as an accepted placement: more than `duplicate_max` of this
+    placement lies within a tenth of the model's size of it (so that two look-alike models
+    at one place count as one object, and two chairs side by side do not)."""
+    thr = max(0.1 * extent, 2.0 * voxel)
+    for other in accepted:
+        d, _ = other.tree().query(placed, k=1, distance_upper_bound=thr)
+        frac = float(np.isfinite(d).mean())
+        if frac > duplicate_max:
+            return (f"duplicates the placement of '{other.ref.id}' on object {other.object_index} "
+                    f"({frac:.0%} overlap): the same physical object, explained better there")
+    return ""
+
+
+def height_fit(scorer, out: Outcome, pair: Pair, context) -> float:
+    """How well the placed model's height matches what was seen (maps with a floor): the
+    tops of furniture are seen, so a model much taller or shorter than its observation is
+    the wrong scale of it (one mesh at two scales: the one that fits wins the assignment).
+    ``exp(-(dh / 0.1 m)^2)``, dh the difference of the tops above the floor; 1 without a floor."""
+    if context is None or context.up is None or pair.oversize:
+        return 1.0
+    up = context.up
+    placed = transform_points(out.chosen.result.transformation, scorer.model_sample(pair.ref.points))
+    dh = float(np.percentile(placed @ up, 99) - np.percentile(pair.obj.points @ up, 99))
+    return float(np.exp(-(dh / 0.1) ** 2))
+
+
+def explained_points(out: Outcome, obj: SceneObject) -> float:
+    """Observed points a pair explains: the claimed part of an oversize segment, else all."""
+    ev = out.chosen.evidence
+    share = ev.claimed if ev is not None and ev.claimed is not None else 1.0
+    return share * len(obj.points)
+
+
+def transfer_colors(points, obj: SceneObject) -> np.ndarray:
+    if obj.colors is None or len(obj.colors) == 0:
+        return np.full((len(points), 3), 0.5)
+    _, idx = cKDTree(obj.points).query(points, k=1)
+    return obj.colors[idx]

@@ -1,0 +1,77 @@
+"""Step 3, decide: a `Decision` per pair from its outcome (rules 1-3 of docs/ARCHITECTURE.md):
+no plausible pose, an ambiguous pose (a different pose explains it about as well), or a
+pose far worse than what this reference reaches on its best object. What passes is ranked
+for the assignment (`run.ranked`)."""
+
+from __future__ import annotations
+
+from ..geometry import rotation_angle_deg
+from .report import Decision
+from .state import Run
+
+
+def decide(run: Run) -> None:
+    v = run.verifier
+    decisions: dict[tuple, Decision] = {}
+    plausible: list[tuple] = []
+    for key in sorted(run.outcomes):
+        pair = run.jobs[key]
+        ref, obj = pair.ref, pair.obj
+        out = run.outcomes[key]
+        d = Decision(obj.index, obj.object_id, ref, pair.similarity, False, attempts=len(out.attempts),
+                     runtime_s=sum(a.result.runtime_s for a in out.attempts), prior=pair.prior,
+                     members=pair.members)
+        decisions[key] = d
+        best = out.chosen
+        if best is None:
+            d.reason = "no registration attempt was made"
+            continue
+        d.T_map_ref = best.result.transformation
+        d.fitness, d.inlier_rmse, d.coverage = best.score.fitness, best.score.inlier_rmse, best.score.coverage
+        d.quality = best.score.quality
+        d.evidence = best.evidence.record() if best.evidence is not None else None
+        d.registrar, d.voxel_size = best.registrar, best.voxel_size
+        if not out.accepted:
+            d.reason = f"no plausible pose: best {best.reason}"
+            if key not in run.full:
+                d.reason += " (first look only: no pose changes that)"
+            continue
+        if v.mode == "adaptive" and v.ambiguous(best.evidence, out.rival.evidence if out.rival else None):
+            d.reason = _ambiguity(out)
+            continue
+        plausible.append(key)
+    run.decisions = decisions
+    run.ranked = _within_best(run, plausible)
+
+
+def _ambiguity(out) -> str:
+    best, rv = out.chosen, out.rival
+    turn = rotation_angle_deg(best.result.transformation[:3, :3], rv.result.transformation[:3, :3])
+    reason = (f"ambiguous pose: a different pose (turned {turn:.0f} deg) explains it about as well "
+              f"(quality {rv.score.quality:.2f} vs {best.score.quality:.2f})")
+    top = max(out.attempts, key=lambda a: a.score.quality)
+    if not top.passed and top.score.quality > best.score.quality:
+        reason += f"; the best-fitting pose (quality {top.score.quality:.2f}) was refused: {top.reason}"
+    return reason
+
+
+def _within_best(run: Run, plausible: list) -> list:
+    """Rule 8: an exact reference does not also sit on look-alikes: a pair that leaves far more
+    unexplained than its reference's best pair is a different object."""
+    v = run.verifier
+    best_q: dict[int, tuple[float, int]] = {}
+    for key, out in run.outcomes.items():
+        if out.accepted:
+            q = out.chosen.score.quality
+            if q > best_q.get(key[0], (-1.0, -1))[0]:
+                best_q[key[0]] = (q, key[1])
+    ranked = []
+    for key in plausible:
+        q = run.outcomes[key].chosen.score.quality
+        bq, bo = best_q[key[0]]
+        if v.mode == "adaptive" and v.beyond_best(q, bq, strict=run.jobs[key].strict):
+            run.decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
+                                         f"reference explains object {bo} up to {1 - bq:.0%}")
+            continue
+        ranked.append(key)
+    return ranked

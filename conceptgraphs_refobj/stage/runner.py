@@ -1,0 +1,84 @@
+"""`RefineStage`: the settings of the stage, and `run`, the steps in the order the data flows.
+
+    candidates  the matcher's pairs under the rules in force            (candidates.py)
+    search      a first look at every pair, the full schedule where     (search.py)
+                it can matter, the reserve; worker processes
+    decide      per pair: plausible? unambiguous? as good as its best?  (decide.py)
+    assign      one global assignment, then copies                      (assign.py)
+    repair      split rests, groups written on a piece, absorbed        (repair.py)
+                fragments
+    report      every decision, accepted or with its reason             (report.py)
+
+The stage never mutates its inputs: applying the report to a map is the caller's job
+(`io.mapfile.apply_report` for saved maps, `io.live.apply_in_place` for a host's list).
+`verify.py` states the rules.
+"""
+
+from __future__ import annotations
+
+import time
+
+from ..domain import Reference, ReferenceLibrary, SceneObject
+from ..geometry import digest_memo
+from ..match import Matcher
+from ..registration.base import Scorer
+from ..strategy import Strategy
+from ..verify import Verifier
+from . import assign, candidates, decide, repair, search
+from .report import RefineReport
+
+
+class RefineStage:
+    def __init__(self, embedder, matcher: Matcher, registrars: list, strategy: Strategy,
+                 scorer: Scorer, verifier: Verifier | None = None, seed: int = 0,
+                 duplicate_max: float = 0.5, output_voxel_size: float | None = None,
+                 progress: bool = True, workers: int = 1, absorb: bool = True, absorb_min: float = 0.8,
+                 split: bool = True):
+        if not registrars:
+            raise ValueError("RefineStage needs at least one registrar")
+        if int(workers) < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = int(workers)
+        self.embedder = embedder
+        self.matcher = matcher
+        self.registrars = list(registrars)
+        self.strategy = strategy
+        self.scorer = scorer
+        self.verifier = verifier or Verifier(mode=strategy.acceptance, fitness_threshold=strategy.fitness_threshold,
+                                             min_coverage=strategy.min_coverage)
+        self.seed = int(seed)
+        if self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed}")
+        self.duplicate_max = float(duplicate_max)
+        if not 0 < absorb_min <= 1:
+            raise ValueError(f"absorb_min must be in (0, 1], got {absorb_min}")
+        self.absorb = bool(absorb)
+        self.split = bool(split)
+        self.absorb_min = float(absorb_min)
+        self.output_voxel_size = output_voxel_size
+        self.progress = progress
+
+    def run(self, objects: list[SceneObject], library: ReferenceLibrary | list[Reference],
+            map_voxel: float = 0.01, views=None) -> RefineReport:
+        """`views`: optional `context.Views` (depth + poses) for the free-space check."""
+        with digest_memo():
+            return self._run(objects, library, map_voxel, views)
+
+    def _run(self, objects, library, map_voxel, views) -> RefineReport:
+        t0 = time.perf_counter()
+        voxel = float(self.output_voxel_size or map_voxel)
+        run = candidates.prepare(self, objects, list(library), voxel, views)
+        search.search(run)
+        decide.decide(run)
+        assign.assign(run)
+        repair.split_all(run)
+        report = run.report
+        report.decisions = [run.decisions[k] for k in sorted(run.decisions,
+                                                             key=lambda k: (-run.decisions[k].similarity, k))]
+        repair.ungroup(run, report.decisions)
+        if self.absorb:
+            report.absorbed += repair.absorb(run)
+        matched = {k[0] for k in run.outcomes}
+        report.unmatched_refs = [r for i, r in enumerate(run.refs) if i not in matched]
+        report.runtime_s = time.perf_counter() - t0
+        return report

@@ -1,0 +1,142 @@
+"""Step 2, search: a `strategy.Outcome` per pair. A first look (one registration) at every
+candidate pair, the full attempt schedule for every pair the first look does not rule out
+(pruned only by `coverage_bound`, which no pose changes), then the reserve for references
+nothing explained. Outcomes are pure functions of (pair, seed), so `workers` processes
+compute them in any order and the map does not change."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ..geometry import digest_memo
+from ..strategy import Outcome
+from .report import Pair
+from .state import Run
+
+log = logging.getLogger("conceptgraphs_refobj.stage")
+
+
+def search(run: Run) -> None:
+    """`run.outcomes` and `run.full` of the candidates, then of the reserve pairs whose
+    reference no candidate explained."""
+    stage = run.stage
+    payload = {"strategy": stage.strategy, "registrars": stage.registrars, "scorer": stage.scorer,
+               "verifier": stage.verifier, "context": run.context, "seed": stage.seed}
+    main_keys = sorted((c.ref_index, c.object_index) for c in run.match.candidates)
+    outcomes, full = _outcomes(stage, payload, run.jobs, main_keys)
+    # the reserve: objects the words name otherwise, for references nothing above explains
+    explained = {k[0] for k, out in outcomes.items() if out.accepted}
+    reserve_keys = sorted((c.ref_index, c.object_index) for c in run.match.reserve if c.ref_index not in explained)
+    if reserve_keys:
+        log.info("reserve: %d pair(s) for %d reference(s) no candidate explained", len(reserve_keys),
+                 len({k[0] for k in reserve_keys}))
+        more, more_full = _outcomes(stage, payload, run.jobs, reserve_keys)
+        outcomes.update(more)
+        full |= more_full
+    run.outcomes, run.full = outcomes, full
+    run.report.full_pairs = len(full)
+
+
+def _outcomes(stage, payload: dict, jobs: dict, keys: list) -> tuple[dict, set]:
+    """Outcomes of `keys`: a first look at every pair, the full schedule for every pair the
+    first look does not rule out. (outcomes, keys that got the full schedule)."""
+    if stage.strategy.screen and stage.strategy.mode == "best_of" and stage.verifier.mode == "adaptive":
+        first = _compute(stage, payload, jobs, keys, budget=1, desc="first look")
+        full_keys = _promising(stage, first, jobs)
+        log.info("first look at %d pair(s); the full schedule for %d", len(keys), len(full_keys))
+    else:
+        first, full_keys = {}, keys
+    outcomes = dict(first)
+    outcomes.update(_compute(stage, payload, jobs, full_keys, budget=None, desc="registering", resume=first))
+    return outcomes, set(full_keys)
+
+
+def _promising(stage, first: dict, jobs: dict) -> list:
+    """Pairs worth the full schedule after the first look: all but those no pose can make
+    plausible, by a measure independent of the first draw's pose: the observation covers
+    at most `coverage_bound` of the model, under half the minimum coverage (a fragment far
+    too small a part of the model). A poor first pose never prunes a pair."""
+    keep = []
+    for (ri, oi), out in first.items():
+        pair = jobs[(ri, oi)]
+        if coverage_bound(stage.scorer, pair.ref.points, pair.obj.points) < stage.verifier.min_coverage * 0.5:
+            continue
+        keep.append((ri, oi))
+    return sorted(keep)
+
+
+def coverage_bound(scorer, reference: np.ndarray, observed: np.ndarray) -> float:
+    """An upper bound on the coverage any pose can reach, from point counts alone: the
+    observation's cells over the model's, both on a grid of the coverage distance, doubled
+    (a cell of observation covers model points in its neighbours too)."""
+    tol = scorer.threshold(reference, observed)
+    cell = max(tol.coverage, 1e-3)
+    n_obs = len(np.unique(np.floor(np.asarray(observed) / cell).astype(np.int64), axis=0))
+    n_ref = len(np.unique(np.floor(scorer.model_sample(reference) / cell).astype(np.int64), axis=0))
+    return float(min(1.0, 2.0 * n_obs / max(n_ref, 1)))
+
+
+def _compute(stage, payload: dict, jobs: dict, keys: list, budget, desc: str, resume=None) -> dict:
+    """Outcome per (ref_index, object_index), in this process or in `stage.workers` processes."""
+    if not keys:
+        return {}
+    resume = resume or {}
+    if stage.workers > 1 and len(keys) > 1:
+        return _parallel(stage.workers, payload, jobs, keys, budget, resume)
+    iterator = keys
+    if stage.progress and len(keys) > 1:
+        from tqdm import tqdm
+
+        iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
+    return {k: _pair_outcome(payload, k, jobs[k], budget, resume.get(k)) for k in iterator}
+
+
+def _parallel(workers: int, payload: dict, jobs: dict, keys: list, budget, resume: dict) -> dict:
+    """Worker processes (spawned: Open3D holds the GIL, so threads would not run in
+    parallel, and fork is unsafe with OpenMP)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    data = {**payload, "jobs": {k: jobs[k] for k in keys}, "resume": {k: resume[k] for k in keys if k in resume}}
+    # biggest observations first, so the pool does not end on one long pair
+    order = sorted(keys, key=lambda k: -len(jobs[k].obj.points))
+    try:
+        with ProcessPoolExecutor(max_workers=min(workers, len(order)), mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init, initargs=(data,)) as pool:
+            results = list(pool.map(_worker_pair, order, [budget] * len(order), chunksize=1))
+    except BrokenProcessPool as exc:
+        raise RuntimeError(
+            f"a registration worker process died ({exc}); with workers > 1 a script that runs the stage "
+            "must guard its entry point with `if __name__ == \"__main__\":` (Python's spawn start method "
+            "imports the main module in every worker), or use workers=1") from exc
+    return dict(zip(order, results))
+
+
+def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Outcome | None = None) -> Outcome:
+    """One pair's outcome: its judge (the acceptance rules bound to the pair), then the strategy."""
+    with digest_memo():
+        judge = w["verifier"].judge(w["scorer"], pair.ref.points, pair.obj.points, w["context"], pair.obj.index,
+                                    exempt=pair.same, supported=pair.ref.supported, up=pair.ref.up,
+                                    split=pair.oversize, strict=pair.strict, members=pair.members,
+                                    reserve=pair.prior == "reserve")
+        return w["strategy"].run(w["registrars"], pair.ref.points, pair.obj.points, judge, w["seed"], key,
+                                 budget=budget, resume=resume)
+
+
+# -- worker processes (module level: the spawn context pickles them by qualified name) ----------
+_WORKER: dict = {}
+
+
+def _worker_init(payload: dict) -> None:
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    _WORKER.clear()
+    _WORKER.update(payload)
+
+
+def _worker_pair(key: tuple[int, int], budget) -> Outcome:
+    return _pair_outcome(_WORKER, key, _WORKER["jobs"][key], budget, _WORKER["resume"].get(key))
