@@ -129,15 +129,17 @@ def build_scorer(node: DictConfig):
 
 
 def build_verifier(node: DictConfig, strategy):
-    """The acceptance rules: `verify` node, plus the strategy's acceptance mode and paper bar."""
-    from .verify import Verifier
+    """The acceptance rules: `verify` node, plus the strategy's acceptance policy
+    (`strategy.acceptance`: `adaptive` -> `verify.Adaptive`, `threshold` -> `verify.PaperThreshold`)
+    and the paper's bar."""
+    from .verify import Verifier, acceptance_policy
 
     kw = OmegaConf.to_container(node.get("verify", {}) or {}, resolve=True)
     clash = {"mode", "fitness_threshold", "min_coverage"} & set(kw)
     if clash:
         raise ConfigError(f"verify.{sorted(clash)[0]} is set in the strategy node (strategy.acceptance, "
                           "strategy.fitness_threshold, strategy.min_coverage)")
-    return Verifier(mode=strategy.acceptance, fitness_threshold=strategy.fitness_threshold,
+    return Verifier(mode=acceptance_policy(strategy.acceptance), fitness_threshold=strategy.fitness_threshold,
                     min_coverage=strategy.min_coverage, **kw)
 
 

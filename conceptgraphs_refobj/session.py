@@ -51,7 +51,7 @@ class RefineSession:
     def views(self, sequence):
         """`context.Views` of a posed RGB-D sequence (a loaded one, or a folder in either
         layout) for the free-space check, when the acceptance rules use it; else None."""
-        if sequence is None or self.stage.verifier.mode != "adaptive":
+        if sequence is None or not self.stage.verifier.policy.free_space:
             return None
         from .context import Views
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .registration.base import RegistrationResult, Score
-from .verify import Evidence, Verdict
+from .verify import MODES as ACCEPTANCE, Evidence, Verdict
 
 MODES = ("first_accept", "best_of")
 VOXEL_MODES = ("fixed", "relative")
@@ -82,9 +82,6 @@ def attempt_seed(base_seed: int, *keys: int) -> int:
     return int(np.random.SeedSequence([int(base_seed) & 0xFFFFFFFF, *[int(k) for k in keys]]).generate_state(1)[0] % (2**31 - 1))
 
 
-ACCEPTANCE = ("adaptive", "threshold")
-
-
 class Strategy:
     """`acceptance`: `adaptive` (verify.py's rules, the default) or `threshold` (the paper's:
     fitness >= `fitness_threshold`); `min_coverage` applies to both."""
@@ -122,6 +119,12 @@ class Strategy:
         self.consensus_stop = bool(consensus_stop)
         self.alternates = bool(alternates)
         self.screen = bool(screen)
+
+    @property
+    def screens(self) -> bool:
+        """A budgeted first look at every pair makes sense (`screen`, and `best_of`: the paper's
+        `first_accept` stops at its first pass anyway)."""
+        return self.screen and self.mode == "best_of"
 
     def schedule(self, registrars: list, extent: float | None = None) -> list:
         """The registrar instances in the order they are tried (one per voxel size).
@@ -165,7 +168,7 @@ class Strategy:
         attempts are kept rather than recomputed (they are the same: seeds derive from the
         attempt's place in the schedule)."""
         out = Outcome()
-        rank = _rank_fitness if judge.v.mode == "threshold" else _rank_quality
+        rank = _rank_fitness if judge.v.policy.rank_by_fitness else _rank_quality
         if extent is None and self.voxel_mode == "relative":
             extent = float(judge.extent)
         schedule = self.schedule(registrars, extent)
@@ -203,7 +206,7 @@ class Strategy:
                     break
             if done:
                 break
-        if self.mode == "best_of" and self.alternates and judge.v.mode != "threshold" and budget is None:
+        if self.mode == "best_of" and self.alternates and judge.v.policy.alternates and budget is None:
             out.attempts.extend(alternates)          # the first look's turned copies stay hypotheses
             out.alternates_of = None if resume is None else resume.alternates_of
             base = out.best(rank)

@@ -31,7 +31,7 @@ Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible*
    model's largest horizontal axis: a large model does not claim a small object whose extent
    it cannot account for; a *reserve* pair (the words name another kind) reaches coverage >=
    `reserve_min_coverage`,
-7'. on a segment larger than the reference (`split`, see `stage.py`): Q is measured on the
+7'. on a segment larger than the reference (`split`, see `stage/repair.py`): Q is measured on the
    observed points inside the placed model's box (grown by the loose tolerance); they must be at
    least `split_min_claim` of the segment, and at most `split_attached_max` of the rest may be
    connected to that part while on neither the floor nor another map object.
@@ -70,7 +70,53 @@ from scipy.spatial import cKDTree
 from .geometry import axis_angle, rotation_between, transform_points
 from .registration.base import Score, Tolerances
 
-MODES = ("adaptive", "threshold")
+
+class AcceptancePolicy:
+    """One rule set: the answers to the questions the strategy and the stage ask (each names a
+    step the paper's rule leaves out). Chosen by name where the config is built (`strategy.acceptance`)."""
+
+    name = ""
+    fitness_gate = False      # a hypothesis passes on the fitness bar alone (else rules 1-6, 4', 7')
+    rank_by_fitness = False   # hypotheses ranked by fitness (else by quality)
+    first_look = False        # one registration at every pair before the full schedule
+    groups = False            # group candidates and the reserve (else the words gate, one object each)
+    split = False             # an oversize segment judged on its claimed part (else the size gate)
+    free_space = False        # the frames' free space is checked (views are loaded)
+    alternates = False        # the turned rivals are measured
+    ambiguity = False         # rule 7: unique
+    beyond_best = False       # rule 8: as good as this reference gets
+    judged_copies = False     # rule 9's copies: explained about as well as the placement
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class Adaptive(AcceptancePolicy):
+    """Our rules (`strategy.acceptance: adaptive`, the default): rules 1-9 above."""
+
+    name = "adaptive"
+    first_look = groups = split = free_space = alternates = ambiguity = beyond_best = judged_copies = True
+
+
+class PaperThreshold(AcceptancePolicy):
+    """The paper's rule (`strategy.acceptance: threshold`): fitness >= `fitness_threshold` and
+    coverage >= `min_coverage`, with the collision check; nothing else."""
+
+    name = "threshold"
+    fitness_gate = rank_by_fitness = True
+
+
+POLICIES = {p.name: p for p in (Adaptive(), PaperThreshold())}
+MODES = tuple(POLICIES)
+
+
+def acceptance_policy(mode) -> AcceptancePolicy:
+    """The policy object of an acceptance mode name (or the policy itself)."""
+    if isinstance(mode, AcceptancePolicy):
+        return mode
+    if mode not in POLICIES:
+        raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
+    return POLICIES[mode]
 
 
 @dataclass(frozen=True)
@@ -126,8 +172,7 @@ class Verifier:
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
                  copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7):
-        if mode not in MODES:
-            raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
+        self.policy = acceptance_policy(mode)      # `mode`: a name (MODES) or a policy object
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
@@ -142,7 +187,6 @@ class Verifier:
         if not 0 <= max_tilt <= 180:
             raise ValueError(f"verify.max_tilt must be in [0, 180] degrees, got {max_tilt}")
         self.max_tilt = float(max_tilt)
-        self.mode = mode
         self.min_quality = float(min_quality)
         self.min_coverage = float(min_coverage)
         self.support = bool(support)
@@ -168,6 +212,11 @@ class Verifier:
         if not 0.0 <= float(reserve_min_coverage) <= 1.0:
             raise ValueError(f"verify.reserve_min_coverage must be in [0, 1], got {reserve_min_coverage}")
         self.reserve_min_coverage = float(reserve_min_coverage)
+
+    @property
+    def mode(self) -> str:
+        """The acceptance mode's name (`policy.name`)."""
+        return self.policy.name
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
@@ -338,7 +387,7 @@ class PairJudge:
         ev = self.evidence(T, score)
         s = ev.score
         v = self.v
-        if v.mode == "threshold":
+        if v.policy.fitness_gate:
             if s.fitness < v.fitness_threshold:
                 return Verdict(ev, False, f"fitness {s.fitness:.3f} < {v.fitness_threshold:.2f}")
             if s.coverage < v.min_coverage:

@@ -113,6 +113,21 @@ def test_verify_settings_are_checked():
         build_stage(compose_app(["strategy.acceptance=lenient"]))
 
 
+def test_the_acceptance_rule_is_one_policy_object():
+    """`strategy.acceptance` names a policy, chosen where the config is built; the stage and the
+    strategy ask it their questions (no mode strings compared)."""
+    from conceptgraphs_refobj.verify import Adaptive, PaperThreshold, Verifier
+
+    paper = build_stage(compose_app(["strategy=paper"])).verifier
+    assert isinstance(paper.policy, PaperThreshold) and paper.mode == "threshold"
+    assert paper.policy.fitness_gate and not (paper.policy.split or paper.policy.groups or paper.policy.first_look)
+    ours = build_stage(compose_app(["strategy.acceptance=adaptive"])).verifier
+    assert isinstance(ours.policy, Adaptive) and ours.mode == "adaptive" and not ours.policy.fitness_gate
+    assert Verifier(mode=PaperThreshold()).mode == "threshold"
+    with pytest.raises(ValueError, match="verify.mode must be one of"):
+        Verifier(mode="strict")
+
+
 def test_predator_official_yaml_spells_the_registrars_official_recipe():
     pytest.importorskip("torch")
     from conceptgraphs_refobj.registration.predator.registrar import OFFICIAL_RECIPE, RECIPE_KEYS

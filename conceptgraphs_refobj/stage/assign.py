@@ -27,7 +27,7 @@ from .state import Run
 def assign(run: Run) -> None:
     """Accepts the assigned decisions (`run.accepted`); every other ranked pair gets its reason."""
     stage, jobs, outcomes, decisions, ranked = run.stage, run.jobs, run.outcomes, run.decisions, run.ranked
-    adaptive = stage.verifier.mode == "adaptive"
+    judged_copies = stage.verifier.policy.judged_copies
     # qualities to 0.1 %: two references with the same geometry, registered from different
     # seeds, differ in the 6th digit; finer differences mean nothing, so they tie and the earlier reference wins
     weight = {k: round(outcomes[k].chosen.score.quality * height_fit(stage.scorer, outcomes[k], jobs[k], run.context),
@@ -75,13 +75,13 @@ def assign(run: Run) -> None:
     for key in sorted(best_for.values(), key=lambda k: (-weight[k], k)):
         if key[0] in placed_refs and not decisions[key].reason:
             d = decisions[key]
-            if adaptive:
+            if judged_copies:
                 why = poor_copy(stage.verifier, d, best_placed[d.ref.id])
                 if why:
                     d.reason = why
                     continue
             place(key, copy=True)
-    if adaptive:
+    if judged_copies:
         copies_against_best(stage.verifier, accepted, holder)
     for key in ranked:
         d = decisions[key]

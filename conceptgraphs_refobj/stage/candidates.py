@@ -15,16 +15,16 @@ from .state import Run
 
 def prepare(stage, objects: list[SceneObject], refs: list, voxel: float, views) -> Run:
     """A new `Run` with its pairs (`run.jobs`): candidates and the reserve, keyed (ref, object)."""
-    adaptive = stage.verifier.mode == "adaptive"
+    policy = stage.verifier.policy
     match = stage.matcher.match(objects, refs, stage.embedder)
-    if not (stage.split and adaptive):
+    if not (stage.split and policy.split):
         drop_oversize(match, stage.matcher, objects, refs)
-    if not adaptive:       # the paper's rule: words gate, one object per candidate
+    if not policy.groups:       # the paper's rule: words gate, one object per candidate
         match.candidates = [c for c in match.candidates if not c.members]
         match.groups, match.reserve = [], []
     report = RefineReport(rule=match.rule, match=match,
                           skipped_objects=[(o.index, o.skip_reason) for o in objects if not o.usable])
-    context = SceneContext(objects, voxel, views) if adaptive else SceneContext(objects, voxel)
+    context = SceneContext(objects, voxel, views) if policy.free_space else SceneContext(objects, voxel)
     run = Run(stage, objects, refs, voxel, match, context, report)
     run.jobs = pairs(match, objects, refs)
     return run

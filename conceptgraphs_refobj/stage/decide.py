@@ -36,7 +36,7 @@ def decide(run: Run) -> None:
             if key not in run.full:
                 d.reason += " (first look only: no pose changes that)"
             continue
-        if v.mode == "adaptive" and v.ambiguous(best.evidence, out.rival.evidence if out.rival else None):
+        if v.policy.ambiguity and v.ambiguous(best.evidence, out.rival.evidence if out.rival else None):
             d.reason = _ambiguity(out)
             continue
         plausible.append(key)
@@ -69,7 +69,7 @@ def _within_best(run: Run, plausible: list) -> list:
     for key in plausible:
         q = run.outcomes[key].chosen.score.quality
         bq, bo = best_q[key[0]]
-        if v.mode == "adaptive" and v.beyond_best(q, bq, strict=run.jobs[key].strict):
+        if v.policy.beyond_best and v.beyond_best(q, bq, strict=run.jobs[key].strict):
             run.decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
                                          f"reference explains object {bo} up to {1 - bq:.0%}")
             continue

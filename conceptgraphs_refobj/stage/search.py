@@ -42,7 +42,7 @@ def search(run: Run) -> None:
 def _outcomes(stage, payload: dict, jobs: dict, keys: list) -> tuple[dict, set]:
     """Outcomes of `keys`: a first look at every pair, the full schedule for every pair the
     first look does not rule out. (outcomes, keys that got the full schedule)."""
-    if stage.strategy.screen and stage.strategy.mode == "best_of" and stage.verifier.mode == "adaptive":
+    if stage.strategy.screens and stage.verifier.policy.first_look:
         first = _compute(stage, payload, jobs, keys, budget=1, desc="first look")
         full_keys = _promising(stage, first, jobs)
         log.info("first look at %d pair(s); the full schedule for %d", len(keys), len(full_keys))
