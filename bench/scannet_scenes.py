@@ -194,15 +194,20 @@ def score(folder: Path, info: dict, rec: dict, rot_tol: float, trans_tol: float)
             "placements": len(rows)}
 
 
+def reference_row(r: dict) -> str:
+    """One reference's line: its own objects (+ copies), where it was placed, the errors, the status."""
+    on = ",".join(str(p["object"]) for p in r["placements"]) or "-"
+    rot = ",".join("" if p["rot_deg"] is None else f"{p['rot_deg']:.1f}" for p in r["placements"])
+    tr = ",".join("" if p["trans_m"] is None else f"{p['trans_m'] * 100:.1f}" for p in r["placements"])
+    own = ",".join(map(str, r["objects"])) + (f" +{len(r['copies'])}c" if r["copies"] else "")
+    return f"  {r['id']:16s} {r['label'][:16]:16s} {own:12s} {on:10s} {rot:>6s} {tr:>7s}  {r['status']}"
+
+
 def print_anchor(res: dict, seconds: float) -> None:
     print(f"anchor, a plain FPFH pipeline (bench/naive_fpfh.py): right {res['right']}/{res['n']}   wrong placements "
           f"{res['wrong']}   missed {res['missed']}   {seconds:.1f} s")
     for r in res["references"]:
-        on = ",".join(str(p["object"]) for p in r["placements"]) or "-"
-        rot = ",".join("" if p["rot_deg"] is None else f"{p['rot_deg']:.1f}" for p in r["placements"])
-        tr = ",".join("" if p["trans_m"] is None else f"{p['trans_m'] * 100:.1f}" for p in r["placements"])
-        own = ",".join(map(str, r["objects"])) + (f" +{len(r['copies'])}c" if r["copies"] else "")
-        print(f"  {r['id']:16s} {r['label'][:16]:16s} {own:12s} {on:10s} {rot:>6s} {tr:>7s}  {r['status']}")
+        print(reference_row(r))
 
 
 def print_case(name: str, info: dict, res: dict, before: dict, after: dict, seconds: float, build_s: float) -> None:
@@ -216,11 +221,7 @@ def print_case(name: str, info: dict, res: dict, before: dict, after: dict, seco
              f"{e['renamed']}, generic {e['generic']}, no clip_ft {len(e['no_clip'])}" if e["split"] or e["fused"] else ""))
     print(f"  {'reference':16s} {'label':16s} {'own objects':12s} {'placed on':10s} {'rot':>6s} {'trans':>7s}  status")
     for r in res["references"]:
-        on = ",".join(str(p["object"]) for p in r["placements"]) or "-"
-        rot = ",".join("" if p["rot_deg"] is None else f"{p['rot_deg']:.1f}" for p in r["placements"])
-        tr = ",".join("" if p["trans_m"] is None else f"{p['trans_m'] * 100:.1f}" for p in r["placements"])
-        own = ",".join(map(str, r["objects"])) + (f" +{len(r['copies'])}c" if r["copies"] else "")
-        print(f"  {r['id']:16s} {r['label'][:16]:16s} {own:12s} {on:10s} {rot:>6s} {tr:>7s}  {r['status']}")
+        print(reference_row(r))
         for p in r["placements"]:
             if p["wrong"] and p.get("note"):
                 on = p.get("on")

@@ -352,7 +352,8 @@ class Matcher:
                 oversize = bool(size_why.startswith("larger") and self.oversize_ok(shape[j], ref_ext[i]))
                 # a segment that bled into the floor is judged like an oversize one: on the part
                 # the model claims, its floor points left to the floor
-                oversize |= bool(not size_why and self.split_max_ratio > 0 and len(shape[j]) < 0.9 * len(o.points))
+                oversize |= bool(not size_why and self.split_max_ratio > 0
+                                 and len(o.points) - len(shape[j]) >= self.min_points)
                 cand = Candidate(i, j, s, rule, oversize=oversize, prior=prior,
                                  size_fit=self.size_fit(obj_ext[j], ref_ext[i]))
                 if prior == "reserve":
