@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .geometry import plane_basis  # noqa: E402
 from .vocab import FLOOR_CLASSES  # noqa: E402
 HORIZONTAL_COS = float(np.cos(np.radians(30.0)))
 
@@ -205,11 +206,7 @@ class SceneContext:
             fl = np.concatenate([o.points for o in floor_objs])
             fl = fl[np.abs(fl @ self.floor.up - self.floor.height) <= max(0.05, 3.0 * self.floor.noise)]
             if len(fl):
-                e1 = np.cross(self.floor.up, [1.0, 0.0, 0.0])
-                if np.linalg.norm(e1) < 0.1:
-                    e1 = np.cross(self.floor.up, [0.0, 1.0, 0.0])
-                e1 /= np.linalg.norm(e1)
-                e2 = np.cross(self.floor.up, e1)
+                e1, e2 = plane_basis(self.floor.up)
                 uv = np.stack([fl @ e1, fl @ e2], axis=1)
                 self._footprint = (e1, e2, uv.min(axis=0), uv.max(axis=0))
             pts, own = [], []

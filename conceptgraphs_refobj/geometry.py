@@ -258,3 +258,13 @@ def _euler_zyx(a: float, b: float, c: float) -> np.ndarray:
     Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
     Rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
     return Rz @ Ry @ Rx
+
+
+def plane_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane normal to `up` (a floor's horizontal axes)."""
+    up = np.asarray(up, dtype=np.float64)
+    e1 = np.cross(up, [1.0, 0.0, 0.0])
+    if np.linalg.norm(e1) < 0.1:
+        e1 = np.cross(up, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)

@@ -64,7 +64,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import EmbeddingSpaceError
-from .geometry import pca_extents
+from .geometry import pca_extents, plane_basis
 
 log = logging.getLogger(__name__)
 
@@ -287,11 +287,7 @@ class Matcher:
         low = pts @ floor.up - floor.height <= 0.03 + 3.0 * floor.noise
         if not low.any() or (~low).sum() < max(self.min_points, 3):
             return points
-        e1 = np.cross(floor.up, [1.0, 0.0, 0.0])
-        if np.linalg.norm(e1) < 0.1:
-            e1 = np.cross(floor.up, [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        uv = np.stack([pts @ e1, pts @ np.cross(floor.up, e1)], axis=1)
+        uv = pts @ np.stack(plane_basis(floor.up), axis=1)
         above = uv[~low]
         axes = np.linalg.svd(above - above.mean(axis=0), full_matrices=False)[2]   # the footprint's own axes
         uv = uv @ axes.T
@@ -311,6 +307,10 @@ class Matcher:
         eligible = [j for j, o in enumerate(objects) if o.usable and not o.is_background]
         shape = {j: self.off_floor(objects[j].points, ground) for j in eligible}
         obj_ext = {j: pca_extents(shape[j]) if len(shape[j]) >= 3 else np.zeros(3) for j in eligible}
+        # a segment that bled into the floor is judged like an oversize one: on the part the
+        # model claims, its floor points left to the floor
+        bled = {j: self.split_max_ratio > 0 and len(objects[j].points) - len(shape[j]) >= self.min_points
+                for j in eligible}
         relations: dict[tuple[int, int], str] = {}
         for i, ref in enumerate(refs):
             other = labels != labels[i]
@@ -350,10 +350,7 @@ class Matcher:
                         prior = "reserve"
                 size_why = self.size_check(shape[j], ref_ext[i])
                 oversize = bool(size_why.startswith("larger") and self.oversize_ok(shape[j], ref_ext[i]))
-                # a segment that bled into the floor is judged like an oversize one: on the part
-                # the model claims, its floor points left to the floor
-                oversize |= bool(not size_why and self.split_max_ratio > 0
-                                 and len(o.points) - len(shape[j]) >= self.min_points)
+                oversize |= bool(not size_why and bled[j])
                 cand = Candidate(i, j, s, rule, oversize=oversize, prior=prior,
                                  size_fit=self.size_fit(obj_ext[j], ref_ext[i]))
                 if prior == "reserve":
@@ -372,8 +369,8 @@ class Matcher:
                 result.rejected.append(Rejection(i, c.object_index, c.similarity,
                                                  f"no words name it, and {self.unknown_k} objects fit the "
                                                  "reference's size better"))
-            dropped = {id(c) for c in unknown[self.unknown_k:]}
-            passing = [c for c in passing if id(c) not in dropped]
+            dropped = {c.object_index for c in unknown[self.unknown_k:]}
+            passing = [c for c in passing if c.object_index not in dropped]
             passing.sort(key=lambda c: (PRIORS.index(c.prior), -c.similarity, c.size_fit, c.object_index))
             if self.top_k is not None:
                 for c in passing[self.top_k:]:

@@ -362,7 +362,7 @@ class PairJudge:
         if ctx is None:
             return Evidence(score, claimed=claimed_share, attached=attached)
         placed = self.placed(T)
-        contact = max(self.tol.loose, 3.0 * ctx.voxel)
+        contact = self.contact()
         band = max(2.0 * ctx.voxel, 0.02)
         support = ctx.support(placed, self.own, contact, band) if self.supported else None
         below = ctx.below_floor(placed, self.tol.loose)
@@ -377,6 +377,10 @@ class PairJudge:
             base_gap = base_height_gap(placed, self.observed, ctx.up, band)
         return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent,
                         base_gap)
+
+    def contact(self) -> float:
+        """How close (m) a model's base must come to a surface to rest on it (maps with a context)."""
+        return max(self.tol.loose, 3.0 * self.context.voxel)
 
     def with_free_space(self, T: np.ndarray, ev: Evidence) -> Evidence:
         if self.context is None or self.context.views is None:
@@ -416,7 +420,7 @@ class PairJudge:
             return Verdict(ev, False, f"{ev.attached:.0%} of the segment outside the model continues it "
                                       f"(> {v.split_attached_max:.0%}): not a separable part")
         if v.support and ev.support is not None and ev.support < v.min_support and not (
-                ev.base_gap is not None and ev.base_gap <= max(self.tol.loose, 3.0 * self.context.voxel)):
+                ev.base_gap is not None and ev.base_gap <= self.contact()):
             return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "
                                       f"(< {v.min_support:.0%}; turned over, or floating)")
         if ev.tilt is not None and ev.tilt > v.max_tilt:
