@@ -47,6 +47,13 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    explains its own instance at noise level does not also sit on a look-alike that leaves a
    structure unexplained; a catalogue model that is approximate everywhere is judged by
    the other rules alone,
+8'. it matches the reference's colours about as well as any other credible object does (when
+   the reference and the map both carry colours): where the placed model meets the observed
+   surface, the per-channel gain-normalised colour difference (`colour_disagreement`) must not
+   exceed `colour_ratio` times (and `colour_margin` more than) that of another object this
+   reference explains credibly (plausible, or refused only as part of a larger segment): a
+   reference scanned once is that physical object, and a look-alike chair of another fabric a
+   metre away is not it, however well its shape fits,
 9. it wins the assignment: no better explanation holds the object, and it does not
    duplicate a better placement (a fragment of an object already completed); the assignment's
    weight is quality x explained points x height fit (the placed model's top against the
@@ -85,6 +92,7 @@ class AcceptancePolicy:
     alternates = False        # the turned rivals are measured
     ambiguity = False         # rule 7: unique
     beyond_best = False       # rule 8: as good as this reference gets
+    colour = False            # rule 8': as good in colour as this reference gets
     judged_copies = False     # rule 9's copies: explained about as well as the placement
 
     def __repr__(self) -> str:
@@ -95,7 +103,7 @@ class Adaptive(AcceptancePolicy):
     """Our rules (`strategy.acceptance: adaptive`, the default): rules 1-9 above."""
 
     name = "adaptive"
-    first_look = groups = split = free_space = alternates = ambiguity = beyond_best = judged_copies = True
+    first_look = groups = split = free_space = alternates = ambiguity = beyond_best = colour = judged_copies = True
 
 
 class PaperThreshold(AcceptancePolicy):
@@ -171,7 +179,8 @@ class Verifier:
                  exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
-                 copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7):
+                 copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7,
+                 colour_ratio: float = 2.0, colour_margin: float = 0.1):
         self.policy = acceptance_policy(mode)      # `mode`: a name (MODES) or a policy object
         for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
@@ -212,6 +221,11 @@ class Verifier:
         if not 0.0 <= float(reserve_min_coverage) <= 1.0:
             raise ValueError(f"verify.reserve_min_coverage must be in [0, 1], got {reserve_min_coverage}")
         self.reserve_min_coverage = float(reserve_min_coverage)
+        if colour_ratio != 0 and colour_ratio < 1 or colour_margin < 0:
+            raise ValueError(f"verify.colour_ratio must be 0 (off) or >= 1 and verify.colour_margin >= 0, got "
+                             f"{colour_ratio} and {colour_margin}")
+        self.colour_ratio = float(colour_ratio)
+        self.colour_margin = float(colour_margin)
 
     @property
     def mode(self) -> str:
@@ -251,6 +265,12 @@ class Verifier:
         kind leaves more unexplained)."""
         return (1.0 - quality) > max(self.copy_ratio * (1.0 - placed_quality) + self.ambiguity_margin,
                                      self.exact_floor)
+
+    def colour_beyond_best(self, disagreement: float, best: float) -> bool:
+        """Rule 8': this pair's colours differ from the reference's far more than another
+        credible pair's do (``D > colour_ratio * D_best`` and ``D - D_best > colour_margin``)."""
+        return (self.colour_ratio > 0 and disagreement > self.colour_ratio * best
+                and disagreement - best > self.colour_margin)
 
     def beyond_best(self, quality: float, best_quality: float, strict: bool = False) -> bool:
         """Rule 8: this pair leaves far more unexplained than the reference's best pair. A pair
@@ -539,3 +559,29 @@ def _about(centre: np.ndarray, R: np.ndarray) -> np.ndarray:
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = R, centre - R @ centre
     return M
+
+
+def colour_disagreement(ref_points: np.ndarray, ref_colors: np.ndarray | None, T_map_ref: np.ndarray,
+                        observed: np.ndarray, observed_colors: np.ndarray | None, distance: float,
+                        min_points: int = 50) -> float | None:
+    """How far the observed colours are from the placed reference's where the two surfaces meet
+    (rule 8'): each observed point within `distance` of the placed reference is paired with its
+    nearest reference point; each side's colours are divided by their mean over the pairs, per
+    channel (one scan's exposure and white balance against another's), and the result is the
+    median over the pairs of the mean absolute channel difference (0: the same colours; a
+    look-alike of another fabric 0.3-0.5). None without colours on both sides or with fewer
+    than `min_points` pairs."""
+    if ref_colors is None or observed_colors is None:
+        return None
+    ref_colors, observed_colors = np.asarray(ref_colors, float), np.asarray(observed_colors, float)
+    if len(ref_colors) != len(ref_points) or len(observed_colors) != len(observed) or not len(ref_points):
+        return None
+    placed = transform_points(T_map_ref, np.asarray(ref_points, float))
+    d, idx = cKDTree(placed).query(np.asarray(observed, float), k=1, distance_upper_bound=distance)
+    near = np.isfinite(d)
+    if int(near.sum()) < min_points:
+        return None
+    a, b = observed_colors[near], ref_colors[idx[near]]
+    a = a / np.maximum(a.mean(axis=0), 1e-3)
+    b = b / np.maximum(b.mean(axis=0), 1e-3)
+    return float(np.median(np.abs(a - b).mean(axis=1)))

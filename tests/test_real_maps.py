@@ -354,3 +354,102 @@ def test_a_cabinet_bled_into_the_floor_is_placed_and_the_floor_stays_floor(embed
     # the floor patch is left to the floor (what lies under the cabinet, inside its box, goes with it)
     assert p.split is not None and p.split["elsewhere_points"] > 0.5 * near.sum(), p.split
     assert p.split["new_object_points"] == 0, p.split
+
+
+def _fabric(points_model, scheme):
+    """Colours by height in the model's frame: `scheme` (low, high) RGB, a stripe pattern."""
+    low, high = np.asarray(scheme[0], float), np.asarray(scheme[1], float)
+    z = points_model[:, 2]
+    stripe = (np.floor(z / 0.08) % 2)[:, None]
+    return np.clip(low * (1 - stripe) + high * stripe, 0, 1)
+
+
+def test_colour_disagreement_ignores_exposure_and_sees_another_fabric():
+    from conceptgraphs_refobj.verify import colour_disagreement
+
+    ref = _pts("chair", 3000, 1)
+    seen = ref[::2]
+    own = _fabric(ref, ((0.6, 0.2, 0.1), (0.2, 0.3, 0.6)))
+    T = np.eye(4)
+    same = colour_disagreement(ref, own, T, seen, 0.7 * own[::2], 0.01)      # darker exposure, same fabric
+    other = colour_disagreement(ref, own, T, seen, _fabric(seen, ((0.2, 0.3, 0.6), (0.6, 0.2, 0.1))), 0.01)
+    plain = colour_disagreement(ref, own, T, seen, np.full((len(seen), 3), 0.4), 0.01)
+    assert same < 0.02 and other > 0.3 and plain > 0.2, (same, other, plain)
+    assert colour_disagreement(ref, None, T, seen, own[::2], 0.01) is None
+    assert colour_disagreement(ref, own, T + np.r_[np.c_[np.zeros((3, 3)), [5, 0, 0]], [[0, 0, 0, 0]]],
+                               seen, own[::2], 0.01) is None          # nowhere near: too few pairs
+
+
+def test_a_look_alike_of_another_colour_is_not_its_copy(embedder):
+    """Two chairs of one shape in a room: one is the scanned reference (its fabric, another
+    exposure), the other a chair of another fabric. The shape alone makes the second a copy;
+    rule 8' refuses it, naming the object whose colours match."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
+
+    rng = np.random.default_rng(8)
+    ref, world_a, T_a = _upright("chair", 4, (1.0, 0.5, 0.0), 0.4)
+    _, world_b, T_b = _upright("chair", 5, (-0.6, 1.4, 0.0), 2.0)
+    seen_a = _seen(world_a, np.array([np.cos(1.0), np.sin(1.0), 0.6]), rng)
+    seen_b = _seen(world_b, np.array([np.cos(2.6), np.sin(2.6), 0.6]), rng)
+    scheme = ((0.6, 0.2, 0.1), (0.2, 0.3, 0.6))
+    col_a = 0.75 * _fabric(transform_points(np.linalg.inv(T_a), seen_a), scheme)
+    col_b = _fabric(transform_points(np.linalg.inv(T_b), seen_b), scheme[::-1])
+    floor_pts = _floor(rng)
+    objs = [SceneObject(0, "a", "chair", [], seen_a, col_a, None), SceneObject(1, "b", "chair", [], seen_b, col_b, None),
+            SceneObject(2, "f", "floor", [], floor_pts, np.full((len(floor_pts), 3), 0.5), None, is_background=True)]
+    refs = [Reference("c", "chair", None, ref, colors=_fabric(ref, scheme), up=np.array([0.0, 0.0, 1.0]))]
+
+    def placed(overrides):
+        stage = build_stage(compose_app(["progress=false", *overrides]), embedder=embedder)
+        return stage.run(objs, refs, map_voxel=0.01)
+
+    shape_only = placed(["verify.colour_ratio=0"])
+    assert sorted(p.object_index for p in shape_only.placements) == [0, 1]      # the shape makes it a copy
+    report = placed([])
+    [p] = report.placements
+    assert p.object_index == 0
+    assert not placement_error(p.T_map_ref, T_a, ref, shape_symmetries(ref), 5.0, 0.05)["wrong"]
+    [why] = [r.reason for r in report.rejected if r.object_index == 1 and "colours" in r.reason]
+    assert "object 0" in why, why
+
+
+def test_a_look_alike_does_not_keep_a_chair_its_own_reference_explains_better(embedder):
+    """The matching counts each half of a split chair as an object: the chair's own model
+    goes to one half (and is refused there as a fragment of what was placed on the other)
+    while a look-alike model takes the other half. The own reference explains that half
+    clearly better and is placed nowhere else, so it takes the object back (rule 9)."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.registration.base import RegistrationResult, Score
+    from conceptgraphs_refobj.stage.assign import assign
+    from conceptgraphs_refobj.stage.report import Decision, Pair, RefineReport
+    from conceptgraphs_refobj.stage.state import Run
+    from conceptgraphs_refobj.strategy import Attempt, Outcome
+    from support import split_chair
+
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    t, _, _ = split_chair(0)
+    left = t.observed[:, 0] < np.percentile(t.observed[:, 0], 35)      # the segmentation cut the chair in two
+    own = Reference("own", "chair", None, t.reference)
+    alike = Reference("alike", "armchair", None, t.reference * np.array([1.05, 1.05, 1.0]))
+    objs = [SceneObject(0, "a", "chair", [], t.observed[~left], None, None),
+            SceneObject(1, "b", "chair", [], t.observed[left], None, None)]
+
+    def outcome(quality):
+        score = Score(quality, 0.005, 0.6, 0.01, quality, 0.004)
+        chosen = Attempt("fpfh", 0.03, 0, 0, RegistrationResult(t.T_map_ref, quality, 0.005, True, 0.0), score, True)
+        return Outcome([chosen], chosen)
+
+    plan = {(0, 0): 0.95, (0, 1): 0.95, (1, 0): 0.80}      # (reference, object) -> quality
+    refs = [own, alike]
+    run = Run(stage, objs, refs, 0.01, None, None, RefineReport("text"))
+    for (ri, oi), q in plan.items():
+        run.jobs[(ri, oi)] = Pair(refs[ri], objs[oi], set())
+        run.outcomes[(ri, oi)] = outcome(q)
+        run.decisions[(ri, oi)] = Decision(oi, objs[oi].object_id, refs[ri], 0.9, False, quality=q, coverage=0.6,
+                                           T_map_ref=t.T_map_ref)
+    run.ranked = sorted(plan)
+    assign(run)
+    assert [(d.ref.id, d.object_index) for d in run.accepted] == [("own", 0)]
+    withdrawn = run.decisions[(1, 0)]
+    assert not withdrawn.accepted and "explained clearly better by 'own'" in withdrawn.reason, withdrawn.reason

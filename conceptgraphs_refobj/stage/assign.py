@@ -83,6 +83,7 @@ def assign(run: Run) -> None:
             place(key, copy=True)
     if judged_copies:
         copies_against_best(stage.verifier, accepted, holder)
+        _better_unplaced(run, weight, accepted, holder, place)
     for key in ranked:
         d = decisions[key]
         if d.accepted or d.reason:
@@ -96,6 +97,39 @@ def assign(run: Run) -> None:
         else:
             d.reason = "the assignment placed this reference elsewhere or not at all"
     run.accepted = accepted
+
+
+def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, place) -> None:
+    """Rule 9, once the rounds are done: no placement holds an object that a reference placed
+    nowhere explains clearly better (``ambiguity_ratio`` x less unexplained) on the same map
+    objects, with at least its weight. The matching counts each piece of a split object as an
+    object of its own, so a look-alike could win a chair while the chair's own reference was
+    sent to one of its pieces and then refused there as a fragment; the better explanation then
+    takes the object back, and the look-alike's placement is withdrawn."""
+    v, jobs, decisions, outcomes = run.verifier, run.jobs, run.decisions, run.outcomes
+    for d in sorted(list(accepted), key=lambda d: (d.quality or 0.0, d.object_index)):
+        if d not in accepted:
+            continue
+        placed_refs = {a.ref.id for a in accepted}
+        own = set(d.members or (d.object_index,))
+        held = [k for k in run.ranked if decisions[k] is d]
+        if not held:
+            continue
+        rivals = [k for k in run.ranked if jobs[k].ref.id not in placed_refs and set(jobs[k].own) == own
+                  and not decisions[k].accepted and (not decisions[k].reason or "holds reference" in decisions[k].reason)
+                  and weight[k] >= weight[held[0]]
+                  and (1.0 - outcomes[k].chosen.score.quality) * v.ambiguity_ratio <= 1.0 - (d.quality or 0.0)]
+        if not rivals:
+            continue
+        k = max(rivals, key=lambda k: (outcomes[k].chosen.score.quality, weight[k], -k[0]))
+        better = decisions[k]
+        d.withdraw(f"object {sorted(own) if len(own) > 1 else d.object_index} is explained clearly better by "
+                   f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), placed nowhere else")
+        accepted.remove(d)
+        for m in [m for m, h in holder.items() if h is d]:
+            del holder[m]
+        better.reason = ""
+        place(k, copy=False)
 
 
 def _one_to_one(ranked: list, weight: dict) -> list:

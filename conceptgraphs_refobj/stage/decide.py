@@ -1,11 +1,13 @@
 """Step 3, decide: a `Decision` per pair from its outcome (rules 1-3 of docs/ARCHITECTURE.md):
-no plausible pose, an ambiguous pose (a different pose explains it about as well), or a
-pose far worse than what this reference reaches on its best object. What passes is ranked
+no plausible pose, an ambiguous pose (a different pose explains it about as well), a pose far
+worse than what this reference reaches on its best object, or colours far from the
+reference's where another object matches them (rule 8' of verify.py). What passes is ranked
 for the assignment (`run.ranked`)."""
 
 from __future__ import annotations
 
 from ..geometry import rotation_angle_deg
+from ..verify import colour_disagreement
 from .report import Decision
 from .state import Run
 
@@ -41,7 +43,7 @@ def decide(run: Run) -> None:
             continue
         plausible.append(key)
     run.decisions = decisions
-    run.ranked = _within_best(run, plausible)
+    run.ranked = _colour_best(run, _within_best(run, plausible))
 
 
 def _ambiguity(out) -> str:
@@ -75,3 +77,58 @@ def _within_best(run: Run, plausible: list) -> list:
             continue
         ranked.append(key)
     return ranked
+
+
+def _credible(run: Run, key) -> bool:
+    """A pair whose best pose this reference could be: plausible, or refused only because the
+    segment is larger than the model (rule 7': a fused or bled segment), upright and free of
+    collisions, with words-free coverage (rule 4')."""
+    out = run.outcomes[key]
+    best = out.chosen
+    if best is None or best.evidence is None:
+        return False
+    if out.accepted:
+        return True
+    v, ev = run.verifier, best.evidence
+    return (ev.attached is not None and ev.attached > v.split_attached_max
+            and best.score.quality >= v.min_quality and best.score.coverage >= v.strict_min_coverage
+            and (ev.tilt is None or ev.tilt <= v.max_tilt) and ev.collision <= v.collision_max)
+
+
+def _colour_best(run: Run, ranked: list) -> list:
+    """Rule 8': a placement whose colours differ from the reference's far more than those of
+    another object the reference explains credibly is refused (that object is the more likely
+    one). Only where the reference and the map carry colours; pairs sharing map objects (a
+    group and its pieces) are one candidate."""
+    v = run.verifier
+    if not v.policy.colour or v.colour_ratio <= 0:
+        return ranked
+    memo: dict = {}
+
+    def disagreement(key):
+        if key not in memo:
+            pair, best = run.jobs[key], run.outcomes[key].chosen
+            memo[key] = colour_disagreement(pair.ref.points, pair.ref.colors, best.result.transformation,
+                                            pair.obj.points, pair.obj.colors, best.score.threshold)
+        return memo[key]
+
+    by_ref: dict[int, list] = {}
+    for key in sorted(run.outcomes):
+        by_ref.setdefault(key[0], []).append(key)
+    kept = []
+    for key in ranked:
+        own = set(run.jobs[key].own)
+        rivals = [k for k in by_ref[key[0]] if k != key and not own & set(run.jobs[k].own) and _credible(run, k)]
+        d = disagreement(key) if rivals else None
+        if d is not None:
+            scored = [(disagreement(k), k) for k in rivals]
+            scored = [(dk, k) for dk, k in scored if dk is not None]
+            if scored:
+                db, kb = min(scored)
+                if v.colour_beyond_best(d, db):
+                    run.decisions[key].reason = (
+                        f"colours unlike the reference's: they differ by {d:.2f} here, by {db:.2f} on object "
+                        f"{run.jobs[kb].obj.index} (> {v.colour_ratio:g}x): that object is the likelier one")
+                    continue
+        kept.append(key)
+    return kept

@@ -86,3 +86,5 @@ verify:
                               # ... with at least half its coverage
   copy_min_quality: 0.7       # ... and only of a placement that explains its object at least this well (else a look-alike)
   reserve_min_coverage: 0.4   # a reserve pair (the words name another kind) covers at least this much of the model
+  colour_ratio: 2.0           # with colours on both sides: a placement's colour difference at most 2x ... (0: off)
+  colour_margin: 0.1          # ... or 0.1 more than another object this reference explains credibly
