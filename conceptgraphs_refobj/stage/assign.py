@@ -7,7 +7,9 @@
    reference is already placed elsewhere (it passed rule 8 there: as good as its best), and
    every placement of a reference placed more than once is judged against its best;
 3. in both rounds the best explanations are placed first, and a placement that duplicates an
-   earlier one (the same physical object: a fragment) is refused.
+   earlier one (the same physical object: a fragment) is refused;
+4. last, a reference placed nowhere that explains a placed object clearly better takes it
+   back (`_better_unplaced`: the matching counts the pieces of a split object separately).
 
 A placement gets the reference resampled at the run's voxel and the observation's colours."""
 
