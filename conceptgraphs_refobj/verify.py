@@ -564,21 +564,24 @@ def _about(centre: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 def colour_disagreement(ref_points: np.ndarray, ref_colors: np.ndarray | None, T_map_ref: np.ndarray,
                         observed: np.ndarray, observed_colors: np.ndarray | None, distance: float,
-                        min_points: int = 50) -> float | None:
+                        min_points: int = 50, tree: cKDTree | None = None) -> float | None:
     """How far the observed colours are from the placed reference's where the two surfaces meet
     (rule 8'): each observed point within `distance` of the placed reference is paired with its
     nearest reference point; each side's colours are divided by their mean over the pairs, per
     channel (one scan's exposure and white balance against another's), and the result is the
     median over the pairs of the mean absolute channel difference (0: the same colours; a
     look-alike of another fabric 0.3-0.5). None without colours on both sides or with fewer
-    than `min_points` pairs."""
+    than `min_points` pairs. `tree`: a KD-tree over `ref_points` (the scorer's, `Scorer.model_tree`);
+    the observation is moved into the reference's frame, as `Scorer.score` does."""
     if ref_colors is None or observed_colors is None:
         return None
     ref_colors, observed_colors = np.asarray(ref_colors, float), np.asarray(observed_colors, float)
     if len(ref_colors) != len(ref_points) or len(observed_colors) != len(observed) or not len(ref_points):
         return None
-    placed = transform_points(T_map_ref, np.asarray(ref_points, float))
-    d, idx = cKDTree(placed).query(np.asarray(observed, float), k=1, distance_upper_bound=distance)
+    tree = tree if tree is not None else cKDTree(np.asarray(ref_points, float))
+    T = np.asarray(T_map_ref, dtype=np.float64)
+    obs_ref = (np.asarray(observed, float) - T[:3, 3]) @ T[:3, :3]       # R^T (p - t)
+    d, idx = tree.query(obs_ref, k=1, distance_upper_bound=distance)
     near = np.isfinite(d)
     if int(near.sum()) < min_points:
         return None

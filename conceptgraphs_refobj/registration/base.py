@@ -155,6 +155,10 @@ class Scorer:
                                             float(pca_extents(reference)[0]))
         return self._model_cache[key]
 
+    def model_tree(self, reference: np.ndarray) -> cKDTree:
+        """The KD-tree over the reference's points (its own frame), built once per reference."""
+        return self._model(reference).tree
+
     def model_sample(self, reference: np.ndarray) -> np.ndarray:
         """The fixed subset of at most `coverage_points` model points (coverage, context checks)."""
         return self._model(reference).coverage_sample

@@ -38,12 +38,14 @@ def assign(run: Run) -> None:
     holder: dict[int, Decision] = {}          # map object -> the placement on it
     accepted: list[Decision] = []
     observed: dict[int, np.ndarray] = {}     # id(decision) -> the observation it was placed on
+    outbid: set = set()                       # pairs refused because a placement held their object
 
     def place(key, copy: bool) -> None:
         d, pair = decisions[key], jobs[key]
         ref, obj = pair.ref, pair.obj
         held = [holder[m] for m in pair.own if m in holder]
         if held:
+            outbid.add(key)
             d.reason = (f"object {held[0].object_index if not held[0].members else held[0].members} holds "
                         f"reference '{held[0].ref.id}', the better explanation in the assignment "
                         f"(quality {held[0].quality:.2f} vs {d.quality:.2f})")
@@ -85,7 +87,7 @@ def assign(run: Run) -> None:
             place(key, copy=True)
     if judged_copies:
         copies_against_best(stage.verifier, accepted, holder)
-        _better_unplaced(run, weight, accepted, holder, place)
+        _better_unplaced(run, weight, accepted, holder, outbid, place)
     for key in ranked:
         d = decisions[key]
         if d.accepted or d.reason:
@@ -101,25 +103,25 @@ def assign(run: Run) -> None:
     run.accepted = accepted
 
 
-def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, place) -> None:
+def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbid: set, place) -> None:
     """Rule 9, once the rounds are done: no placement holds an object that a reference placed
     nowhere explains clearly better (``ambiguity_ratio`` x less unexplained) on the same map
     objects, with at least its weight. The matching counts each piece of a split object as an
     object of its own, so a look-alike could win a chair while the chair's own reference was
     sent to one of its pieces and then refused there as a fragment; the better explanation then
-    takes the object back, and the look-alike's placement is withdrawn."""
+    takes the object back, and the look-alike's placement is withdrawn. `outbid`: the pairs
+    refused because a placement held their object."""
     v, jobs, decisions, outcomes = run.verifier, run.jobs, run.decisions, run.outcomes
-    for d in sorted(list(accepted), key=lambda d: (d.quality or 0.0, d.object_index)):
-        if d not in accepted:
+    key_of = {id(decisions[k]): k for k in run.ranked}
+    for d in sorted(accepted, key=lambda d: (d.quality or 0.0, d.object_index)):
+        held = key_of.get(id(d))
+        if held is None or not d.accepted:
             continue
         placed_refs = {a.ref.id for a in accepted}
-        own = set(d.members or (d.object_index,))
-        held = [k for k in run.ranked if decisions[k] is d]
-        if not held:
-            continue
+        own = set(jobs[held].own)
         rivals = [k for k in run.ranked if jobs[k].ref.id not in placed_refs and set(jobs[k].own) == own
-                  and not decisions[k].accepted and (not decisions[k].reason or "holds reference" in decisions[k].reason)
-                  and weight[k] >= weight[held[0]]
+                  and not decisions[k].accepted and (k in outbid or not decisions[k].reason)
+                  and weight[k] >= weight[held]
                   and (1.0 - outcomes[k].chosen.score.quality) * v.ambiguity_ratio <= 1.0 - (d.quality or 0.0)]
         if not rivals:
             continue
@@ -127,10 +129,11 @@ def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, place
         better = decisions[k]
         d.withdraw(f"object {sorted(own) if len(own) > 1 else d.object_index} is explained clearly better by "
                    f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), placed nowhere else")
-        accepted.remove(d)
+        accepted[:] = [a for a in accepted if a is not d]
         for m in [m for m, h in holder.items() if h is d]:
             del holder[m]
         better.reason = ""
+        outbid.discard(k)
         place(k, copy=False)
 
 

@@ -108,8 +108,12 @@ def _colour_best(run: Run, ranked: list) -> list:
     def disagreement(key):
         if key not in memo:
             pair, best = run.jobs[key], run.outcomes[key].chosen
+            if pair.ref.colors is None or pair.obj.colors is None:
+                memo[key] = None
+                return None
             memo[key] = colour_disagreement(pair.ref.points, pair.ref.colors, best.result.transformation,
-                                            pair.obj.points, pair.obj.colors, best.score.threshold)
+                                            pair.obj.points, pair.obj.colors, best.score.threshold,
+                                            tree=run.stage.scorer.model_tree(pair.ref.points))
         return memo[key]
 
     by_ref: dict[int, list] = {}
