@@ -453,3 +453,22 @@ def test_a_look_alike_does_not_keep_a_chair_its_own_reference_explains_better(em
     assert [(d.ref.id, d.object_index) for d in run.accepted] == [("own", 0)]
     withdrawn = run.decisions[(1, 0)]
     assert not withdrawn.accepted and "explained clearly better by 'own'" in withdrawn.reason, withdrawn.reason
+
+
+def test_without_split_a_bled_segment_that_fits_stays_a_plain_candidate():
+    """`split=false`: a segment taken for oversize only because it bled into the floor, whose
+    whole extent still fits the reference, is registered as it is; one larger than the
+    reference is refused by the size gate, with the reason."""
+    from conceptgraphs_refobj.match import Candidate, MatchResult
+    from conceptgraphs_refobj.stage.candidates import drop_oversize
+
+    ref_pts = _pts("chair", 3000, 1)
+    refs = [Reference("c", "chair", None, ref_pts)]
+    objs = [SceneObject(0, "a", "chair", [], ref_pts[::2] + 0.5, None, None),
+            SceneObject(1, "b", "chair", [], np.concatenate([ref_pts, ref_pts * 2.0 + 3.0]), None, None)]
+    match = MatchResult(rule="text", similarity=np.ones((2, 1)))
+    match.candidates = [Candidate(0, 0, 1.0, "text", oversize=True), Candidate(0, 1, 1.0, "text", oversize=True)]
+    drop_oversize(match, Matcher(), objs, refs)
+    assert [(c.object_index, c.oversize) for c in match.candidates] == [(0, False)]
+    [why] = [r.reason for r in match.rejected if r.object_index == 1]
+    assert why.startswith("larger"), why

@@ -3,6 +3,8 @@ acceptance rules in force, each as a `Pair`; the scene context the judges measur
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..context import SceneContext
@@ -50,14 +52,16 @@ def pairs(match: MatchResult, objects: list[SceneObject], refs: list) -> dict:
 
 def drop_oversize(match: MatchResult, matcher, objects, refs) -> None:
     """Without split (or with the paper's threshold acceptance), a segment larger than the
-    reference is refused by the size gate, as before."""
+    reference is refused by the size gate, as before; one taken for oversize only because it
+    bled into the floor, whose whole extent still fits the reference, stays a plain candidate."""
     keep = []
     for c in match.candidates:
-        if c.oversize:
-            why = matcher.size_check(objects[c.object_index].points, pca_extents(refs[c.ref_index].points))
+        why = matcher.size_check(objects[c.object_index].points, pca_extents(refs[c.ref_index].points)) \
+            if c.oversize else ""
+        if why:
             match.rejected.append(Rejection(c.ref_index, c.object_index, c.similarity, why))
         else:
-            keep.append(c)
+            keep.append(replace(c, oversize=False) if c.oversize else c)
     match.candidates = keep
 
 
