@@ -78,10 +78,8 @@ def registrar(method: str, weights: str | None):
 
 def real_pairs() -> list:
     """The held-out rooms' real pairs, the reference side posed in a frame of its own (seeded)."""
-    from conceptgraphs_refobj.geometry import rigid, transform_points
-    from conceptgraphs_refobj.training.pairs import (HELD_OUT_ROOMS, load_real_pairs, real_pairs as build,
-                                                     save_real_pairs)
-    from conceptgraphs_refobj.synth.trials import yaw_rotation
+    from conceptgraphs_refobj.training.pairs import (HELD_OUT_ROOMS, in_own_frame, load_real_pairs,
+                                                     real_pairs as build, save_real_pairs)
 
     if not REAL_CACHE.exists():
         REAL_CACHE.parent.mkdir(parents=True, exist_ok=True)
@@ -89,10 +87,8 @@ def real_pairs() -> list:
     rng = np.random.default_rng(0)
     out = []
     for p in load_real_pairs(REAL_CACHE):
-        c = p["source"].mean(0)
-        T_ref_src = rigid(yaw_rotation(rng.uniform(0, 2 * np.pi)), rng.uniform(-0.3, 0.3, 3)) @ rigid(np.eye(3), -c)
-        out.append({"reference": transform_points(T_ref_src, p["source"]), "observed": p["target"],
-                    "T_map_ref": np.asarray(p["T"]) @ np.linalg.inv(T_ref_src), "overlap": p["overlap"],
+        reference, T_map_ref = in_own_frame(p, rng)
+        out.append({"reference": reference, "observed": p["target"], "T_map_ref": T_map_ref, "overlap": p["overlap"],
                     "nyu40": p["nyu40"], "room": p["room"]})
     return out
 

@@ -351,6 +351,18 @@ def augment_real(pair: dict, rng: np.random.Generator, recipe: PairRecipe = Pair
             "T": T_t @ np.asarray(pair["T"]) @ np.linalg.inv(T_s), "keep": float(pair["overlap"])}
 
 
+def in_own_frame(pair: dict, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A real pair's reference side in a frame of its own, as a user's reference would be:
+    centred on its centroid, turned by a random yaw about z and offset up to 30 cm (one draw
+    of each from `rng`). Returns (reference points, T_map_ref), the truth that maps them onto
+    the observed side."""
+    from ..synth.trials import yaw_rotation
+
+    T_ref_src = rigid(yaw_rotation(rng.uniform(0, 2 * np.pi)), rng.uniform(-0.3, 0.3, 3)) @ rigid(
+        np.eye(3), -pair["source"].mean(0))
+    return transform_points(T_ref_src, pair["source"]), np.asarray(pair["T"]) @ np.linalg.inv(T_ref_src)
+
+
 def save_real_pairs(pairs: list[dict], path) -> None:
     """The pairs in one `.npz` (arrays only, no pickle): clouds concatenated, metadata as JSON."""
     import json

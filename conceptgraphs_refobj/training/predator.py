@@ -211,9 +211,8 @@ def real_validation_trials(path, n: int, seed: int = 0):
     reference side at a random yaw about its centroid (seeded); `n` pairs spread evenly over the
     file (all if fewer)."""
     from ..cli import UsageError
-    from ..geometry import rigid
-    from ..synth.trials import Trial, yaw_rotation
-    from .pairs import HELD_OUT_ROOMS, load_real_pairs
+    from ..synth.trials import Trial
+    from .pairs import HELD_OUT_ROOMS, in_own_frame, load_real_pairs
 
     pairs = load_real_pairs(path)
     trained_on = sorted({p["room"] for p in pairs} - set(HELD_OUT_ROOMS))
@@ -225,10 +224,8 @@ def real_validation_trials(path, n: int, seed: int = 0):
     trials = []
     for k in pick:
         p = pairs[int(k)]
-        T_ref_src = rigid(yaw_rotation(rng.uniform(0, 2 * np.pi)), rng.uniform(-0.3, 0.3, 3)) @ rigid(
-            np.eye(3), -p["source"].mean(0))
-        trials.append(Trial(p["nyu40"], int(k), transform_points(T_ref_src, p["source"]), p["target"],
-                            np.asarray(p["T"]) @ np.linalg.inv(T_ref_src), p["target"]))
+        reference, T_map_ref = in_own_frame(p, rng)
+        trials.append(Trial(p["nyu40"], int(k), reference, p["target"], T_map_ref, p["target"]))
     return trials
 
 
