@@ -2,21 +2,21 @@
 
 Semantic similarity ranks the candidates, geometry decides (per reference r, object o,
 similarity s(r, o) = cosine; background objects are never candidates):
-  1. s(r, o) >= top(r) - window, top(r) the best similarity of r over the map's objects
+  (a) s(r, o) >= top(r) - window, top(r) the best similarity of r over the map's objects
      (the reference's own best match and everything about as close: "coffee table" finds
      `table`, "bedside table" finds `nightstand` and also `table`; the size gate and the
      registration tell them apart), or s(r, o) >= strong_similarity (clearly the same thing,
      however close the best match is: a caption "a wooden chair" for "chair"),
-  2. s(r, o) >= min_similarity                         (a low absolute floor: nothing unrelated)
-  3. s(r, o) >= s(r', o) + margin for every reference r' with a *different*
+  (b) s(r, o) >= min_similarity                         (a low absolute floor: nothing unrelated)
+  (c) s(r, o) >= s(r', o) + margin for every reference r' with a *different*
      label                                            (o is most like r's label)
-  4. at most `top_k` candidates per reference, by similarity (None: no limit)
+  (d) at most `top_k` candidates per reference, by similarity (None: no limit)
 
 Why not the paper's "2.7": a cosine lies in [-1, 1], so 2.7 is no cosine
 threshold (most likely a logit or a typo). Cosine levels also differ by space:
 text-text MiniLM similarities of synonyms are ~0.85, CLIP image-text
-similarities of a correct label ~0.25-0.35. Rule 2 (argmax with a margin) is what
-transfers between spaces; rule 1 is a per-space floor set in the embedder config.
+similarities of a correct label ~0.25-0.35. Test (c) (argmax with a margin) is what
+transfers between spaces; (b) is a per-space floor set in the embedder config.
 
 Why a window and not a floor: how close a paraphrase scores depends on the words, not on
 whether it is right (MiniLM: "coffee table"-"table" 0.66, "office chair"-"desk" 0.69), so a

@@ -11,7 +11,9 @@ The measures (all on the shared `Scorer`'s scale, see `registration/base.py`):
 * **fitness** (the inlier fraction at the tight distance) and **coverage** are reported as
   before; coverage guards against a small fragment "explained" by a large model.
 
-Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible* when
+Adaptive acceptance (`mode: adaptive`, the default). The rules are numbered here and only here;
+the README, docs/ARCHITECTURE.md and the code cite these numbers (`tests/test_docs.py` checks
+that every citation names a rule of this list). A hypothesis is *plausible* when
 
 1. Q >= `min_quality` (most of the observation is explained at the loose tolerance),
 2. coverage >= `min_coverage`,
@@ -25,36 +27,36 @@ Adaptive acceptance (`mode: adaptive`, the default): a hypothesis is *plausible*
    reference declares its `up` axis, it stands within `max_tilt` degrees of upright,
 5. it collides with other solid objects on no more than `collision_max` of its points,
 6. with camera views, no more than `free_space_max` of it lies where a camera saw through,
-4'. pairs without words for them (an object with a generic name, a reserve candidate, every
+7. pairs without words for them (an object with a generic name, a reserve candidate, every
    pair in geometry-only mode; `strict`): coverage >= `strict_min_coverage`, and (maps with a
    floor) the observation spans at least `strict_min_extent` of the placed model along the
    model's largest horizontal axis: a large model does not claim a small object whose extent
    it cannot account for; a *reserve* pair (the words name another kind) reaches coverage >=
    `reserve_min_coverage`,
-7'. on a segment larger than the reference (`split`, see `stage/repair.py`): Q is measured on the
+8. on a segment larger than the reference (`split`, see `stage/repair.py`): Q is measured on the
    observed points inside the placed model's box (grown by the loose tolerance); they must be at
    least `split_min_claim` of the segment, and at most `split_attached_max` of the rest may be
    connected to that part while on neither the floor nor another map object.
 
 It is *accepted* when, in addition (stage level, `RefineStage`):
 
-7. it is **unique**: every plausible hypothesis with a *different* placed shape (more than 15 %
+9. it is **unique**: every plausible hypothesis with a *different* placed shape (more than 15 %
    of either placed model farther than tau from the other: a symmetric model turned onto
    itself is the same shape) leaves clearly more unexplained:
    ``1 - Q_rival >= ambiguity_ratio * (1 - Q) + ambiguity_margin``,
-8. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
+10. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
    where Q_best is the reference's best plausible quality in the map. An exact reference that
    explains its own instance at noise level does not also sit on a look-alike that leaves a
    structure unexplained; a catalogue model that is approximate everywhere is judged by
    the other rules alone,
-8'. it matches the reference's colours about as well as any other credible object does (when
+11. it matches the reference's colours about as well as any other credible object does (when
    the reference and the map both carry colours): where the placed model meets the observed
    surface, the per-channel gain-normalised colour difference (`colour_disagreement`) must not
    exceed `colour_ratio` times (and `colour_margin` more than) that of another object this
    reference explains credibly (plausible, or refused only as part of a larger segment): a
    reference scanned once is that physical object, and a look-alike chair of another fabric a
    metre away is not it, however well its shape fits,
-9. it wins the assignment: no better explanation holds the object, and it does not
+12. it wins the assignment: no better explanation holds the object, and it does not
    duplicate a better placement (a fragment of an object already completed); the assignment's
    weight is quality x explained points x height fit (the placed model's top against the
    observation's: one mesh at two scales goes where its height fits); a copy (a second object
@@ -84,24 +86,24 @@ class AcceptancePolicy:
     step the paper's rule leaves out). Chosen by name where the config is built (`strategy.acceptance`)."""
 
     name = ""
-    fitness_gate = False      # a hypothesis passes on the fitness bar alone (else rules 1-6, 4', 7')
+    fitness_gate = False      # a hypothesis passes on the fitness bar alone (else rules 1-8)
     rank_by_fitness = False   # hypotheses ranked by fitness (else by quality)
     first_look = False        # one registration at every pair before the full schedule
     groups = False            # group candidates and the reserve (else the words gate, one object each)
     split = False             # an oversize segment judged on its claimed part (else the size gate)
     free_space = False        # the frames' free space is checked (views are loaded)
     alternates = False        # the turned rivals are measured
-    ambiguity = False         # rule 7: unique
-    beyond_best = False       # rule 8: as good as this reference gets
-    colour = False            # rule 8': as good in colour as this reference gets
-    judged_copies = False     # rule 9's copies: explained about as well as the placement
+    ambiguity = False         # rule 9: unique
+    beyond_best = False       # rule 10: as good as this reference gets
+    colour = False            # rule 11: as good in colour as this reference gets
+    judged_copies = False     # rule 12's copies: explained about as well as the placement
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 
 
 class Adaptive(AcceptancePolicy):
-    """Our rules (`strategy.acceptance: adaptive`, the default): rules 1-9 above."""
+    """Our rules (`strategy.acceptance: adaptive`, the default): rules 1-12 above."""
 
     name = "adaptive"
     first_look = groups = split = free_space = alternates = ambiguity = beyond_best = colour = judged_copies = True
@@ -239,7 +241,7 @@ class Verifier:
               map_up=None) -> "PairJudge":
         """`up`: the reference's declared up axis (model frame), or None. `split`: the observed
         segment is larger than the reference and is judged on the part the model explains.
-        `strict`: no words for this pair (rule 4'). `members`: a group candidate's map objects
+        `strict`: no words for this pair (rule 7). `members`: a group candidate's map objects
         (its own points for support and collisions). `map_up`: the map's up axis for a pair
         judged without a `context` (a lone pair whose vertical is known); with a context, its
         floor's."""
@@ -250,7 +252,7 @@ class Verifier:
 
     # -- stage-level rules ----------------------------------------------------------------
     def ambiguous(self, best: Evidence, rival: Evidence | None) -> bool:
-        """Rule 7: the rival leaves less than `ambiguity_ratio` times the best's unexplained
+        """Rule 9: the rival leaves less than `ambiguity_ratio` times the best's unexplained
         share (plus `ambiguity_margin`) unexplained. An exact model that explains 99 % of a view
         is clearly better than a flip that explains 94 %; a look-alike at 70 % is not clearly
         better than a flip at 66 %."""
@@ -260,7 +262,7 @@ class Verifier:
         return u_rival < self.ambiguity_ratio * u_best + self.ambiguity_margin
 
     def poor_copy(self, quality: float, placed_quality: float) -> bool:
-        """Rule 9's copies: a second object of a reference must be explained about as well as
+        """Rule 12's copies: a second object of a reference must be explained about as well as
         the placement it copies: ``1 - Q <= max(copy_ratio * (1 - Q_placed) + ambiguity_margin,
         exact_floor)`` (identical furniture does, seen from another side; a neighbour of the same
         kind leaves more unexplained)."""
@@ -268,13 +270,13 @@ class Verifier:
                                      self.exact_floor)
 
     def colour_beyond_best(self, disagreement: float, best: float) -> bool:
-        """Rule 8': this pair's colours differ from the reference's far more than another
+        """Rule 11: this pair's colours differ from the reference's far more than another
         credible pair's do (``D > colour_ratio * D_best`` and ``D - D_best > colour_margin``)."""
         return (self.colour_ratio > 0 and disagreement > self.colour_ratio * best
                 and disagreement - best > self.colour_margin)
 
     def beyond_best(self, quality: float, best_quality: float, strict: bool = False) -> bool:
-        """Rule 8: this pair leaves far more unexplained than the reference's best pair. A pair
+        """Rule 10: this pair leaves far more unexplained than the reference's best pair. A pair
         without words (`strict`) must explain its object about as well as the best:
         ``1 - Q <= strict_exact_ratio * (1 - Q_best) + ambiguity_margin``."""
         if strict:
@@ -566,7 +568,7 @@ def colour_disagreement(ref_points: np.ndarray, ref_colors: np.ndarray | None, T
                         observed: np.ndarray, observed_colors: np.ndarray | None, distance: float,
                         min_points: int = 50, tree: cKDTree | None = None) -> float | None:
     """How far the observed colours are from the placed reference's where the two surfaces meet
-    (rule 8'): each observed point within `distance` of the placed reference is paired with its
+    (rule 11): each observed point within `distance` of the placed reference is paired with its
     nearest reference point; each side's colours are divided by their mean over the pairs, per
     channel (one scan's exposure and white balance against another's), and the result is the
     median over the pairs of the mean absolute channel difference (0: the same colours; a

@@ -383,7 +383,7 @@ def test_colour_disagreement_ignores_exposure_and_sees_another_fabric():
 def test_a_look_alike_of_another_colour_is_not_its_copy(embedder):
     """Two chairs of one shape in a room: one is the scanned reference (its fabric, another
     exposure), the other a chair of another fabric. The shape alone makes the second a copy;
-    rule 8' refuses it, naming the object whose colours match."""
+    rule 11 refuses it, naming the object whose colours match."""
     from conceptgraphs_refobj.config import build_stage
     from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
 
@@ -418,7 +418,7 @@ def test_a_look_alike_does_not_keep_a_chair_its_own_reference_explains_better(em
     """The matching counts each half of a split chair as an object: the chair's own model
     goes to one half (and is refused there as a fragment of what was placed on the other)
     while a look-alike model takes the other half. The own reference explains that half
-    clearly better and is placed nowhere else, so it takes the object back (rule 9)."""
+    clearly better and is placed nowhere else, so it takes the object back (rule 12)."""
     from conceptgraphs_refobj.config import build_stage
     from conceptgraphs_refobj.registration.base import RegistrationResult, Score
     from conceptgraphs_refobj.stage.assign import assign

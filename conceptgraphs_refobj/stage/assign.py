@@ -1,10 +1,10 @@
-"""Step 4, assign (rule 4): one global assignment of the ranked pairs.
+"""Step 4, assign (rule 12 of verify.py): one global assignment of the ranked pairs.
 
 1. one-to-one first (each reference is one physical object unless the map shows copies):
    the matching of references to objects that explains the most observed points (Hungarian,
    weight = quality x height fit x observed points);
 2. then copies: an object left over takes the reference that explains it best, if that
-   reference is already placed elsewhere (it passed rule 8 there: as good as its best), and
+   reference is already placed elsewhere (it passed rule 10 there: as good as its best), and
    every placement of a reference placed more than once is judged against its best;
 3. in both rounds the best explanations are placed first, and a placement that duplicates an
    earlier one (the same physical object: a fragment) is refused;
@@ -104,7 +104,7 @@ def assign(run: Run) -> None:
 
 
 def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbid: set, place) -> None:
-    """Rule 9, once the rounds are done: no placement holds an object that a reference placed
+    """Rule 12, once the rounds are done: no placement holds an object that a reference placed
     nowhere explains clearly better (``ambiguity_ratio`` x less unexplained) on the same map
     objects, with at least its weight. The matching counts each piece of a split object as an
     object of its own, so a look-alike could win a chair while the chair's own reference was
@@ -151,7 +151,7 @@ def _one_to_one(ranked: list, weight: dict) -> list:
 
 
 def copies_against_best(v, accepted: list, holder: dict) -> None:
-    """Rule 9 once more, against the reference's best placement: the assignment's placement
+    """Rule 12 once more, against the reference's best placement: the assignment's placement
     of a reference is the one that explains the most map points, which is not always the
     one it explains best (a chair model on a large partial sofa); every placement of a
     reference placed more than once must pass `poor_copy` against its best (the highest
@@ -182,7 +182,7 @@ def copies_against_best(v, accepted: list, holder: dict) -> None:
 
 
 def poor_copy(v, d: Decision, placed: Decision) -> str:
-    """Rule 9's copies: a second object of a placed reference is identical furniture, so it
+    """Rule 12's copies: a second object of a placed reference is identical furniture, so it
     is explained about as well as the placement (`verify.poor_copy`), with at least half its
     coverage: a neighbour of the same kind but another shape is not a copy."""
     if (placed.quality or 0.0) < v.copy_min_quality:

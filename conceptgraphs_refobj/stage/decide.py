@@ -1,8 +1,8 @@
-"""Step 3, decide: a `Decision` per pair from its outcome (rules 1-3 of docs/ARCHITECTURE.md):
-no plausible pose, an ambiguous pose (a different pose explains it about as well), a pose far
-worse than what this reference reaches on its best object, or colours far from the
-reference's where another object matches them (rule 8' of verify.py). What passes is ranked
-for the assignment (`run.ranked`)."""
+"""Step 3, decide: a `Decision` per pair from its outcome (the rules of verify.py): no
+plausible pose (rules 1-8), an ambiguous pose (rule 9: a different pose explains it about as
+well), a pose far worse than what this reference reaches on its best object (rule 10), or
+colours far from the reference's where another object matches them (rule 11). What passes is
+ranked for the assignment (`run.ranked`)."""
 
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ def _ambiguity(out) -> str:
 
 
 def _within_best(run: Run, plausible: list) -> list:
-    """Rule 8: an exact reference does not also sit on look-alikes: a pair that leaves far more
+    """Rule 10: an exact reference does not also sit on look-alikes: a pair that leaves far more
     unexplained than its reference's best pair is a different object."""
     v = run.verifier
     best_q: dict[int, tuple[float, int]] = {}
@@ -81,8 +81,8 @@ def _within_best(run: Run, plausible: list) -> list:
 
 def _credible(run: Run, key) -> bool:
     """A pair whose best pose this reference could be: plausible, or refused only because the
-    segment is larger than the model (rule 7': a fused or bled segment), upright and free of
-    collisions, with words-free coverage (rule 4')."""
+    segment is larger than the model (rule 8: a fused or bled segment), upright and free of
+    collisions, with words-free coverage (rule 7)."""
     out = run.outcomes[key]
     best = out.chosen
     if best is None or best.evidence is None:
@@ -96,7 +96,7 @@ def _credible(run: Run, key) -> bool:
 
 
 def _colour_best(run: Run, ranked: list) -> list:
-    """Rule 8': a placement whose colours differ from the reference's far more than those of
+    """Rule 11: a placement whose colours differ from the reference's far more than those of
     another object the reference explains credibly is refused (that object is the more likely
     one). Only where the reference and the map carry colours; pairs sharing map objects (a
     group and its pieces) are one candidate."""

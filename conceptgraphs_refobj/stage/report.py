@@ -22,7 +22,7 @@ class Pair:
     obj: SceneObject              # a map object, or a group's union (virtual index)
     same: set                     # objects of references with the same label (no collision between them)
     oversize: bool = False        # larger than the reference: judged on the claimed part (split)
-    strict: bool = False          # no words for it: rule 4' of verify.py
+    strict: bool = False          # no words for it: rule 7 of verify.py
     members: tuple[int, ...] = ()  # a group's map objects
     prior: str = "text"
     similarity: float = 0.0
