@@ -34,6 +34,7 @@ from conceptgraphs_refobj.synth.trials import ASYMMETRIC, distractor_scene, make
 
 LOOKALIKE = dict(arms=True, back_h=0.25, seat_h=0.5, seat=0.5)
 EXTRA: list[str] = []
+PROCEDURES = {"paper": ["strategy=paper", "acceptance=threshold"]}   # the paper's schedule with its rule
 UPRIGHT = {"on": False}
 Z = (0.0, 0.0, 1.0)
 
@@ -43,14 +44,14 @@ def compose(strategy: str):
     from hydra import initialize_config_module
 
     with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        return hcompose(config_name="refine_app", overrides=[f"strategy={strategy}", "matcher.feature=none", *EXTRA,
-                                                             "progress=false"])
+        return hcompose(config_name="refine_app", overrides=[*PROCEDURES.get(strategy, [f"strategy={strategy}"]),
+                                                             "matcher.feature=none", *EXTRA, "progress=false"])
 
 
 def evaluate(strategy: str, seeds: int) -> dict:
     cfg = compose(strategy)
     regs, strat, scorer = build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
-    verifier = build_verifier(cfg, strat)
+    verifier = build_verifier(cfg)
     correct = accepted = wrong_accepted = attempts = 0
     times = []
     n = 0
@@ -64,7 +65,7 @@ def evaluate(strategy: str, seeds: int) -> dict:
             times.append(time.perf_counter() - t0)
             rot, trans = pose_error(out.chosen.result.transformation, trial.T_map_ref, trial.reference)
             ok = rot < 2 and trans < 0.02
-            placed = out.accepted and not (verifier.mode == "adaptive" and verifier.ambiguous(
+            placed = out.accepted and not (verifier.policy.ambiguity and verifier.ambiguous(
                 out.chosen.evidence, out.rival.evidence if out.rival else None))
             correct += ok
             accepted += placed

@@ -39,7 +39,7 @@ HERE = Path(__file__).resolve().parent
 CACHE = HERE / ".cache"
 
 SCHEDULES = {
-    "paper": ["strategy=paper", "registrar.voxel_size=[0.02,0.1]", "registrar.cache=false",
+    "paper": ["strategy=paper", "acceptance=threshold", "registrar.voxel_size=[0.02,0.1]", "registrar.cache=false",
               "registrar.icp_mode=full"],
     "ours": [],
 }

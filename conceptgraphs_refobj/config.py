@@ -109,10 +109,19 @@ def _build_family(reg_cfg: DictConfig, cache_dir) -> list:
     return [instantiate(reg_cfg, **extra)]
 
 
+MOVED_TO_ACCEPTANCE = ("acceptance", "fitness_threshold", "min_coverage")
+
+
 def build_strategy(node: DictConfig):
     from hydra.utils import instantiate
 
-    return instantiate(_required(node, "strategy"))
+    strategy = _required(node, "strategy")
+    moved = [k for k in MOVED_TO_ACCEPTANCE if k in strategy]
+    if moved:
+        raise ConfigError(f"strategy.{moved[0]} is no strategy setting: the acceptance rule set is the "
+                          "`acceptance` group (acceptance=adaptive | acceptance=threshold), its bars "
+                          "acceptance.fitness_threshold and acceptance.min_coverage")
+    return instantiate(strategy)
 
 
 def build_matcher(node: DictConfig):
@@ -128,19 +137,23 @@ def build_scorer(node: DictConfig):
     return Scorer(store=build_store(node.get("cache_dir")), **kw)
 
 
-def build_verifier(node: DictConfig, strategy):
-    """The acceptance rules: `verify` node, plus the strategy's acceptance policy
-    (`strategy.acceptance`: `adaptive` -> `verify.Adaptive`, `threshold` -> `verify.PaperThreshold`)
-    and the paper's bar."""
-    from .verify import Verifier, acceptance_policy
+def build_verifier(node: DictConfig):
+    """The acceptance rules: the policy (`acceptance` node, `_target_` one of `verify.Adaptive`
+    or `verify.PaperThreshold`, with its bars) and the `verify` node's settings."""
+    from hydra.utils import instantiate
+
+    from .verify import AcceptancePolicy, Verifier
 
     kw = OmegaConf.to_container(node.get("verify", {}) or {}, resolve=True)
-    clash = {"mode", "fitness_threshold", "min_coverage"} & set(kw)
+    clash = {"mode", "policy", "fitness_threshold", "min_coverage"} & set(kw)
     if clash:
-        raise ConfigError(f"verify.{sorted(clash)[0]} is set in the strategy node (strategy.acceptance, "
-                          "strategy.fitness_threshold, strategy.min_coverage)")
-    return Verifier(mode=acceptance_policy(strategy.acceptance), fitness_threshold=strategy.fitness_threshold,
-                    min_coverage=strategy.min_coverage, **kw)
+        raise ConfigError(f"verify.{sorted(clash)[0]} is set in the acceptance node (acceptance=adaptive | "
+                          "threshold, acceptance.fitness_threshold, acceptance.min_coverage)")
+    policy = instantiate(_required(node, "acceptance"))
+    if not isinstance(policy, AcceptancePolicy):
+        raise ConfigError(f"acceptance._target_ must build an acceptance policy (verify.Adaptive, "
+                          f"verify.PaperThreshold), got {type(policy).__name__}")
+    return Verifier(policy=policy, **kw)
 
 
 def build_stage(node: DictConfig, embedder=None):
@@ -157,7 +170,7 @@ def build_stage(node: DictConfig, embedder=None):
             registrars=build_registrars(node),
             strategy=strategy,
             scorer=build_scorer(node),
-            verifier=build_verifier(node, strategy),
+            verifier=build_verifier(node),
             seed=int(node.get("seed", 0)),
             duplicate_max=float(node.get("duplicate_max", 0.5)),
             absorb=bool(node.get("absorb", True)),

@@ -1,8 +1,8 @@
 """The attempt schedule (registrar x voxel size x retry) and when to stop.
 
 `first_accept` is the paper's procedure: try each configuration in turn, up to
-`retries` times, and keep the first result that passes (with `verify.mode: threshold`:
-fitness >= `fitness_threshold`).
+`retries` times, and keep the first result that passes (with `acceptance=threshold`:
+fitness >= `acceptance.fitness_threshold`).
 `best_of` tries the whole schedule and keeps the best plausible hypothesis (`verify.py`:
 highest quality among those that pass), stopping early once a plausible result reaches
 `stop_quality` or two plausible attempts agree (consensus); then, when the map knows which
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .registration.base import RegistrationResult, Score
-from .verify import MODES as ACCEPTANCE, Evidence, Verdict
+from .verify import Evidence, Verdict
 
 MODES = ("first_accept", "best_of")
 VOXEL_MODES = ("fixed", "relative")
@@ -83,13 +83,12 @@ def attempt_seed(base_seed: int, *keys: int) -> int:
 
 
 class Strategy:
-    """`acceptance`: `adaptive` (verify.py's rules, the default) or `threshold` (the paper's:
-    fitness >= `fitness_threshold`); `min_coverage` applies to both."""
+    """When to try what; whether an attempt passes is the judge's (`verify.py`, the acceptance
+    policy chosen by the config's `acceptance` node)."""
 
-    def __init__(self, mode: str = "best_of", retries: int = 3, acceptance: str = "adaptive",
-                 fitness_threshold: float = 0.7,
+    def __init__(self, mode: str = "best_of", retries: int = 3,
                  stop_quality: float | None = 0.95, voxel_sizes: list[float] | None = None,
-                 min_coverage: float = 0.15, voxel_mode: str = "fixed", min_voxel: float = 0.015,
+                 voxel_mode: str = "fixed", min_voxel: float = 0.015,
                  max_voxel: float = 0.12, consensus_stop: bool = True, alternates: bool = True,
                  screen: bool = True):
         if mode not in MODES:
@@ -100,19 +99,10 @@ class Strategy:
             raise ValueError("strategy needs 0 < min_voxel <= max_voxel")
         if retries < 1:
             raise ValueError("strategy.retries must be >= 1")
-        if acceptance not in ACCEPTANCE:
-            raise ValueError(f"strategy.acceptance must be one of {ACCEPTANCE}, got '{acceptance}'")
-        if not 0 <= min_coverage <= 1:
-            raise ValueError("strategy.min_coverage must be in [0, 1]")
-        if not 0 < fitness_threshold <= 1:
-            raise ValueError("strategy.fitness_threshold must be in (0, 1]")
         self.mode = mode
-        self.acceptance = acceptance
         self.retries = int(retries)
-        self.fitness_threshold = float(fitness_threshold)
         self.stop_quality = None if stop_quality is None else float(stop_quality)
         self.voxel_sizes = None if voxel_sizes is None else [float(v) for v in voxel_sizes]
-        self.min_coverage = float(min_coverage)
         self.voxel_mode = voxel_mode
         self.min_voxel = float(min_voxel)
         self.max_voxel = float(max_voxel)

@@ -11,7 +11,7 @@ The measures (all on the shared `Scorer`'s scale, see `registration/base.py`):
 * **fitness** (the inlier fraction at the tight distance) and **coverage** are reported as
   before; coverage guards against a small fragment "explained" by a large model.
 
-Adaptive acceptance (`mode: adaptive`, the default). The rules are numbered here and only here;
+Adaptive acceptance (`acceptance=adaptive`, `Adaptive`, the default). The rules are numbered here and only here;
 the README, docs/ARCHITECTURE.md and the code cite these numbers (`tests/test_docs.py` checks
 that every citation names a rule of this list). A hypothesis is *plausible* when
 
@@ -66,8 +66,8 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    look-alike has no copies; and no placement keeps an object that a reference placed nowhere
    explains clearly better (`ambiguity_ratio` x less unexplained) on the same map objects.
 
-`mode: threshold` is the paper's rule: fitness >= `strategy.fitness_threshold` and coverage
->= `strategy.min_coverage`, with the collision check; nothing else.
+`acceptance=threshold` (`PaperThreshold`) is the paper's rule: fitness >= `fitness_threshold` and
+coverage >= `min_coverage`, with the collision check; nothing else.
 """
 
 from __future__ import annotations
@@ -82,8 +82,9 @@ from .registration.base import Score, Tolerances
 
 
 class AcceptancePolicy:
-    """One rule set: the answers to the questions the strategy and the stage ask (each names a
-    step the paper's rule leaves out). Chosen by name where the config is built (`strategy.acceptance`)."""
+    """One rule set: its bars, and the answers to the questions the strategy and the stage ask
+    (each names a step the paper's rule leaves out). Chosen by config: the `acceptance` node's
+    `_target_` (conf/acceptance/: `adaptive`, `threshold`), built in `config.build_verifier`."""
 
     name = ""
     fitness_gate = False      # a hypothesis passes on the fitness bar alone (else rules 1-8)
@@ -98,36 +99,54 @@ class AcceptancePolicy:
     colour = False            # rule 11: as good in colour as this reference gets
     judged_copies = False     # rule 12's copies: explained about as well as the placement
 
+    def __init__(self, min_coverage: float, fitness_threshold: float | None = None):
+        if not 0.0 <= float(min_coverage) <= 1.0:
+            raise ValueError(f"acceptance.min_coverage must be in [0, 1], got {min_coverage}")
+        if fitness_threshold is not None and not 0.0 < float(fitness_threshold) <= 1.0:
+            raise ValueError(f"acceptance.fitness_threshold must be in (0, 1], got {fitness_threshold}")
+        self.min_coverage = float(min_coverage)                 # rule 2 (and the paper's coverage bar)
+        self.fitness_threshold = None if fitness_threshold is None else float(fitness_threshold)
+
     def __repr__(self) -> str:
-        return f"{type(self).__name__}()"
+        bars = f"min_coverage={self.min_coverage}"
+        if self.fitness_threshold is not None:
+            bars = f"fitness_threshold={self.fitness_threshold}, " + bars
+        return f"{type(self).__name__}({bars})"
 
 
 class Adaptive(AcceptancePolicy):
-    """Our rules (`strategy.acceptance: adaptive`, the default): rules 1-12 above."""
+    """Our rules (`acceptance=adaptive`, the default): rules 1-12 above, their settings in the
+    `verify` node."""
 
     name = "adaptive"
     first_look = groups = split = free_space = alternates = ambiguity = beyond_best = colour = judged_copies = True
 
+    def __init__(self, min_coverage: float = 0.15):
+        super().__init__(min_coverage)
+
 
 class PaperThreshold(AcceptancePolicy):
-    """The paper's rule (`strategy.acceptance: threshold`): fitness >= `fitness_threshold` and
-    coverage >= `min_coverage`, with the collision check; nothing else."""
+    """The paper's rule (`acceptance=threshold`): fitness >= `fitness_threshold` and coverage
+    >= `min_coverage`, with the collision check; nothing else."""
 
     name = "threshold"
     fitness_gate = rank_by_fitness = True
 
+    def __init__(self, fitness_threshold: float = 0.7, min_coverage: float = 0.0):
+        super().__init__(min_coverage, fitness_threshold)
 
-POLICIES = {p.name: p for p in (Adaptive(), PaperThreshold())}
+
+POLICIES = {"adaptive": Adaptive, "threshold": PaperThreshold}
 MODES = tuple(POLICIES)
 
 
 def acceptance_policy(mode) -> AcceptancePolicy:
-    """The policy object of an acceptance mode name (or the policy itself)."""
+    """A policy object, or the default policy of a rule set's name (`MODES`)."""
     if isinstance(mode, AcceptancePolicy):
         return mode
     if mode not in POLICIES:
-        raise ValueError(f"verify.mode must be one of {MODES}, got '{mode}'")
-    return POLICIES[mode]
+        raise ValueError(f"the acceptance rule set must be one of {MODES} (or a policy object), got '{mode}'")
+    return POLICIES[mode]()
 
 
 @dataclass(frozen=True)
@@ -175,20 +194,20 @@ class Verdict:
 class Verifier:
     """The acceptance settings (config node `verify`); `judge()` binds them to one pair."""
 
-    def __init__(self, mode: str = "adaptive", min_quality: float = 0.5, min_coverage: float = 0.15,
+    def __init__(self, policy: AcceptancePolicy | str = "adaptive", min_quality: float = 0.5,
                  support: bool = True, min_support: float = 0.1, max_below_floor: float = 0.05,
                  collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 10.0,
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
-                 exact_ratio: float = 3.0, exact_floor: float = 0.1, fitness_threshold: float = 0.7,
+                 exact_ratio: float = 3.0, exact_floor: float = 0.1,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
                  copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7,
                  colour_ratio: float = 2.0, colour_margin: float = 0.1):
-        self.policy = acceptance_policy(mode)      # `mode`: a name (MODES) or a policy object
-        for name, v in (("min_quality", min_quality), ("min_coverage", min_coverage), ("min_support", min_support),
+        self.policy = acceptance_policy(policy)    # a policy object, or a rule set's name (MODES)
+        for name, v in (("min_quality", min_quality), ("min_support", min_support),
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
-                        ("fitness_threshold", fitness_threshold), ("split_min_claim", split_min_claim),
+                        ("split_min_claim", split_min_claim),
                         ("split_attached_max", split_attached_max), ("strict_min_coverage", strict_min_coverage),
                         ("strict_min_extent", strict_min_extent), ("copy_min_quality", copy_min_quality)):
             if not 0.0 <= float(v) <= 1.0:
@@ -200,7 +219,8 @@ class Verifier:
             raise ValueError(f"verify.max_tilt must be in [0, 180] degrees, got {max_tilt}")
         self.max_tilt = float(max_tilt)
         self.min_quality = float(min_quality)
-        self.min_coverage = float(min_coverage)
+        self.min_coverage = self.policy.min_coverage              # the policy's bars
+        self.fitness_threshold = self.policy.fitness_threshold
         self.support = bool(support)
         self.min_support = float(min_support)
         self.max_below_floor = float(max_below_floor)
@@ -209,7 +229,6 @@ class Verifier:
         self.ambiguity_margin = float(ambiguity_margin)
         self.exact_ratio = float(exact_ratio)
         self.exact_floor = float(exact_floor)
-        self.fitness_threshold = float(fitness_threshold)
         self.split_min_claim = float(split_min_claim)
         self.split_attached_max = float(split_attached_max)
         if strict_exact_ratio < 1:
@@ -229,11 +248,6 @@ class Verifier:
                              f"{colour_ratio} and {colour_margin}")
         self.colour_ratio = float(colour_ratio)
         self.colour_margin = float(colour_margin)
-
-    @property
-    def mode(self) -> str:
-        """The acceptance mode's name (`policy.name`)."""
-        return self.policy.name
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,

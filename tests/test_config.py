@@ -54,7 +54,7 @@ def test_paper_strategy_schedule_is_the_papers():
     strat = build_strategy(cfg)
     sched = strat.schedule(build_registrars(cfg))
     assert [r.voxel_size for r in sched] == [0.02, 0.1]
-    assert strat.retries == 3 and strat.mode == "first_accept" and strat.fitness_threshold == 0.7
+    assert strat.retries == 3 and strat.mode == "first_accept"
 
 
 def test_scalar_voxel_override_and_seed():
@@ -102,30 +102,45 @@ def test_verify_settings_are_checked():
     from conceptgraphs_refobj.config import build_stage
     from conceptgraphs_refobj.errors import ConfigError
 
-    stage = build_stage(compose_app(["verify.min_quality=0.6", "strategy=paper"]))
-    assert stage.verifier.min_quality == 0.6 and stage.verifier.mode == "threshold"
-    assert build_stage(compose_app()).verifier.mode == "adaptive"
+    stage = build_stage(compose_app(["verify.min_quality=0.6", "acceptance=threshold"]))
+    assert stage.verifier.min_quality == 0.6 and stage.verifier.policy.name == "threshold"
+    assert build_stage(compose_app()).verifier.policy.name == "adaptive"
     with pytest.raises(ConfigError, match="min_quality"):
         build_stage(compose_app(["verify.min_quality=2"]))
-    with pytest.raises(ConfigError, match="strategy.fitness_threshold"):
+    with pytest.raises(ConfigError, match="acceptance.fitness_threshold"):
         build_stage(compose_app(["+verify.fitness_threshold=0.8"]))
-    with pytest.raises(ConfigError, match="acceptance"):
-        build_stage(compose_app(["strategy.acceptance=lenient"]))
+    with pytest.raises(ConfigError, match="acceptance.min_coverage must be in"):
+        build_stage(compose_app(["acceptance.min_coverage=1.5"]))
+    with pytest.raises(ConfigError, match="acceptance.fitness_threshold must be in"):
+        build_stage(compose_app(["acceptance=threshold", "acceptance.fitness_threshold=0"]))
+    # the settings that left the strategy say where they went
+    for old in ("+strategy.acceptance=threshold", "+strategy.fitness_threshold=0.8", "+strategy.min_coverage=0.2"):
+        with pytest.raises(ConfigError, match="no strategy setting: the acceptance rule set is the `acceptance` group"):
+            build_stage(compose_app([old]))
 
 
 def test_the_acceptance_rule_is_one_policy_object():
-    """`strategy.acceptance` names a policy, chosen where the config is built; the stage and the
-    strategy ask it their questions (no mode strings compared)."""
+    """The `acceptance` group's `_target_` builds the policy, with its bars; the stage and the
+    strategy ask it their questions (no mode strings compared); the strategy carries none of it."""
+    from conceptgraphs_refobj.errors import ConfigError
     from conceptgraphs_refobj.verify import Adaptive, PaperThreshold, Verifier
 
-    paper = build_stage(compose_app(["strategy=paper"])).verifier
-    assert isinstance(paper.policy, PaperThreshold) and paper.mode == "threshold"
+    paper = build_stage(compose_app(["strategy=paper", "acceptance=threshold",
+                                     "acceptance.fitness_threshold=0.8"])).verifier
+    assert type(paper.policy) is PaperThreshold and paper.fitness_threshold == 0.8 and paper.min_coverage == 0.0
     assert paper.policy.fitness_gate and not (paper.policy.split or paper.policy.groups or paper.policy.first_look)
-    ours = build_stage(compose_app(["strategy.acceptance=adaptive"])).verifier
-    assert isinstance(ours.policy, Adaptive) and ours.mode == "adaptive" and not ours.policy.fitness_gate
-    assert Verifier(mode=PaperThreshold()).mode == "threshold"
-    with pytest.raises(ValueError, match="verify.mode must be one of"):
-        Verifier(mode="strict")
+    ours = build_stage(compose_app()).verifier
+    assert type(ours.policy) is Adaptive and ours.min_coverage == 0.15 and ours.fitness_threshold is None
+    assert not ours.policy.fitness_gate
+    strategy = build_stage(compose_app(["strategy=paper"])).strategy
+    assert not any(hasattr(strategy, k) for k in ("acceptance", "fitness_threshold", "min_coverage"))
+    assert build_stage(compose_app(["strategy=paper"])).verifier.policy.name == "adaptive"   # the schedule only
+    assert type(Verifier(policy="threshold").policy) is PaperThreshold and Verifier().min_coverage == 0.15
+    with pytest.raises(ValueError, match="must be one of"):
+        Verifier(policy="strict")
+    with pytest.raises(ConfigError, match="must build an acceptance policy"):
+        build_stage(compose_app(["acceptance._target_=conceptgraphs_refobj.strategy.Strategy",
+                                 "~acceptance.min_coverage"]))
 
 
 def test_predator_official_yaml_spells_the_registrars_official_recipe():

@@ -49,7 +49,8 @@ def test_every_method_composes_into_a_stage(method):
             assert stage.strategy.mode == "best_of"
             assert (stage.absorb, stage.split) == ((True, True) if method == "ours" else (False, False))
         else:
-            assert stage.strategy.mode == "first_accept" and stage.strategy.fitness_threshold == 0.7
+            assert stage.strategy.mode == "first_accept" and stage.verifier.policy.name == "threshold"
+            assert stage.verifier.fitness_threshold == 0.7
 
 
 @pytest.mark.parametrize("launcher", sorted(LAUNCHERS))
@@ -106,7 +107,7 @@ def test_rerun_only_does_what_changed(grid):
     assert {p: p.stat().st_mtime_ns for p in (grid / "refined").glob("*.pkl.gz")} == refined
     # a changed refine setting refines again, from the cached map
     results = set((grid / "results").glob("*.json"))
-    run_sweep(grid, "stride=8", "method=fpfh_0.10", "refine.strategy.fitness_threshold=0.8")
+    run_sweep(grid, "stride=8", "method=fpfh_0.10", "refine.acceptance.fitness_threshold=0.8")
     now = set((grid / "refined").glob("*.pkl.gz"))
     assert len(now - set(refined)) == 1
     assert len(set((grid / "results").glob("*.json")) - results) == 1        # a new row, the old one kept

@@ -200,7 +200,7 @@ def test_card_command_picks_upstream_and_sweeps_refine_parameters(example_dir, t
     a Hydra multirun sweeps a refine parameter against the host's own config."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(STANDIN), os.environ.get("PYTHONPATH", "")]))
     p = subprocess.run([sys.executable, "-m", "conceptgraphs.slam.rerun_realtime_mapping", "-m", "+refine=on",
-                        "refine.strategy.min_coverage=0.15,0.99", f"input_map={example_dir / 'map.pkl.gz'}",
+                        "refine.acceptance.min_coverage=0.15,0.99", f"input_map={example_dir / 'map.pkl.gz'}",
                         "exp_out_path=${hydra:sweep.dir}/${hydra:sweep.subdir}", f"refine.refs={example_dir / 'refs'}",
                         "refine.progress=false", f"hydra.sweep.dir={tmp_path}/sweep"],
                        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)

@@ -347,7 +347,7 @@ def test_combined_is_never_worse_than_fpfh_alone_at_high_overlap():
     ok, predator_attempts = {}, []
     for name, cfg in cfgs.items():
         regs, strat, scorer = build_registrars(cfg), build_strategy(cfg), build_scorer(cfg)
-        verifier = build_verifier(cfg, strat)
+        verifier = build_verifier(cfg)
         ok[name] = []
         for k, kind in enumerate(("chair", "table", "sofa", "desk")):
             trial = make_trial(kind, 900 + k, keep_fraction=0.7, noise=0.005)

@@ -26,7 +26,7 @@ SEEDS = range(5)      # bench/pose_accuracy.py runs 8 and more
 def default_parts():
     cfg = compose_app()
     strat = build_strategy(cfg)
-    return build_registrars(cfg), strat, build_scorer(cfg), build_verifier(cfg, strat)
+    return build_registrars(cfg), strat, build_scorer(cfg), build_verifier(cfg)
 
 
 def _pair(parts, reference, observed, seed, key):

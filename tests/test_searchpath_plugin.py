@@ -39,8 +39,10 @@ def test_refine_on_composes_into_the_host_config():
 
 
 def test_refine_overrides_and_off():
-    cfg = host_cfg(["+refine=on", "refine.strategy.fitness_threshold=0.7", "strategy@refine.strategy=paper"])
-    assert stage_node(cfg).strategy.fitness_threshold == 0.7 and stage_node(cfg).strategy.mode == "first_accept"
+    cfg = host_cfg(["+refine=on", "strategy@refine.strategy=paper", "acceptance@refine.acceptance=threshold",
+                    "refine.acceptance.fitness_threshold=0.8"])
+    assert stage_node(cfg).acceptance.fitness_threshold == 0.8 and stage_node(cfg).strategy.mode == "first_accept"
+    assert build_stage(stage_node(cfg)).verifier.policy.name == "threshold"
     assert stage_node(host_cfg(["+refine=off"])).enabled is False
     assert stage_node(host_cfg([])) is None
 

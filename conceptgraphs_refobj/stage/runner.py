@@ -44,8 +44,7 @@ class RefineStage:
         self.registrars = list(registrars)
         self.strategy = strategy
         self.scorer = scorer
-        self.verifier = verifier or Verifier(mode=strategy.acceptance, fitness_threshold=strategy.fitness_threshold,
-                                             min_coverage=strategy.min_coverage)
+        self.verifier = verifier or Verifier()     # our rules at their defaults
         self.seed = int(seed)
         if self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed}")

@@ -4,6 +4,7 @@
 defaults:
   - override /registrar@refine.registrar: combined
   - override /strategy@refine.strategy: paper
+  - override /acceptance@refine.acceptance: threshold
 method_name: combined
 refine:
   strategy:

@@ -4,6 +4,7 @@
 defaults:
   - override /registrar@refine.registrar: predator
   - override /strategy@refine.strategy: paper
+  - override /acceptance@refine.acceptance: threshold
 method_name: predator_0.025
 refine:
   strategy:

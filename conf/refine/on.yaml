@@ -2,6 +2,7 @@
 defaults:
   - /registrar@registrar: fpfh
   - /strategy@strategy: default
+  - /acceptance@acceptance: adaptive
   - /embedder@embedder: sentence
   - _self_
 
@@ -62,7 +63,7 @@ scorer:
   loose_fraction: 0.05        # quality tolerance: 5 % of the reference's size (look-alike models) ...
   loose_max: 0.15             # ... at most this (m), never below the inlier distance
 
-# Acceptance (verify.py; strategy.acceptance=adaptive). Every rule is relative to what the pair
+# Acceptance settings (verify.py's rules, `acceptance=adaptive`). Every rule is relative to what the pair
 # measures; the values below were chosen on dense synthetic maps, a real ScanNet scan with
 # Scan2CAD look-alike models and exact references together (docs/ARCHITECTURE.md).
 verify:

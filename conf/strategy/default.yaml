@@ -2,15 +2,12 @@
 # a first look at every pair, early exit on consensus, turned alternates as rivals.
 _target_: conceptgraphs_refobj.strategy.Strategy
 mode: best_of
-acceptance: adaptive          # verify.py's rules (threshold: the paper's fitness bar)
 retries: 3
-fitness_threshold: 0.7        # used by acceptance=threshold only
 stop_quality: 0.95            # a plausible result this good is not improved on (its turned rivals are still measured)
 voxel_sizes: null             # null: the registrar's voxel_size list
 voxel_mode: relative          # voxel sizes are for a 1 m reference, scaled by its largest extent
 min_voxel: 0.015              # ... and clipped to this range (m)
 max_voxel: 0.12
-min_coverage: 0.15
 consensus_stop: true          # stop once two plausible attempts place the same shape
 alternates: true              # also refine the best hypothesis turned 90/180/270 deg about the vertical
 screen: true                  # one registration per pair first; pairs it rules out (far too small a part) stop
