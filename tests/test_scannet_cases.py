@@ -182,48 +182,48 @@ def _strip_timing(x):
     return x
 
 
-_THREE_IN_ONE = """
-import json, sys
-from hydra import compose, initialize_config_module
-from conceptgraphs_refobj.refine import run
-args, out = json.loads(sys.argv[1]), sys.argv[2]
-records = []
-for k in range(3):
-    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        cfg = compose(config_name="refine_app", overrides=[*args, f"out={out}/in{k}.pkl.gz", f"hydra.run.dir={out}"])
-    records.append(run(cfg))
-json.dump(records, open(f"{out}/records.json", "w"))
-"""
+SAME_EVERY_TIME = ("chair_04", "chair_05", "chair_17", "table_10")   # a part of the library (test time)
+
+
+def _library_part(refs: Path, out: Path, ids) -> Path:
+    """A folder with the references `ids` of the library at `refs` (their files linked)."""
+    manifest = yaml.safe_load((refs / "refs.yaml").read_text())
+    manifest["references"] = [e for e in manifest["references"] if e["id"] in ids]
+    out.mkdir(parents=True)
+    for e in manifest["references"]:
+        (out / e["file"]).parent.mkdir(parents=True, exist_ok=True)
+        (out / e["file"]).symlink_to((refs / e["file"]).resolve())
+    (out / "refs.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    return out
 
 
 def test_a_real_case_refines_the_same_every_time(case, tmp_path):
-    """Three refine sessions in one fresh process, two more fresh processes and one run in the
-    test runner's own process give the same placements and the same rejections, to the last
-    digit (a realistic real map: pieces, generic names, several candidates per reference;
-    Open3D's parallel ICP once made this differ, and so did the torch thread setting a trainer
-    left in the process)."""
+    """Three refine sessions in the test runner's own process (whatever the tests before it
+    left: a trainer's torch thread setting once changed the text similarities in the 7th
+    digit) and two fresh processes with random hash seeds give the same placements and the
+    same rejections, to the last digit. A realistic real map (pieces, generic names) and four
+    of its references: three office and dining chairs of similar shape and a desk, each with
+    several candidates, copies, groups and look-alikes among them (Open3D's parallel ICP once
+    made this differ)."""
     import os
     import subprocess
     import sys
 
-    from conceptgraphs_refobj.io.mapfile import load_map
-
-    out_dir, _ = case
-    args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={out_dir / 'refs'}", "progress=false", "overwrite=true"]
-    env = {**os.environ, "PYTHONHASHSEED": "random"}
-    subprocess.run([sys.executable, "-c", _THREE_IN_ONE, json.dumps(args), str(tmp_path)], check=True, env=env,
-                   cwd=tmp_path, capture_output=True)
-    records = [_strip_timing(r) for r in json.loads((tmp_path / "records.json").read_text())]
-    # and once in this test runner's process, whatever the tests before it left (a trainer's
-    # torch thread setting once changed the text similarities in the 7th digit)
     from hydra import compose, initialize_config_module
 
+    from conceptgraphs_refobj.io.mapfile import load_map
     from conceptgraphs_refobj.refine import run
 
-    with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-        cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp_path / 'here.pkl.gz'}",
-                                                           f"hydra.run.dir={tmp_path}"])
-    records.append(_strip_timing(json.loads(json.dumps(run(cfg)))))
+    out_dir, _ = case
+    refs = _library_part(out_dir / "refs", tmp_path / "refs", SAME_EVERY_TIME)
+    args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={refs}", "progress=false", "overwrite=true"]
+    records = []
+    for k in range(3):
+        with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+            cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp_path / f'here{k}.pkl.gz'}",
+                                                               f"hydra.run.dir={tmp_path}"])
+        records.append(_strip_timing(json.loads(json.dumps(run(cfg)))))
+    env = {**os.environ, "PYTHONHASHSEED": "random"}
     for k in range(2):
         out = tmp_path / f"sub{k}.pkl.gz"
         subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
@@ -231,7 +231,9 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
                        check=True, env=env, cwd=tmp_path, capture_output=True)
         records.append(_strip_timing(json.loads(json.dumps(load_map(out).data["refobj"]))))
     first = records[0]
-    assert first["placements"], "the case places nothing: the comparison would prove little"
+    assert len({p["ref_id"] for p in first["placements"]}) >= 2, "too few placements: the comparison would prove little"
+    per_ref = [sum(r["ref_id"] == ref for r in first["rejected"]) for ref in SAME_EVERY_TIME]
+    assert min(per_ref) >= 3, f"every reference has several candidates refused ({per_ref})"
     for k, rec in enumerate(records[1:], 1):
         for key in ("placements", "rejected"):
             for a, b in zip(rec[key], first[key]):
