@@ -20,36 +20,40 @@ log = logging.getLogger("conceptgraphs_refobj.stage")
 
 def search(run: Run) -> None:
     """`run.outcomes` and `run.full` of the candidates, then of the reserve pairs whose
-    reference no candidate explained."""
+    reference no candidate explained. With `workers` > 1 one pool of processes serves the
+    whole run (first look, full schedule, reserve): each worker receives the run's prepared
+    data once, and keeps its reference features from one pair to the next."""
     stage = run.stage
     payload = {"strategy": stage.strategy, "registrars": stage.registrars, "scorer": stage.scorer,
-               "verifier": stage.verifier, "context": run.context, "seed": stage.seed}
-    main_keys = sorted((c.ref_index, c.object_index) for c in run.match.candidates)
-    outcomes, full = _outcomes(stage, payload, run.jobs, main_keys)
-    # the reserve: objects the words name otherwise, for references nothing above explains
-    explained = {k[0] for k, out in outcomes.items() if out.accepted}
-    reserve_keys = sorted((c.ref_index, c.object_index) for c in run.match.reserve if c.ref_index not in explained)
-    if reserve_keys:
-        log.info("reserve: %d pair(s) for %d reference(s) no candidate explained", len(reserve_keys),
-                 len({k[0] for k in reserve_keys}))
-        more, more_full = _outcomes(stage, payload, run.jobs, reserve_keys)
-        outcomes.update(more)
-        full |= more_full
+               "verifier": stage.verifier, "context": run.context, "seed": stage.seed, "jobs": run.jobs}
+    with _Pool(stage.workers, payload, len(run.jobs)) as pool:
+        main_keys = sorted((c.ref_index, c.object_index) for c in run.match.candidates)
+        outcomes, full = _outcomes(stage, pool, run.jobs, main_keys)
+        # the reserve: objects the words name otherwise, for references nothing above explains
+        explained = {k[0] for k, out in outcomes.items() if out.accepted}
+        reserve_keys = sorted((c.ref_index, c.object_index) for c in run.match.reserve
+                              if c.ref_index not in explained)
+        if reserve_keys:
+            log.info("reserve: %d pair(s) for %d reference(s) no candidate explained", len(reserve_keys),
+                     len({k[0] for k in reserve_keys}))
+            more, more_full = _outcomes(stage, pool, run.jobs, reserve_keys)
+            outcomes.update(more)
+            full |= more_full
     run.outcomes, run.full = outcomes, full
     run.report.full_pairs = len(full)
 
 
-def _outcomes(stage, payload: dict, jobs: dict, keys: list) -> tuple[dict, set]:
+def _outcomes(stage, pool: "_Pool", jobs: dict, keys: list) -> tuple[dict, set]:
     """Outcomes of `keys`: a first look at every pair, the full schedule for every pair the
     first look does not rule out. (outcomes, keys that got the full schedule)."""
     if stage.strategy.screens and stage.verifier.policy.first_look:
-        first = _compute(stage, payload, jobs, keys, budget=1, desc="first look")
+        first = pool.compute(keys, budget=1, desc="first look", progress=stage.progress)
         full_keys = _promising(stage, first, jobs)
         log.info("first look at %d pair(s); the full schedule for %d", len(keys), len(full_keys))
     else:
         first, full_keys = {}, keys
     outcomes = dict(first)
-    outcomes.update(_compute(stage, payload, jobs, full_keys, budget=None, desc="registering", resume=first))
+    outcomes.update(pool.compute(full_keys, budget=None, desc="registering", progress=stage.progress, resume=first))
     return outcomes, set(full_keys)
 
 
@@ -78,41 +82,58 @@ def coverage_bound(scorer, reference: np.ndarray, observed: np.ndarray) -> float
     return float(min(1.0, 2.0 * n_obs / max(n_ref, 1)))
 
 
-def _compute(stage, payload: dict, jobs: dict, keys: list, budget, desc: str, resume=None) -> dict:
-    """Outcome per (ref_index, object_index), in this process or in `stage.workers` processes."""
-    if not keys:
-        return {}
-    resume = resume or {}
-    if stage.workers > 1 and len(keys) > 1:
-        return _parallel(stage.workers, payload, jobs, keys, budget, resume)
-    iterator = keys
-    if stage.progress and len(keys) > 1:
-        from tqdm import tqdm
+class _Pool:
+    """Where outcomes are computed: in this process, or in `workers` spawned processes started
+    once per run (Open3D holds the GIL, so threads would not run in parallel, and fork is
+    unsafe with OpenMP). The run's data (`payload`: settings, context, every pair) goes to each
+    worker once, at its start; a task is a pair's key, its budget and its earlier outcome."""
 
-        iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
-    return {k: _pair_outcome(payload, k, jobs[k], budget, resume.get(k)) for k in iterator}
+    def __init__(self, workers: int, payload: dict, n_pairs: int):
+        self.payload, self.workers, self.executor = payload, min(int(workers), max(n_pairs, 1)), None
 
+    def __enter__(self) -> "_Pool":
+        return self
 
-def _parallel(workers: int, payload: dict, jobs: dict, keys: list, budget, resume: dict) -> dict:
-    """Worker processes (spawned: Open3D holds the GIL, so threads would not run in
-    parallel, and fork is unsafe with OpenMP)."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
+    def __exit__(self, *exc) -> None:
+        if self.executor is not None:
+            self.executor.shutdown()
+            self.executor = None
 
-    data = {**payload, "jobs": {k: jobs[k] for k in keys}, "resume": {k: resume[k] for k in keys if k in resume}}
-    # biggest observations first, so the pool does not end on one long pair
-    order = sorted(keys, key=lambda k: -len(jobs[k].obj.points))
-    try:
-        with ProcessPoolExecutor(max_workers=min(workers, len(order)), mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init, initargs=(data,)) as pool:
-            results = list(pool.map(_worker_pair, order, [budget] * len(order), chunksize=1))
-    except BrokenProcessPool as exc:
-        raise RuntimeError(
-            f"a registration worker process died ({exc}); with workers > 1 a script that runs the stage "
-            "must guard its entry point with `if __name__ == \"__main__\":` (Python's spawn start method "
-            "imports the main module in every worker), or use workers=1") from exc
-    return dict(zip(order, results))
+    def compute(self, keys: list, budget, desc: str, progress: bool, resume: dict | None = None) -> dict:
+        """Outcome per (ref_index, object_index)."""
+        if not keys:
+            return {}
+        resume = resume or {}
+        jobs = self.payload["jobs"]
+        if self.workers > 1 and len(keys) > 1:
+            return self._parallel(keys, budget, resume)
+        iterator = keys
+        if progress and len(keys) > 1:
+            from tqdm import tqdm
+
+            iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
+        return {k: _pair_outcome(self.payload, k, jobs[k], budget, resume.get(k)) for k in iterator}
+
+    def _parallel(self, keys: list, budget, resume: dict) -> dict:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        jobs = self.payload["jobs"]
+        # biggest observations first, so the pool does not end on one long pair
+        order = sorted(keys, key=lambda k: -len(jobs[k].obj.points))
+        try:
+            if self.executor is None:
+                self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                                    initializer=_worker_init, initargs=(self.payload,))
+            results = list(self.executor.map(_worker_pair, order, [budget] * len(order),
+                                             [resume.get(k) for k in order], chunksize=1))
+        except BrokenProcessPool as exc:
+            raise RuntimeError(
+                f"a registration worker process died ({exc}); with workers > 1 a script that runs the stage "
+                "must guard its entry point with `if __name__ == \"__main__\":` (Python's spawn start method "
+                "imports the main module in every worker), or use workers=1") from exc
+        return dict(zip(order, results))
 
 
 def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Outcome | None = None) -> Outcome:
@@ -138,5 +159,5 @@ def _worker_init(payload: dict) -> None:
     _WORKER.update(payload)
 
 
-def _worker_pair(key: tuple[int, int], budget) -> Outcome:
-    return _pair_outcome(_WORKER, key, _WORKER["jobs"][key], budget, _WORKER["resume"].get(key))
+def _worker_pair(key: tuple[int, int], budget, resume: Outcome | None) -> Outcome:
+    return _pair_outcome(_WORKER, key, _WORKER["jobs"][key], budget, resume)
