@@ -319,7 +319,6 @@ class PairJudge:
         self.supported = supported
         self.tol: Tolerances = scorer.threshold(reference, observed)
         self.sample = scorer.model_sample(reference)        # <= coverage_points model points
-        self._sample_tree = None
         self.extent = scorer.model_extent(reference)
         self.split = bool(split)
         self._graph = None          # split: (points elsewhere, components), built once per pair
@@ -528,9 +527,7 @@ class PairJudge:
         nearest-point steps with no distance limit, so a turned alternate that starts a
         model-size offset away is brought within ICP's reach."""
         T = np.asarray(T, dtype=np.float64).copy()
-        if self._sample_tree is None:
-            self._sample_tree = cKDTree(self.sample)
-        tree, model = self._sample_tree, self.sample
+        tree, model = self.scorer.model_sample_tree(self.reference), self.sample
         R, t = T[:3, :3], T[:3, 3]
         obs = self.observed
         if self.split:                                     # only the part the model claims

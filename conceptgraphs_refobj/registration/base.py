@@ -152,12 +152,16 @@ class Scorer:
             from ..geometry import pca_extents
 
             self._model_cache[key] = _Model(spacing, normals, cKDTree(reference), sub,
-                                            float(pca_extents(reference)[0]))
+                                            float(pca_extents(reference)[0]), cKDTree(sub))
         return self._model_cache[key]
 
     def model_tree(self, reference: np.ndarray) -> cKDTree:
         """The KD-tree over the reference's points (its own frame), built once per reference."""
         return self._model(reference).tree
+
+    def model_sample_tree(self, reference: np.ndarray) -> cKDTree:
+        """The KD-tree over `model_sample(reference)`, built once per reference."""
+        return self._model(reference).sample_tree
 
     def model_sample(self, reference: np.ndarray) -> np.ndarray:
         """The fixed subset of at most `coverage_points` model points (coverage, context checks)."""
@@ -218,3 +222,4 @@ class _Model:
     tree: cKDTree
     coverage_sample: np.ndarray
     extent: float
+    sample_tree: cKDTree            # over coverage_sample
