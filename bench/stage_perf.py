@@ -3,6 +3,7 @@
     python bench/stage_perf.py                       # room + scaling series, 3 runs each
     python bench/stage_perf.py --house --mapper      # also the 10-room house and the in-mapper share
     python bench/stage_perf.py --quick               # 1 run, room only (a smoke check)
+    python bench/stage_perf.py --quick --runs 3 --schedules ours,ours-2w   # workers, warm medians
 
 Workloads (`conceptgraphs_refobj.synth.workload`, built once under bench/.cache/):
 room = 80 objects + floor/walls (10 references x 2 instances, 2 same-label distractors,
@@ -181,23 +182,31 @@ def print_table(rows: list[dict]) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--child", type=Path)
-    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=None, help="runs per cell (default 3; 1 with --quick)")
     ap.add_argument("--quick", action="store_true", help="one run, room only")
     ap.add_argument("--house", action="store_true", help="also the 10-room house (slow)")
     ap.add_argument("--mapper", action="store_true", help="also the stage's share of embedded mapping time")
     ap.add_argument("--workers", type=int, default=2, help="also run ours with this many workers (0: skip)")
     ap.add_argument("--paper-runs", type=int, default=1, help="runs of the (slow) paper-faithful schedule")
     ap.add_argument("--json", type=Path, default=None, help="write all rows here")
+    ap.add_argument("--schedules", default=None,
+                    help="comma-separated subset of the schedules (paper, ours, ours-<N>w); default: all")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     if args.child:
         print(json.dumps(child(args.child, args.overrides)))
         return 0
     CACHE.mkdir(exist_ok=True)
-    runs = 1 if args.quick else args.runs
+    runs = args.runs or (1 if args.quick else 3)
     schedules = dict(SCHEDULES)
     if args.workers > 1:
         schedules[f"ours-{args.workers}w"] = [f"workers={args.workers}"]
+    if args.schedules:
+        keep = args.schedules.split(",")
+        unknown = sorted(set(keep) - set(schedules))
+        if unknown:
+            ap.error(f"unknown schedule(s) {unknown}; choose from {sorted(schedules)}")
+        schedules = {k: v for k, v in schedules.items() if k in keep}
     names = ["room"] if args.quick else ["scale-1x", "room", "scale-16x"]
     rows: list[dict] = []
     print(f"machine: {os.cpu_count()} cores; python {sys.version.split()[0]}; {runs} run(s) per cell, medians")
