@@ -129,7 +129,7 @@ class Matcher:
                  size_tolerance: float = 0.25, size_abs_tolerance: float = 0.05,
                  min_extent_ratio: float = 0.2, min_points: int = 30, split_max_ratio: float = 2.0,
                  words: bool = True, reserve_k: int = 4, group_max: int = 3, group_gap: float = 0.25,
-                 groups_per_ref: int = 6, unknown_k: int = 8):
+                 groups_per_ref: int = 6, unknown_k: int = 4, geometry_k: int = 8):
         if feature not in FEATURE_MODES:
             raise ValueError(f"matcher.feature must be one of {FEATURE_MODES}, got '{feature}'")
         self.feature = feature
@@ -151,10 +151,11 @@ class Matcher:
         if split_max_ratio < 0:
             raise ValueError(f"matcher.split_max_ratio must be >= 0 (0: no oversize candidates), got {split_max_ratio}")
         self.split_max_ratio = float(split_max_ratio)
-        if reserve_k < 0 or group_max < 1 or group_gap < 0 or groups_per_ref < 0 or unknown_k < 1:
-            raise ValueError("matcher needs reserve_k >= 0, group_max >= 1, group_gap >= 0, groups_per_ref >= 0 "
-                             "and unknown_k >= 1")
-        self.unknown_k = int(unknown_k)
+        if reserve_k < 0 or group_max < 1 or group_gap < 0 or groups_per_ref < 0 or unknown_k < 1 or geometry_k < 1:
+            raise ValueError("matcher needs reserve_k >= 0, group_max >= 1, group_gap >= 0, groups_per_ref >= 0, "
+                             "unknown_k >= 1 and geometry_k >= 1")
+        self.unknown_k = int(unknown_k)       # with words: objects no words name, per reference
+        self.geometry_k = int(geometry_k)     # geometry only (no words at all): objects per reference
         self.words = bool(words)
         self.reserve_k = int(reserve_k)
         self.group_max = int(group_max)
@@ -362,14 +363,16 @@ class Matcher:
                     result.rejected.append(Rejection(i, j, s, size_why))
                     continue
                 passing.append(cand)
-            # objects no words name: the `unknown_k` best-sized ones (a map of many "object"s, or
-            # geometry-only mode, does not register every reference against every object)
+            # objects no words name: the `unknown_k` best-sized ones (a map of many "object"s does
+            # not register every reference against every object); in geometry-only mode, where
+            # every object is one, the `geometry_k` best-sized
+            k = self.geometry_k if rule == "none" else self.unknown_k
             unknown = sorted((c for c in passing if c.prior == "unknown"), key=lambda c: (c.size_fit, c.object_index))
-            for c in unknown[self.unknown_k:]:
+            for c in unknown[k:]:
                 result.rejected.append(Rejection(i, c.object_index, c.similarity,
-                                                 f"no words name it, and {self.unknown_k} objects fit the "
+                                                 f"no words name it, and {k} objects fit the "
                                                  "reference's size better"))
-            dropped = {c.object_index for c in unknown[self.unknown_k:]}
+            dropped = {c.object_index for c in unknown[k:]}
             passing = [c for c in passing if c.object_index not in dropped]
             passing.sort(key=lambda c: (PRIORS.index(c.prior), -c.similarity, c.size_fit, c.object_index))
             if self.top_k is not None:

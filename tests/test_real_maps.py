@@ -249,7 +249,8 @@ def test_a_captioners_article_does_not_hide_a_generic_name(embedder):
 
 def test_unknown_candidates_are_the_best_sized_few(embedder):
     """Twelve objects named "object" (a map's otherprop): a reference registers against the
-    `unknown_k` of them closest to its size, not against all twelve."""
+    `unknown_k` (4) of them closest to its size, not against all twelve; in geometry-only
+    mode against the `geometry_k` (8) closest."""
     rng = np.random.default_rng(0)
     ref = _pts("chair", 3000, 1)
     objs = []
@@ -257,13 +258,18 @@ def test_unknown_candidates_are_the_best_sized_few(embedder):
         scale = 0.5 + 0.05 * k              # object 10 is the chair's size (scale 1.0)
         objs.append(SceneObject(k, str(k), "object", [], ref[rng.choice(len(ref), 800)] * scale + [2.0 * k, 0, 0],
                                 None, None))
-    res = Matcher(unknown_k=4).match(objs, [Reference("r", "chair", None, ref)], embedder)
+    res = Matcher().match(objs, [Reference("r", "chair", None, ref)], embedder)
     kept = sorted(c.object_index for c in res.candidates)
-    assert len(kept) == 4 and 10 in kept, kept
+    assert len(kept) == 4 and 10 in kept, kept          # unknown_k: 4 by default
     dropped = {r.object_index for r in res.rejected if "objects fit the reference's size better" in r.reason}
     assert dropped and not dropped & set(kept)
-    with pytest.raises(ValueError):
-        Matcher(unknown_k=0)
+    assert len(Matcher(unknown_k=6).match(objs, [Reference("r", "chair", None, ref)], embedder).candidates) == 6
+    # geometry-only mode: every object is one no words name; its own budget (geometry_k: 8)
+    geo = Matcher(feature="none").match(objs, [Reference("r", "chair", None, ref)], embedder)
+    assert geo.rule == "none" and len(geo.candidates) == 8 and 10 in {c.object_index for c in geo.candidates}
+    for bad in ({"unknown_k": 0}, {"geometry_k": 0}):
+        with pytest.raises(ValueError):
+            Matcher(**bad)
 
 
 def _legless_chair(rng):

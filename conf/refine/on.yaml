@@ -50,7 +50,8 @@ matcher:
   split_max_ratio: 2.0        # oversize segments up to this x the reference's extents are split candidates
   words: true                 # words as a prior: synonyms (vocab.CONCEPTS) and detector confusions are candidates,
                               # generic names ("object", "furniture") are of unknown kind (judged strictly)
-  unknown_k: 8                # objects no words name (generic names, geometry-only): the best-sized few per reference
+  unknown_k: 4                # objects no words name (generic names, unknown words): the best-sized few per reference
+  geometry_k: 8               # geometry-only mode (every object is one no words name): the best-sized few per reference
   reserve_k: 4                # objects the words name otherwise: the best-sized few, tried for a reference nothing explains
   group_max: 3                # adjacent pieces (up to this many) registered as one object (1: no groups)
   group_gap: 0.25             # ... pieces within this of each other (m; real pieces part where nobody saw: a seat's underside)
