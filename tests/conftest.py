@@ -108,3 +108,14 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+# The longest test files first: `make test` runs files whole on each worker (`--dist loadfile`),
+# so a long file collected last keeps one core busy while the other has nothing left to do.
+LONGEST_FIRST = ("test_scannet_cases.py", "test_host_pipeline.py", "test_stage_speedups.py",
+                 "test_experiment.py", "test_real_scan.py", "test_refine_job.py", "test_predator.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).name, len(LONGEST_FIRST)))  # stable: files stay whole
