@@ -219,8 +219,6 @@ class Verifier:
             raise ValueError(f"verify.max_tilt must be in [0, 180] degrees, got {max_tilt}")
         self.max_tilt = float(max_tilt)
         self.min_quality = float(min_quality)
-        self.min_coverage = self.policy.min_coverage              # the policy's bars
-        self.fitness_threshold = self.policy.fitness_threshold
         self.support = bool(support)
         self.min_support = float(min_support)
         self.max_below_floor = float(max_below_floor)
@@ -248,6 +246,16 @@ class Verifier:
                              f"{colour_ratio} and {colour_margin}")
         self.colour_ratio = float(colour_ratio)
         self.colour_margin = float(colour_margin)
+
+    @property
+    def min_coverage(self) -> float:
+        """Rule 2's bar: the policy's."""
+        return self.policy.min_coverage
+
+    @property
+    def fitness_threshold(self) -> float | None:
+        """The paper's fitness bar (None under our rules): the policy's."""
+        return self.policy.fitness_threshold
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
