@@ -39,7 +39,8 @@ GENERIC_NAMES: frozenset[str] = frozenset({
 #: of its words or ends with one ("red office chair" -> chair); the longest word wins.
 CONCEPTS: dict[str, tuple[str, ...]] = {
     "sofa": ("sofa", "couch", "settee", "loveseat", "love seat", "chesterfield", "davenport", "sectional",
-             "futon", "divan", "sofa bed"),
+             "futon", "divan", "sofa bed", "two seater", "three seater", "2 seater", "3 seater",
+             "corner sofa"),
     "chair": ("chair", "armchair", "arm chair", "office chair", "desk chair", "dining chair", "kitchen chair",
               "swivel chair", "recliner", "rocking chair", "seat", "easy chair", "lounge chair"),
     "stool": ("stool", "bar stool", "barstool", "footstool", "foot stool", "ottoman", "pouf", "pouffe", "tabouret"),
@@ -51,14 +52,15 @@ CONCEPTS: dict[str, tuple[str, ...]] = {
     "night stand": ("night stand", "nightstand", "bedside table", "bedside cabinet", "bedside", "night table",
                     "nightstand table"),
     "bed": ("bed", "double bed", "single bed", "twin bed", "queen bed", "king bed", "bunk bed", "bedstead",
-            "cot", "daybed"),
+            "cot", "daybed", "bunk"),
     "cabinet": ("cabinet", "cupboard", "kitchen cabinet", "filing cabinet", "file cabinet", "storage cabinet",
-                "wardrobe", "armoire", "closet", "locker", "sideboard", "credenza", "tall cabinet"),
-    "dresser": ("dresser", "chest of drawers", "drawers", "bureau", "tallboy", "highboy", "chest"),
+                "wardrobe", "armoire", "closet", "locker", "sideboard", "credenza", "tall cabinet", "drawer",
+                "drawer unit", "filing drawers"),
+    "dresser": ("dresser", "chest of drawers", "drawers", "drawer", "bureau", "tallboy", "highboy", "chest"),
     "bookshelf": ("bookshelf", "bookcase", "book shelf", "book case", "shelving unit", "shelf unit", "shelves",
-                  "shelf", "rack"),
+                  "shelf", "rack", "shelving"),
     "toilet": ("toilet", "loo", "wc", "water closet", "lavatory", "commode", "toilet bowl", "john", "lav"),
-    "sink": ("sink", "basin", "washbasin", "wash basin", "wash-hand basin", "vanity basin"),
+    "sink": ("sink", "basin", "washbasin", "wash basin", "wash-hand basin", "vanity basin", "washstand", "wash stand"),
     "bathtub": ("bathtub", "bath tub", "bath", "tub"),
     "refrigerator": ("refrigerator", "fridge", "fridge freezer", "freezer", "icebox"),
     "television": ("television", "tv", "telly", "tv set", "flat screen", "flatscreen", "television set"),
@@ -114,6 +116,17 @@ def concepts_of(text: str) -> frozenset[str]:
     n = _normalise(text)
     if not n:
         return frozenset()
+    found = _longest_word(n)
+    if not found:           # a plural the table lists in the singular ("cabinets", "bookshelves")
+        for plural, singular in (("ves", "f"), ("ies", "y"), ("es", ""), ("s", "")):
+            if n.endswith(plural) and len(n) > len(plural) + 2:
+                found = _longest_word(n[: -len(plural)] + singular)
+                if found:
+                    break
+    return found
+
+
+def _longest_word(n: str) -> frozenset[str]:
     best, found = 0, set()
     for concept, words in CONCEPTS.items():
         for w in words:

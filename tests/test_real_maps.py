@@ -37,6 +37,9 @@ WORDINGS = [
     ("waste bin", "trash can"), ("rubbish bin", "trash can"), ("dustbin", "garbage bin"),
     ("worktop", "counter"), ("washbasin", "sink"), ("bath", "bathtub"), ("writing desk", "desk"),
     ("double bed", "bed"),
+    # plurals of listed words, and a detector's "drawer" for a piece of a cabinet
+    ("cabinets", "cabinet"), ("bookshelves", "bookshelf"), ("two-seater", "sofa"), ("cupboard", "drawer"),
+    ("chest of drawers", "drawer"), ("shelving", "shelves"), ("bunk", "bed"), ("washstand", "sink"),
 ]
 DISTRACTORS = ["lamp", "pillow", "bag", "box", "monitor", "piano", "radiator"]
 
@@ -55,6 +58,7 @@ def test_the_word_table_knows_every_wording():
     for generic in ("object", "Furniture", "item", "thing", "", "otherfurniture", "other_furniture"):
         assert is_generic(generic) and relation("sofa", generic) == "unknown"
     assert relation("potted plant", "plant") == "open"                # no listed concept: the embedding decides
+    assert relation("glass", "glasses") == "open" and relation("chairs", "tables") == "different"
 
 
 @pytest.mark.parametrize("label,cls", WORDINGS)
