@@ -22,7 +22,9 @@ that every citation names a rule of this list). A hypothesis is *plausible* when
    plane: furniture turned on its side or upside down floats above the floor or sinks into it;
    an upright model (declared `up`, within `max_tilt`) whose base lies where the base of its
    observation lies (`base_height_gap` within the contact tolerance) is supported as well as
-   what was seen: real scans miss thin legs, in a reference and in a map alike,
+   what was seen: real scans miss thin legs, in a reference and in a map alike; not so a
+   *reserve* pair (the words name another kind of object): its model must rest on a surface
+   (a cabinet model on a television on the wall floats, however well it fits),
 4. it sinks no more than `max_below_floor` of its points under the floor, and, when the
    reference declares its `up` axis, it stands within `max_tilt` degrees of upright,
 5. it collides with other solid objects on no more than `collision_max` of its points,
@@ -463,8 +465,8 @@ class PairJudge:
         if ev.attached is not None and ev.attached > v.split_attached_max:
             return Verdict(ev, False, f"{ev.attached:.0%} of the segment outside the model continues it "
                                       f"(> {v.split_attached_max:.0%}): not a separable part")
-        if v.support and ev.support is not None and ev.support < v.min_support and not (
-                ev.base_gap is not None and ev.base_gap <= self.contact()):
+        if v.support and ev.support is not None and ev.support < v.min_support and (self.reserve or not (
+                ev.base_gap is not None and ev.base_gap <= self.contact())):
             return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "
                                       f"(< {v.min_support:.0%}; turned over, or floating)")
         if ev.tilt is not None and ev.tilt > v.max_tilt:

@@ -309,6 +309,11 @@ def test_a_model_without_legs_rests_where_its_observation_rests():
     # exception does not apply
     judge_free = Verifier().judge(Scorer(), ref, seen, ctx, 0)
     assert not judge_free(T).passed and "not supported" in judge_free(T).reason
+    # nor for a reserve pair (the words name another kind of object: a cabinet model on a
+    # television on the wall): its model must rest on a surface
+    judge_reserve = Verifier().judge(Scorer(), ref, seen, ctx, 0, up=np.array([0.0, 0.0, 1.0]), reserve=True)
+    v_reserve = judge_reserve(T)
+    assert not v_reserve.passed and "not supported" in v_reserve.reason, v_reserve.reason
 
 
 def _decision(ref, index, quality, coverage):
