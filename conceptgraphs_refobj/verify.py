@@ -65,8 +65,9 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    of a placed reference) explains its object about as well as the placement
    (`copy_ratio`), with at least half its coverage, and is no piece next to it; a reference
    that explains its best object less than `copy_min_quality` is a look-alike of it, and a
-   look-alike has no copies; and no placement keeps an object that a reference placed nowhere
-   explains clearly better (`ambiguity_ratio` x less unexplained) on the same map objects.
+   look-alike has no copies; and no placement keeps an object that another reference explains
+   clearly better (`ambiguity_ratio` x less unexplained) on the same map objects: one placed
+   nowhere, or one placed elsewhere whose copy the object would be.
 
 `acceptance=threshold` (`PaperThreshold`) is the paper's rule: fitness >= `fitness_threshold` and
 coverage >= `min_coverage`, with the collision check; nothing else.

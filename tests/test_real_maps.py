@@ -470,6 +470,55 @@ def test_a_look_alike_does_not_keep_a_chair_its_own_reference_explains_better(em
     assert not withdrawn.accepted and "explained clearly better by 'own'" in withdrawn.reason, withdrawn.reason
 
 
+def test_a_look_alike_does_not_keep_a_copy_the_placed_reference_explains_better(embedder):
+    """Two identical chairs: the one-to-one round gives the chair's reference the first and a
+    look-alike the second (together they explain the most points). The chair's reference
+    explains the second clearly better, as a copy of its placement, so it takes it back and
+    the look-alike's placement is withdrawn (rule 12). A copy that is a piece next to the
+    placement does not: the look-alike stays."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.registration.base import RegistrationResult, Score
+    from conceptgraphs_refobj.stage.assign import assign
+    from conceptgraphs_refobj.stage.report import Decision, Pair, RefineReport
+    from conceptgraphs_refobj.stage.state import Run
+    from conceptgraphs_refobj.strategy import Attempt, Outcome
+    from support import split_chair
+
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    t, _, _ = split_chair(0)
+    own = Reference("own", "chair", None, t.reference)
+    alike = Reference("alike", "armchair", None, t.reference * np.array([1.05, 1.05, 1.0]))
+    refs = [own, alike]
+
+    def run_with(shift):
+        objs = [SceneObject(0, "a", "chair", [], t.observed, None, None),
+                SceneObject(1, "b", "chair", [], t.observed + shift, None, None)]
+        plan = {(0, 0): 0.92, (0, 1): 0.90, (1, 1): 0.65}      # (reference, object) -> quality
+        run = Run(stage, objs, refs, 0.01, None, None, RefineReport("text"))
+        for (ri, oi), q in plan.items():
+            T = t.T_map_ref.copy()
+            T[:3, 3] += shift * oi
+            score = Score(q, 0.005, 0.6, 0.01, q, 0.004)
+            chosen = Attempt("fpfh", 0.03, 0, 0, RegistrationResult(T, q, 0.005, True, 0.0), score, True)
+            run.jobs[(ri, oi)] = Pair(refs[ri], objs[oi], set())
+            run.outcomes[(ri, oi)] = Outcome([chosen], chosen)
+            run.decisions[(ri, oi)] = Decision(oi, objs[oi].object_id, refs[ri], 0.9, False, quality=q,
+                                               coverage=0.6, T_map_ref=T)
+        run.ranked = sorted(plan)
+        assign(run)
+        return run
+
+    run = run_with(np.array([3.0, 0.0, 0.0]))
+    assert sorted((d.ref.id, d.object_index, d.copy) for d in run.accepted) == [("own", 0, False), ("own", 1, True)]
+    withdrawn = run.decisions[(1, 1)]
+    assert not withdrawn.accepted and "explained clearly better by 'own'" in withdrawn.reason, withdrawn.reason
+    assert "a copy of its placement on object 0" in withdrawn.reason
+    # the second chair within 25 cm of the first (`matcher.group_gap`): a piece of it, not a
+    # copy; the look-alike keeps it
+    near = run_with(np.array([0.6, 0.0, 0.0]))
+    assert sorted((d.ref.id, d.object_index) for d in near.accepted) == [("alike", 1), ("own", 0)]
+
+
 def test_without_split_a_bled_segment_that_fits_stays_a_plain_candidate():
     """`split=false`: a segment taken for oversize only because it bled into the floor, whose
     whole extent still fits the reference, is registered as it is; one larger than the

@@ -8,8 +8,9 @@
    every placement of a reference placed more than once is judged against its best;
 3. in both rounds the best explanations are placed first, and a placement that duplicates an
    earlier one (the same physical object: a fragment) is refused;
-4. last, a reference placed nowhere that explains a placed object clearly better takes it
-   back (`_better_unplaced`: the matching counts the pieces of a split object separately).
+4. last, a reference that explains a placed object clearly better takes it back: one placed
+   nowhere, or one placed elsewhere as a copy (`_better_unplaced`: the matching counts the
+   pieces of a split object separately, and gives a reference one object before copies).
 
 A placement gets the reference resampled at the run's voxel and the observation's colours."""
 
@@ -87,7 +88,7 @@ def assign(run: Run) -> None:
             place(key, copy=True)
     if judged_copies:
         copies_against_best(stage.verifier, accepted, holder)
-        _better_unplaced(run, weight, accepted, holder, outbid, place)
+        _better_unplaced(run, weight, accepted, holder, outbid, place, observed)
     for key in ranked:
         d = decisions[key]
         if d.accepted or d.reason:
@@ -103,38 +104,60 @@ def assign(run: Run) -> None:
     run.accepted = accepted
 
 
-def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbid: set, place) -> None:
-    """Rule 12, once the rounds are done: no placement holds an object that a reference placed
-    nowhere explains clearly better (``ambiguity_ratio`` x less unexplained) on the same map
-    objects, with at least its weight. The matching counts each piece of a split object as an
-    object of its own, so a look-alike could win a chair while the chair's own reference was
-    sent to one of its pieces and then refused there as a fragment; the better explanation then
-    takes the object back, and the look-alike's placement is withdrawn. `outbid`: the pairs
-    refused because a placement held their object."""
+def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbid: set, place,
+                     observed: dict) -> None:
+    """Rule 12, once the rounds are done: no placement holds an object that another reference
+    explains clearly better (``ambiguity_ratio`` x less unexplained) on the same map objects,
+    with at least its weight: a reference placed nowhere, or one placed elsewhere whose copy
+    this object would be (`poor_copy` against its best placement, and no piece next to it).
+    The matching counts each piece of a split object as an object of its own, so a look-alike
+    could win a chair while the chair's own reference was sent to one of its pieces and then
+    refused there as a fragment; and the one-to-one round gives each reference one object, so a
+    look-alike could hold the second of two identical chairs that the first chair's reference
+    explains far better. The better explanation then takes the object back (a reference placed
+    nowhere first), and the look-alike's placement is withdrawn. `outbid`: the pairs refused
+    because a placement held their object."""
     v, jobs, decisions, outcomes = run.verifier, run.jobs, run.decisions, run.outcomes
     key_of = {id(decisions[k]): k for k in run.ranked}
     for d in sorted(accepted, key=lambda d: (d.quality or 0.0, d.object_index)):
         held = key_of.get(id(d))
         if held is None or not d.accepted:
             continue
-        placed_refs = {a.ref.id for a in accepted}
+        best = _best_placements(accepted)
         own = set(jobs[held].own)
-        rivals = [k for k in run.ranked if jobs[k].ref.id not in placed_refs and set(jobs[k].own) == own
+        rivals = [k for k in run.ranked if k != held and set(jobs[k].own) == own
+                  and (jobs[k].ref.id not in best or not (
+                      poor_copy(v, decisions[k], best[jobs[k].ref.id])
+                      or piece_of(run.stage.matcher.group_gap, jobs[k].obj, jobs[k].ref, accepted, observed)))
                   and not decisions[k].accepted and (k in outbid or not decisions[k].reason)
                   and weight[k] >= weight[held]
                   and (1.0 - outcomes[k].chosen.score.quality) * v.ambiguity_ratio <= 1.0 - (d.quality or 0.0)]
         if not rivals:
             continue
-        k = max(rivals, key=lambda k: (outcomes[k].chosen.score.quality, weight[k], -k[0]))
+        k = max(rivals, key=lambda k: (jobs[k].ref.id not in best, outcomes[k].chosen.score.quality, weight[k], -k[0]))
         better = decisions[k]
+        copy = better.ref.id in best
+        where = (f"a copy of its placement on object {best[better.ref.id].object_index}" if copy
+                 else "placed nowhere else")
         d.withdraw(f"object {sorted(own) if len(own) > 1 else d.object_index} is explained clearly better by "
-                   f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), placed nowhere else")
+                   f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), {where}")
         accepted[:] = [a for a in accepted if a is not d]
         for m in [m for m, h in holder.items() if h is d]:
             del holder[m]
         better.reason = ""
         outbid.discard(k)
-        place(k, copy=False)
+        place(k, copy=copy)
+
+
+def _best_placements(accepted: list) -> dict:
+    """Each placed reference's best placement: the highest quality (ties: coverage), as
+    `copies_against_best` judges copies."""
+    best: dict[str, Decision] = {}
+    for d in accepted:
+        b = best.get(d.ref.id)
+        if b is None or (d.quality or 0.0, d.coverage or 0.0) > (b.quality or 0.0, b.coverage or 0.0):
+            best[d.ref.id] = d
+    return best
 
 
 def _one_to_one(ranked: list, weight: dict) -> list:
