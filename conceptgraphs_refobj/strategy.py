@@ -8,7 +8,9 @@ highest quality among those that pass), stopping early once a plausible result r
 `stop_quality` or two plausible attempts agree (consensus); then, when the map knows which
 way is up, the best hypothesis turned by 90, 180 and 270 degrees about the vertical is
 refined too (`alternates`), so that the rival a look-alike confuses most (front and back) is
-always measured: the stage accepts a pose only when it clearly beats every *different* one.
+always measured, and a long model's best hypothesis slid a quarter of its length both ways
+(`slides`: a partial view of a sofa lets ICP settle with the model slid along itself): the
+stage accepts a pose only when it clearly beats every *different* one.
 
 Voxel sizes: `voxel_mode: fixed` uses the registrars' (or `voxel_sizes`) values in metres;
 `voxel_mode: relative` reads them as fractions of the reference's largest extent
@@ -90,7 +92,7 @@ class Strategy:
                  stop_quality: float | None = 0.95, voxel_sizes: list[float] | None = None,
                  voxel_mode: str = "fixed", min_voxel: float = 0.015,
                  max_voxel: float = 0.12, consensus_stop: bool = True, alternates: bool = True,
-                 screen: bool = True):
+                 screen: bool = True, slides: float = 0.25):
         if mode not in MODES:
             raise ValueError(f"strategy.mode must be one of {MODES}, got '{mode}'")
         if voxel_mode not in VOXEL_MODES:
@@ -99,6 +101,8 @@ class Strategy:
             raise ValueError("strategy needs 0 < min_voxel <= max_voxel")
         if retries < 1:
             raise ValueError("strategy.retries must be >= 1")
+        if not 0.0 <= slides < 1.0:
+            raise ValueError(f"strategy.slides must be in [0, 1) (a share of the model's length; 0: off), got {slides}")
         self.mode = mode
         self.retries = int(retries)
         self.stop_quality = None if stop_quality is None else float(stop_quality)
@@ -108,6 +112,7 @@ class Strategy:
         self.max_voxel = float(max_voxel)
         self.consensus_stop = bool(consensus_stop)
         self.alternates = bool(alternates)
+        self.slides = float(slides)
         self.screen = bool(screen)
 
     @property
@@ -218,9 +223,10 @@ class Strategy:
         reg = next((r for r in schedule if r.name == best.registrar and r.voxel_size == best.voxel_size), None)
         if reg is None:
             return
-        for T_alt in judge.alternates(best.result.transformation):
-            res = reg.register(reference, observed, init=judge.recentre(T_alt), seed=best.seed,
-                               up_map=judge.up, up_ref=judge.ref_up)
+        T = best.result.transformation
+        starts = [judge.recentre(T_alt) for T_alt in judge.alternates(T)] + judge.slides(T, self.slides)
+        for T0 in starts:
+            res = reg.register(reference, observed, init=T0, seed=best.seed, up_map=judge.up, up_ref=judge.ref_up)
             att, _ = self._attempt(reg, -1, best.seed, res, judge)
             out.attempts.append(att)
         out.alternates_of = (best.seed, best.result.transformation)

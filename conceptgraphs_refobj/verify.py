@@ -533,6 +533,36 @@ class PairJudge:
         return out
 
 
+    def slides(self, T: np.ndarray, fraction: float = 0.25, elongation: float = 1.25) -> list[np.ndarray]:
+        """T moved along the placed model's longest horizontal axis by `fraction` of its length,
+        both ways (maps with an up axis; models at least `elongation` times longer than wide):
+        a partial view of a sofa or a bench lets ICP settle with the model slid along itself,
+        and the pose it should have found starts from here. Not `recentre`d (that would slide
+        it back)."""
+        up = self.up
+        if up is None or fraction <= 0:
+            return []
+        T = np.asarray(T, dtype=np.float64)
+        placed = self.placed(T)
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        flat = placed - np.outer(placed @ up, up)
+        flat = flat - flat.mean(axis=0)
+        _, _, vt = np.linalg.svd(flat, full_matrices=False)
+        axis = vt[0] - (vt[0] @ up) * up
+        axis /= np.linalg.norm(axis)
+        proj = flat @ axis
+        across = flat @ np.cross(up, axis)
+        length, width = float(proj.max() - proj.min()), float(across.max() - across.min())
+        if length < elongation * width:
+            return []               # a chair or a round table: nothing to slide along
+        step = fraction * length
+        out = []
+        for sign in (1.0, -1.0):
+            Ts = T.copy()
+            Ts[:3, 3] += sign * step * axis
+            out.append(Ts)
+        return out
+
     def recentre(self, T: np.ndarray, iterations: int = 6) -> np.ndarray:
         """T moved (translation only) until the observation sits on the placed model: trimmed
         nearest-point steps with no distance limit, so a turned alternate that starts a

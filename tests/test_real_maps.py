@@ -536,3 +536,37 @@ def test_without_split_a_bled_segment_that_fits_stays_a_plain_candidate():
     assert [(c.object_index, c.oversize) for c in match.candidates] == [(0, False)]
     [why] = [r.reason for r in match.rejected if r.object_index == 1]
     assert why.startswith("larger"), why
+
+
+def test_a_sofa_seen_only_in_its_middle_is_ambiguous_along_its_length(embedder):
+    """A view of a sofa's middle (no arm, no end) cannot tell where along its length the model
+    sits: the best hypothesis slid a quarter of its length (`strategy.slides`) explains it as
+    well, so the pose is ambiguous (rule 9), not placed. Turned about the vertical it is not
+    (the back would be on the wrong side); without the slides the pose would be accepted. A
+    chair is not long enough to slide."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.context import SceneContext
+
+    rng = np.random.default_rng(3)
+    ref = _pts("sofa", 6000, 3, arm_left=True, arm_right=True)
+    T = rigid(np.eye(3), [0.8, 0.4, 0.0])
+    world = transform_points(T, ref)
+    lo, hi = np.percentile(world[:, 0], [30, 70])
+    seen = world[(world[:, 0] > lo) & (world[:, 0] < hi)]
+    seen = seen[rng.random(len(seen)) < 0.7]
+    seen = seen + rng.normal(0, 0.003, seen.shape)
+    floor = SceneObject(1, "f", "floor", [], _floor(rng), None, None, is_background=True)
+    ctx = SceneContext([SceneObject(0, "a", "sofa", [], seen, None, None), floor], 0.01)
+    up = np.array([0.0, 0.0, 1.0])
+    verdicts = {}
+    for slides in (0.25, 0.0):
+        stage = build_stage(compose_app(["progress=false", f"strategy.slides={slides}"]), embedder=embedder)
+        judge = stage.verifier.judge(stage.scorer, ref, seen, ctx, 0, up=up)
+        assert len(judge.slides(T, slides)) == (2 if slides else 0)
+        out = stage.strategy.run(stage.registrars, ref, seen, judge, 0, (0, 0))
+        assert out.chosen is not None and out.chosen.passed, out.chosen and out.chosen.reason
+        verdicts[slides] = stage.verifier.ambiguous(out.chosen.evidence, out.rival.evidence if out.rival else None)
+    assert verdicts == {0.25: True, 0.0: False}, verdicts
+    chair = _pts("chair", 3000, 1)
+    judge = stage.verifier.judge(stage.scorer, chair, chair, ctx, 0, up=up)
+    assert judge.slides(np.eye(4), 0.25) == []

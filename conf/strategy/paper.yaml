@@ -9,4 +9,5 @@ voxel_sizes: [0.02, 0.1]
 voxel_mode: fixed
 consensus_stop: false
 alternates: false
+slides: 0.0
 screen: false
