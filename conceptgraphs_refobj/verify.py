@@ -38,7 +38,9 @@ that every citation names a rule of this list). A hypothesis is *plausible* when
 8. on a segment larger than the reference (`split`, see `stage/repair.py`): Q is measured on the
    observed points inside the placed model's box (grown by the loose tolerance); they must be at
    least `split_min_claim` of the segment, and at most `split_attached_max` of the rest may be
-   connected to that part while on neither the floor nor another map object.
+   connected to that part while on neither the floor nor another map object (fewer than
+   `split_min_rest` such points are noise at the edge of the model's box, as a rest that small
+   is no new object).
 
 It is *accepted* when, in addition (stage level, `RefineStage`):
 
@@ -202,7 +204,7 @@ class Verifier:
                  collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 10.0,
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
                  exact_ratio: float = 3.0, exact_floor: float = 0.1,
-                 split_min_claim: float = 0.4, split_attached_max: float = 0.1,
+                 split_min_claim: float = 0.4, split_attached_max: float = 0.1, split_min_rest: int = 30,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
                  copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7,
                  colour_ratio: float = 2.0, colour_margin: float = 0.1):
@@ -232,6 +234,9 @@ class Verifier:
         self.exact_floor = float(exact_floor)
         self.split_min_claim = float(split_min_claim)
         self.split_attached_max = float(split_attached_max)
+        if split_min_rest < 0:
+            raise ValueError(f"verify.split_min_rest must be >= 0, got {split_min_rest}")
+        self.split_min_rest = int(split_min_rest)
         if strict_exact_ratio < 1:
             raise ValueError(f"verify.strict_exact_ratio must be >= 1, got {strict_exact_ratio}")
         self.strict_min_coverage = float(strict_min_coverage)
@@ -373,6 +378,8 @@ class PairJudge:
         touching = np.zeros(comp.max() + 1, bool)
         touching[np.unique(comp[claimed & ~other])] = True
         attached = rest & ~other & touching[comp]
+        if attached.sum() < self.v.split_min_rest:
+            return 0.0              # a few points at the edge of the model's box: noise, not a part
         return float(attached.sum() / rest.sum())
 
     def _rest_graph(self) -> tuple[np.ndarray, np.ndarray]:

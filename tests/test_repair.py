@@ -211,3 +211,43 @@ def test_a_pose_shifted_off_the_object_leaves_its_other_half_attached():
     wrong = judge(shifted)
     assert not wrong.passed
     assert wrong.evidence.attached > 0.1 or wrong.evidence.score.quality < 0.5
+
+
+def test_a_few_points_past_the_models_box_are_noise_not_a_part():
+    """The separability rule counts attached points only when there are at least
+    `verify.split_min_rest` of them: a strand of a few points past the model's box (a strap
+    hanging off a chair's back) is noise at the box's edge, and the right pose passes; a long
+    strand is a part the model does not explain, and the pose is refused."""
+    from conceptgraphs_refobj.context import SceneContext
+    from conceptgraphs_refobj.domain import SceneObject
+    from conceptgraphs_refobj.registration.base import Scorer
+    from conceptgraphs_refobj.verify import Verifier
+
+    t, _, _ = chair_with_floor_and_blob(1)
+    rng = np.random.default_rng(0)
+    top = t.observed[np.argmax(t.observed[:, 2])]
+    from conceptgraphs_refobj.geometry import transform_points
+
+    _, hi = Verifier().judge(Scorer(), t.reference, t.observed, None, 0, split=True)._box
+    box_top = transform_points(t.T_map_ref, np.array([[0.0, 0.0, hi[2]]]))[0, 2]     # the chair stands upright
+
+    def strand(length):
+        xs = top[0] + 0.01 * np.arange(-2, 3)
+        zs = np.arange(top[2], box_top + length, 0.01)
+        gx, gz = np.meshgrid(xs, zs)
+        return np.c_[gx.ravel(), np.full(gx.size, top[1]), gz.ravel()]
+
+    verdicts = {}
+    for length, min_rest in ((0.03, 30), (0.2, 30), (0.03, 0)):
+        extra = strand(length)
+        segment = np.concatenate([t.observed, extra])
+        objs = [SceneObject(0, "c", "chair", [], segment, None, None),
+                SceneObject(1, "f", "floor", [], floor_grid(rng), None, None, is_background=True)]
+        judge = Verifier(split_min_rest=min_rest).judge(Scorer(), t.reference, segment, SceneContext(objs, 0.01), 0,
+                                                        split=True)
+        outside = int((~judge.claimed_mask(t.T_map_ref)).sum())
+        verdicts[length, min_rest] = (outside, judge(t.T_map_ref))
+    few, many, counted = verdicts[0.03, 30], verdicts[0.2, 30], verdicts[0.03, 0]
+    assert 0 < few[0] < 30 and few[1].passed and few[1].evidence.attached == 0.0, (few[0], few[1].reason)
+    assert many[0] >= 30 and not many[1].passed and "separable" in many[1].reason, (many[0], many[1].reason)
+    assert not counted[1].passed and "separable" in counted[1].reason      # every point counted: refused
