@@ -126,6 +126,39 @@ def test_the_stage_reports_absorbed_fragments_in_memory(embedder):
         "absorbed into the placement" in legs_decision.reason
 
 
+def test_a_nameless_thing_on_the_seat_is_not_absorbed_but_the_nameless_legs_are(embedder):
+    """Absorption of a generically named object needs its points on the placed model's
+    surface (twice the fitness distance), not within a tenth of the model's size: an 8 cm box
+    left on the chair's seat, named "object", stays an object of its own, while the chair's
+    legs, named "", go into the completed chair."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.domain import SceneObject
+    from conceptgraphs_refobj.geometry import transform_points
+
+    t, upper, legs = split_chair(1)
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-1, 1, (600, 3)) * np.array([0.1, 0.1, 0.04])
+    face = rng.integers(0, 3, len(u))
+    u[face == 0, 2] = 0.04                                   # the top and two sides of the box
+    u[face == 1, 0] = 0.1
+    u[face == 2, 1] = -0.1
+    seat_centre = transform_points(t.T_map_ref, np.array([[0.0, 0.0, 0.45 + 0.04]]))[0]
+    box = u + seat_centre
+    stage = build_stage(compose_app(["progress=false", "matcher.feature=none"]), embedder=embedder)
+    floor = SceneObject(3, "f", "floor", [], floor_grid(np.random.default_rng(0)), None, None, is_background=True)
+    objs = [SceneObject(0, "a", "chair", [], upper, None, None), SceneObject(1, "b", "", [], legs, None, None),
+            SceneObject(2, "c", "object", [], box, None, None), floor]
+    report = stage.run(objs, [Reference("c", "chair", None, t.reference)], map_voxel=0.01)
+    assert [d.object_index for d in report.placements] == [0], [(d.object_index, d.reason) for d in report.decisions]
+    assert report.absorbed == [(1, 0)]
+    # the old rule (a tenth of the model's size, ~9 cm) would have taken the box as well
+    from scipy.spatial import cKDTree
+
+    [chair] = report.placements
+    d, _ = cKDTree(chair.points).query(box)
+    assert np.mean(d <= 0.1 * stage.scorer.model_extent(t.reference)) >= stage.absorb_min
+
+
 def test_alidev_edge_mapping_copy_shows_the_refined_objects_without_absorption(tmp_path, split_map):
     """Even with nothing removed, the edge mapping's copy of the objects is the refined list
     (loading the edges used to give back the old, partial geometry)."""

@@ -63,10 +63,13 @@ def ungroup(run: Run, decisions: list) -> None:
 
 def absorb(run: Run) -> list[tuple[int, int]]:
     """Map objects that are fragments or duplicates of a completed object: at least
-    `absorb_min` of their points lie on the placed model (within a tenth of the model's size,
-    as for duplicates), and their class is the placed object's, the reference's label, or
-    none. They go into the placement (the caller removes them from the map and remaps
-    indices and edges); each absorbed object's own decision says so. (object, into) pairs."""
+    `absorb_min` of their points lie on the placed model, and their class is the placed
+    object's or the reference's label (within a tenth of the model's size, as for
+    duplicates), or none (a generic name: within twice the fitness distance of the model's
+    surface, so that the things on a desk named "object" stay where they are while a piece
+    of the desk goes into it). They go into the placement (the caller removes them from the
+    map and remaps indices and edges); each absorbed object's own decision says so.
+    (object, into) pairs."""
     stage, objects, report, voxel = run.stage, run.objects, run.report, run.voxel
     placed = {d.object_index: d for d in report.placements}
     gone = {m for m, _ in report.absorbed}
@@ -79,11 +82,17 @@ def absorb(run: Run) -> list[tuple[int, int]]:
             if d.prior == "reserve":
                 continue            # no fragment goes into a placement the words speak against
             host = objects[d.object_index].class_name.strip().lower()
-            if not is_generic(name) and name not in (host, d.ref.label.strip().lower()) and \
-                    relation(d.ref.label, name) != "same":
+            alike = name in (host, d.ref.label.strip().lower()) or relation(d.ref.label, name) == "same"
+            if not alike and not is_generic(name):
                 continue
-            thr = max(0.1 * stage.scorer.model_extent(d.ref.points), 2.0 * voxel)
-            dist, _ = d.tree().query(o.points, k=1, distance_upper_bound=thr)
+            if alike:
+                thr = max(0.1 * stage.scorer.model_extent(d.ref.points), 2.0 * voxel)
+                dist, _ = d.tree().query(o.points, k=1, distance_upper_bound=thr)
+            else:           # a nameless thing on a desk is not the desk: it must lie on the model's surface
+                thr = 2.0 * stage.scorer.threshold(d.ref.points, o.points).fit
+                T = np.asarray(d.T_map_ref, dtype=np.float64)
+                dist, _ = stage.scorer.model_tree(d.ref.points).query((o.points - T[:3, 3]) @ T[:3, :3], k=1,
+                                                                      distance_upper_bound=thr)
             if float(np.isfinite(dist).mean()) >= stage.absorb_min:
                 out.append((o.index, d.object_index))
                 for r in report.decisions:
