@@ -429,6 +429,39 @@ def test_a_look_alike_of_another_colour_is_not_its_copy(embedder):
     assert "object 0" in why, why
 
 
+def test_a_colour_match_on_a_small_part_does_not_outweigh_the_chair_itself(embedder):
+    """Rule 11 compares a placement's colours only with an object the reference covers at least
+    half as much: the reference's own chair, seen well but in another light and fabric wear,
+    is placed, although the colours of a second chair's back (a quarter of the model) match
+    far better. A colour match on a small patch is weak evidence."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.verify import colour_disagreement
+
+    rng = np.random.default_rng(8)
+    ref, world_a, T_a = _upright("chair", 4, (1.0, 0.5, 0.0), 0.4)
+    _, world_b, T_b = _upright("chair", 5, (-0.6, 1.4, 0.0), 2.0)
+    seen_a = _seen(world_a, np.array([np.cos(1.0), np.sin(1.0), 0.6]), rng, keep=0.8)
+    seen_b = _seen(world_b, np.array([np.cos(2.6), np.sin(2.6), 0.6]), rng)
+    seen_b = seen_b[seen_b[:, 2] > 0.55]                                  # only its back is seen
+    scheme = ((0.6, 0.2, 0.1), (0.2, 0.3, 0.6))
+    col_a = _fabric(transform_points(np.linalg.inv(T_a), seen_a), scheme[::-1])
+    col_b = _fabric(transform_points(np.linalg.inv(T_b), seen_b), scheme)
+    floor_pts = _floor(rng)
+    objs = [SceneObject(0, "a", "chair", [], seen_a, col_a, None), SceneObject(1, "b", "chair", [], seen_b, col_b, None),
+            SceneObject(2, "f", "floor", [], floor_pts, np.full((len(floor_pts), 3), 0.5), None, is_background=True)]
+    refs = [Reference("c", "chair", None, ref, colors=_fabric(ref, scheme), up=np.array([0.0, 0.0, 1.0]))]
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    report = stage.run(objs, refs, map_voxel=0.01)
+    decisions = {d.object_index: d for d in report.decisions}
+    a, b = decisions[0], decisions[1]
+    assert b.coverage is not None and a.coverage is not None and b.coverage < 0.5 * a.coverage, (a.coverage, b.coverage)
+    tol = stage.scorer.threshold(ref, seen_a).fit
+    d_a = colour_disagreement(ref, refs[0].colors, T_a, seen_a, col_a, tol)
+    d_b = colour_disagreement(ref, refs[0].colors, T_b, seen_b, col_b, tol)
+    assert d_a > 2.0 * d_b and d_a > d_b + 0.1, (d_a, d_b)           # the rule's bar, were B compared
+    assert [p.object_index for p in report.placements] == [0], [(d.object_index, d.reason) for d in report.decisions]
+
+
 def test_a_look_alike_does_not_keep_a_chair_its_own_reference_explains_better(embedder):
     """The matching counts each half of a split chair as an object: the chair's own model
     goes to one half (and is refused there as a fragment of what was placed on the other)

@@ -97,9 +97,10 @@ def _credible(run: Run, key) -> bool:
 
 def _colour_best(run: Run, ranked: list) -> list:
     """Rule 11: a placement whose colours differ from the reference's far more than those of
-    another object the reference explains credibly is refused (that object is the more likely
-    one). Only where the reference and the map carry colours; pairs sharing map objects (a
-    group and its pieces) are one candidate."""
+    another object the reference explains credibly, with at least half this pair's model
+    coverage, is refused (that object is the more likely one; a colour match on a small patch
+    is weak evidence). Only where the reference and the map carry colours; pairs sharing map
+    objects (a group and its pieces) are one candidate."""
     v = run.verifier
     if not v.policy.colour or v.colour_ratio <= 0:
         return ranked
@@ -122,7 +123,9 @@ def _colour_best(run: Run, ranked: list) -> list:
     kept = []
     for key in ranked:
         own = set(run.jobs[key].own)
-        rivals = [k for k in by_ref[key[0]] if k != key and not own & set(run.jobs[k].own) and _credible(run, k)]
+        cover = 0.5 * (run.outcomes[key].chosen.score.coverage or 0.0)
+        rivals = [k for k in by_ref[key[0]] if k != key and not own & set(run.jobs[k].own) and _credible(run, k)
+                  and run.outcomes[k].chosen.score.coverage >= cover]
         d = disagreement(key) if rivals else None
         if d is not None:
             scored = [(disagreement(k), k) for k in rivals]
