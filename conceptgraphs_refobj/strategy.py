@@ -224,7 +224,9 @@ class Strategy:
         if reg is None:
             return
         T = best.result.transformation
-        starts = [judge.recentre(T_alt) for T_alt in judge.alternates(T)] + judge.slides(T, self.slides)
+        starts = [judge.recentre(T_alt) for T_alt in judge.alternates(T)]
+        if best.passed:             # a slid start measures a plausible pose's rival along the model
+            starts += judge.slides(T, self.slides)
         for T0 in starts:
             res = reg.register(reference, observed, init=T0, seed=best.seed, up_map=judge.up, up_ref=judge.ref_up)
             att, _ = self._attempt(reg, -1, best.seed, res, judge)

@@ -10,5 +10,5 @@ min_voxel: 0.015              # ... and clipped to this range (m)
 max_voxel: 0.12
 consensus_stop: true          # stop once two plausible attempts place the same shape
 alternates: true              # also refine the best hypothesis turned 90/180/270 deg about the vertical ...
-slides: 0.25                  # ... and, for a long model (1.25x longer than wide), slid a quarter of its length both ways
+slides: 0.25                  # ... and, when plausible and the model is long (1.25x longer than wide), slid a quarter of its length both ways
 screen: true                  # one registration per pair first; pairs it rules out (far too small a part) stop
