@@ -58,7 +58,8 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    surface, the per-channel gain-normalised colour difference (`colour_disagreement`) must not
    exceed `colour_ratio` times (and `colour_margin` more than) that of another object this
    reference explains credibly (plausible, or refused only as part of a larger segment) and
-   covers at least half as much of (a colour match on a small patch is weak evidence): a
+   covers at least half as much of the model as this placement does (a colour match on a
+   small patch is weak evidence): a
    reference scanned once is that physical object, and a look-alike chair of another fabric a
    metre away is not it, however well its shape fits,
 12. it wins the assignment: no better explanation holds the object, and it does not
