@@ -123,7 +123,7 @@ def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbi
         held = key_of.get(id(d))
         if held is None or not d.accepted:
             continue
-        best = _best_placements(accepted)
+        best = _best_placements(accepted, v.ambiguity_margin)
         own = set(jobs[held].own)
         rivals = [k for k in run.ranked if k != held and set(jobs[k].own) == own
                   and (jobs[k].ref.id not in best or not (
@@ -149,15 +149,20 @@ def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbi
         place(k, copy=copy)
 
 
-def _best_placements(accepted: list) -> dict:
-    """Each placed reference's best placement: the highest quality (ties: coverage), as
-    `copies_against_best` judges copies."""
-    best: dict[str, Decision] = {}
+def _best_placements(accepted: list, margin: float) -> dict:
+    """Each placed reference's best placement (`best_placement`)."""
+    by_ref: dict[str, list[Decision]] = {}
     for d in accepted:
-        b = best.get(d.ref.id)
-        if b is None or (d.quality or 0.0, d.coverage or 0.0) > (b.quality or 0.0, b.coverage or 0.0):
-            best[d.ref.id] = d
-    return best
+        by_ref.setdefault(d.ref.id, []).append(d)
+    return {rid: best_placement(group, margin) for rid, group in by_ref.items()}
+
+
+def best_placement(group: list, margin: float) -> Decision:
+    """The best of one reference's placements, the one its copies are judged against: the
+    highest quality; within `margin` of it, the highest coverage."""
+    top = max(d.quality for d in group)
+    return max((d for d in group if d.quality >= top - margin),
+               key=lambda d: (d.coverage or 0.0, d.quality, -d.object_index))
 
 
 def _one_to_one(ranked: list, weight: dict) -> list:
@@ -180,16 +185,13 @@ def copies_against_best(v, accepted: list, holder: dict) -> None:
     reference placed more than once must pass `poor_copy` against its best (the highest
     quality; within `ambiguity_margin` of it, the highest coverage), else it is withdrawn
     and its object stays as it was."""
-    margin = v.ambiguity_margin
     by_ref: dict[str, list[Decision]] = {}
     for d in accepted:
         by_ref.setdefault(d.ref.id, []).append(d)
     for group in by_ref.values():
         if len(group) < 2:
             continue
-        top = max(d.quality for d in group)
-        best = max((d for d in group if d.quality >= top - margin),
-                   key=lambda d: (d.coverage or 0.0, d.quality, -d.object_index))
+        best = best_placement(group, v.ambiguity_margin)
         for d in group:
             why = "" if d is best else poor_copy(v, d, best)
             if not why:

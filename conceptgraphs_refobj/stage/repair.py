@@ -78,6 +78,7 @@ def absorb(run: Run) -> list[tuple[int, int]]:
         if o.index in placed or o.index in gone or not o.usable or o.is_background or not len(o.points):
             continue
         name = o.class_name.strip().lower()
+        fit = None          # the object's fitness distance (its point spacing): once per object
         for d in sorted(report.placements, key=lambda d: (-(d.quality or 0.0), d.object_index)):
             if d.prior == "reserve":
                 continue            # no fragment goes into a placement the words speak against
@@ -89,7 +90,9 @@ def absorb(run: Run) -> list[tuple[int, int]]:
                 thr = max(0.1 * stage.scorer.model_extent(d.ref.points), 2.0 * voxel)
                 dist, _ = d.tree().query(o.points, k=1, distance_upper_bound=thr)
             else:           # a nameless thing on a desk is not the desk: it must lie on the model's surface
-                thr = 2.0 * stage.scorer.threshold(d.ref.points, o.points).fit
+                if fit is None:
+                    fit = stage.scorer.threshold(d.ref.points, o.points).fit
+                thr = 2.0 * fit
                 T = np.asarray(d.T_map_ref, dtype=np.float64)
                 dist, _ = stage.scorer.model_tree(d.ref.points).query((o.points - T[:3, 3]) @ T[:3, :3], k=1,
                                                                       distance_upper_bound=thr)
