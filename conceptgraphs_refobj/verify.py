@@ -65,7 +65,9 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
 12. it wins the assignment: no better explanation holds the object, and it does not
    duplicate a better placement (a fragment of an object already completed); the assignment's
    weight is quality x explained points x height fit (the placed model's top against the
-   observation's: one mesh at two scales goes where its height fits); a copy (a second object
+   observation's), and of references that are one shape at two sizes, a size is refused where
+   the other stands `twin_margin` closer to the observed height (top and floor: one mesh at two
+   scales goes where its height fits, `stage/assign.py: scale_fits`); a copy (a second object
    of a placed reference) explains its object about as well as the placement
    (`copy_ratio`), with at least half its coverage, and is no piece next to it; a reference
    that explains its best object less than `copy_min_quality` is a look-alike of it, and a
@@ -209,7 +211,8 @@ class Verifier:
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1, split_min_rest: int = 30,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
                  copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7,
-                 colour_ratio: float = 2.0, colour_margin: float = 0.1):
+                 colour_ratio: float = 2.0, colour_margin: float = 0.1, twin_tol: float = 0.02,
+                 twin_margin: float = 0.05):
         self.policy = acceptance_policy(policy)    # a policy object, or a rule set's name (MODES)
         for name, v in (("min_quality", min_quality), ("min_support", min_support),
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
@@ -256,6 +259,11 @@ class Verifier:
                              f"{colour_ratio} and {colour_margin}")
         self.colour_ratio = float(colour_ratio)
         self.colour_margin = float(colour_margin)
+        if twin_tol < 0 or twin_margin < 0:
+            raise ValueError(f"verify.twin_tol and verify.twin_margin must be >= 0 (0: off), got {twin_tol} "
+                             f"and {twin_margin}")
+        self.twin_tol = float(twin_tol)
+        self.twin_margin = float(twin_margin)
 
     @property
     def min_coverage(self) -> float:

@@ -603,3 +603,70 @@ def test_a_sofa_seen_only_in_its_middle_is_ambiguous_along_its_length(embedder):
     chair = _pts("chair", 3000, 1)
     judge = stage.verifier.judge(stage.scorer, chair, chair, ctx, 0, up=up)
     assert judge.slides(np.eye(4), 0.25) == []
+
+
+def test_one_mesh_at_two_sizes_are_twins_and_other_chairs_are_not():
+    """`scale_twins`: a chair model and the same model 13 % lower (Scan2CAD aligns one CAD to
+    two chairs at two scales) are one shape at two sizes; another chair, and an identical
+    copy at the same size, are not."""
+    from conceptgraphs_refobj.stage.assign import scale_twins
+
+    chair = _pts("chair", 4000, 1)
+    refs = [Reference("tall", "chair", None, chair), Reference("low", "chair", None, chair * [1.0, 1.0, 0.87]),
+            Reference("other", "chair", None, _pts("chair", 4000, 2, back_h=0.25, seat_h=0.55)),
+            Reference("same", "chair", None, _pts("chair", 4000, 3))]
+    assert scale_twins(refs, 0.02) == {"tall": {1}, "low": {0}}
+    assert scale_twins(refs, 0.0) == {}
+
+
+def test_of_one_mesh_at_two_sizes_the_one_whose_height_fits_takes_the_chair(embedder):
+    """Two chairs of one model at two sizes, each seen from above its seat (the legs hidden
+    under a table), the tall one's own pose ambiguous in yaw. On the low chair the tall model
+    stands on the floor 12 cm too high; on the tall chair the low model reaches the top only
+    by floating 12 cm above the floor. The matching alone
+    would swap them (each pair explains its points well, and the low chair's weight is small
+    against a floating low model's on the tall chair); the twin rule refuses both wrong
+    sizes, and the low model takes its own chair."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.context import SceneContext
+    from conceptgraphs_refobj.registration.base import RegistrationResult, Score
+    from conceptgraphs_refobj.stage.assign import assign
+    from conceptgraphs_refobj.stage.report import Decision, Pair, RefineReport
+    from conceptgraphs_refobj.stage.state import Run
+    from conceptgraphs_refobj.strategy import Attempt, Outcome
+
+    rng = np.random.default_rng(0)
+    tall = _pts("chair", 4000, 1)
+    low = tall * [1.0, 1.0, 0.87]
+    refs = [Reference("tall", "chair", None, tall), Reference("low", "chair", None, low)]
+    at = {0: rigid(np.eye(3), [0.0, 0.0, 0.0]), 1: rigid(np.eye(3), [1.5, 0.0, 0.0])}
+    seen = {0: transform_points(at[0], _pts("chair", 3000, 4)), 1: transform_points(at[1], _pts("chair", 3000, 5) * [1, 1, 0.87])}
+    seen = {i: p[p[:, 2] > 0.4] for i, p in seen.items()}
+    floor = SceneObject(2, "f", "floor", [], _floor(rng), None, None, is_background=True)
+    objs = [SceneObject(0, "a", "chair", [], seen[0], None, None), SceneObject(1, "b", "chair", [], seen[1], None, None),
+            floor]
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    lift = 0.9 * 0.13
+    poses = {(0, 1): at[1], (1, 0): rigid(np.eye(3), [0.0, 0.0, lift]), (1, 1): at[1], (0, 0): at[0]}
+    quality = {(0, 1): 0.80, (1, 0): 0.72, (1, 1): 0.75, (0, 0): 0.79}
+
+    def run_with(margin):
+        stage.verifier.twin_margin = margin
+        run = Run(stage, objs, refs, 0.01, None, SceneContext(objs, 0.01), RefineReport("text"))
+        for (ri, oi), q in quality.items():
+            score = Score(q, 0.005, 0.6, 0.01, q, 0.004)
+            chosen = Attempt("fpfh", 0.03, 0, 0, RegistrationResult(poses[(ri, oi)], q, 0.005, True, 0.0), score, True)
+            run.jobs[(ri, oi)] = Pair(refs[ri], objs[oi], set())
+            run.outcomes[(ri, oi)] = Outcome([chosen], chosen)
+            run.decisions[(ri, oi)] = Decision(oi, objs[oi].object_id, refs[ri], 0.9, False, quality=q,
+                                               coverage=0.6, T_map_ref=poses[(ri, oi)])
+        run.ranked = [(0, 1), (1, 0), (1, 1)]          # the tall model on its own chair: ambiguous in yaw
+        assign(run)
+        return run
+
+    swapped = run_with(0.0)
+    assert sorted((d.ref.id, d.object_index) for d in swapped.accepted) == [("low", 0), ("tall", 1)]
+    run = run_with(0.05)
+    assert [(d.ref.id, d.object_index) for d in run.accepted] == [("low", 1)]
+    for key, twin in (((0, 1), "low"), ((1, 0), "tall")):
+        assert f"another size fits its height: '{twin}'" in run.decisions[key].reason, run.decisions[key].reason

@@ -50,10 +50,21 @@ def test_fragments_and_unannotated_objects_stay_free(scored):
     assert len(placed) == len(set(placed)), "an object got two references"
 
 
+def test_one_mesh_at_two_sizes_goes_where_its_height_fits(scored):
+    """chair_2 and chair_3 are one CAD mesh at two Scan2CAD scales (1.07 m and 0.94 m tall):
+    neither is placed on the other's chair (the matching alone swapped them: rule 12's twins)."""
+    record, res = scored
+    truth = json.loads((CASE / "truth.json").read_text())
+    placed = {p["ref_id"]: p["object_index"] for p in record["placements"]}
+    for ref, other in (("chair_2", "chair_3"), ("chair_3", "chair_2")):
+        assert placed.get(ref) != truth[other]["object_index"], (ref, placed)
+    assert res["wrong_object"] == 0
+
+
 def test_most_references_are_placed(scored):
-    """Measured: 6 of 7 placed; 4-6 on their own objects depending on which look-alike chair
-    model the assignment gives which chair (docs/RESULTS.md)."""
+    """Measured: 5 of 7 placed, all on their own objects (docs/RESULTS.md): chair_2's pose on
+    its own chair is ambiguous in yaw, the trash can is not explained."""
     record, res = scored
     assert len(record["placements"]) >= 5
-    assert res["within_20"] >= 3
+    assert res["within_20"] >= 5
     assert res["after"]["giou"] > res["before"]["giou"] + 0.05

@@ -1,5 +1,7 @@
 """Step 4, assign (rule 12 of verify.py): one global assignment of the ranked pairs.
 
+0. of references that are one shape at two sizes, a size is refused where the other stands
+   clearly closer to the observed height (`scale_fits`);
 1. one-to-one first (each reference is one physical object unless the map shows copies):
    the matching of references to objects that explains the most observed points (Hungarian,
    weight = quality x height fit x observed points);
@@ -29,6 +31,7 @@ from .state import Run
 
 def assign(run: Run) -> None:
     """Accepts the assigned decisions (`run.accepted`); every other ranked pair gets its reason."""
+    run.ranked = scale_fits(run)
     stage, jobs, outcomes, decisions, ranked = run.stage, run.jobs, run.outcomes, run.decisions, run.ranked
     judged_copies = stage.verifier.policy.judged_copies
     # qualities to 0.1 %: two references with the same geometry, registered from different
@@ -248,6 +251,87 @@ def duplicate(placed: np.ndarray, accepted: list[Decision], extent: float, voxel
             return (f"duplicates the placement of '{other.ref.id}' on object {other.object_index} "
                     f"({frac:.0%} overlap): the same physical object, explained better there")
     return ""
+
+
+def scale_fits(run: Run) -> list:
+    """Rule 12, one shape at two sizes: of references that are one shape at different scales
+    (`scale_twins`), a pair is refused where a twin stands on the same observation clearly
+    closer to its height (`stand_error`, by more than `verify.twin_margin`): the height of
+    furniture is seen, and a model 13 cm too tall or too short is the other size of it, however
+    well its shape fits. The twin's pose on that observation must be plausible (it may be
+    ambiguous in yaw: turning does not change the height). The ranked pairs that remain."""
+    v = run.verifier
+    if not v.policy.judged_copies or run.context is None or run.context.up is None or v.twin_margin <= 0:
+        return run.ranked
+    twins = scale_twins(run.refs, v.twin_tol)
+    if not twins:
+        return run.ranked
+    err: dict = {}
+
+    def error(key) -> float | None:
+        out = run.outcomes.get(key)
+        if out is None or out.chosen is None or not out.chosen.passed or run.jobs[key].oversize:
+            return None
+        if key not in err:
+            err[key] = stand_error(run.stage.scorer, out, run.jobs[key], run.context)
+        return err[key]
+
+    keep = []
+    for key in run.ranked:
+        ref = run.refs[key[0]]
+        mine = error(key)
+        better = [(e, run.refs[t].id) for t in twins.get(ref.id, ())
+                  if (e := error((t, key[1]))) is not None]
+        better = [b for b in better if mine is not None and b[0] + v.twin_margin < mine]
+        if better:
+            e, tid = min(better)
+            run.decisions[key].reason = (f"one shape at another size fits its height: '{tid}' stands "
+                                         f"{e * 100:.0f} cm from the observed height, this reference "
+                                         f"{mine * 100:.0f} cm")
+            continue
+        keep.append(key)
+    return keep
+
+
+def scale_twins(refs: list[Reference], tol: float, min_ratio: float = 1.05) -> dict:
+    """Reference id -> indices of the references that are its shape at another size: in their
+    own frames, each scaled to a unit box, their surfaces lie within `tol` of each other (mean
+    nearest distance, both ways), and their boxes differ by more than `min_ratio` on some axis
+    (one mesh at two sizes, as Scan2CAD aligns one CAD model to two chairs). Deterministic: an
+    even stride of at most 2,000 points per reference."""
+    if tol <= 0 or len(refs) < 2:
+        return {}
+    unit, size = [], []
+    for r in refs:
+        p = np.asarray(r.points, dtype=np.float64)
+        p = p[:: max(1, len(p) // 2000)]
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        ext = np.maximum(hi - lo, 1e-9)
+        unit.append(cKDTree((p - (lo + hi) / 2) / ext))
+        size.append(ext)
+    twins: dict = {}
+    for i in range(len(refs)):
+        for j in range(i + 1, len(refs)):
+            if np.max(np.maximum(size[i] / size[j], size[j] / size[i])) <= min_ratio:
+                continue
+            a, b = unit[i].data, unit[j].data
+            d = 0.5 * (unit[j].query(a, k=1)[0].mean() + unit[i].query(b, k=1)[0].mean())
+            if d <= tol:
+                twins.setdefault(refs[i].id, set()).add(j)
+                twins.setdefault(refs[j].id, set()).add(i)
+    return twins
+
+
+def stand_error(scorer, out: Outcome, pair: Pair, context, band: float = 0.15) -> float:
+    """How far the placed model is from the observed height (m): its top against the
+    observation's (99th percentiles along up), and, when its base lies within `band` of the
+    floor plane (it stands on the floor), its base against the floor: a model too short
+    for the observation reaches its top only by floating, one too tall only by sinking."""
+    up = context.up
+    placed = transform_points(out.chosen.result.transformation, scorer.model_sample(pair.ref.points)) @ up
+    top = float(np.percentile(placed, 99) - np.percentile(pair.obj.points @ up, 99))
+    base = float(np.percentile(placed, 1) - context.floor.height)
+    return float(np.hypot(top, base if abs(base) <= band else 0.0))
 
 
 def height_fit(scorer, out: Outcome, pair: Pair, context) -> float:

@@ -91,3 +91,5 @@ verify:
   reserve_min_coverage: 0.4   # a reserve pair (the words name another kind) covers at least this much of the model
   colour_ratio: 2.0           # with colours on both sides: a placement's colour difference at most 2x ... (0: off)
   colour_margin: 0.1          # ... or 0.1 more than another object this reference explains credibly
+  twin_tol: 0.02              # references that are one shape at two sizes (surfaces this close, each scaled to a unit box) ...
+  twin_margin: 0.05           # ... the one standing this much closer (m) to an observation's height takes it (0: off)
