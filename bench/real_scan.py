@@ -106,7 +106,9 @@ def print_report(res: dict, seconds: float) -> None:
     print(f"{'':8s}{'mIoU':>8s}{'gIoU':>8s}  unmatched  orphans")
     for name, m in (("before", b), ("after", a)):
         print(f"{name:8s}{m['miou']:8.3f}{m['giou']:8.3f}  {m['unmatched']:>4d}/{m['n_gt']:<4d}  {m['orphans']:>3d}/{m['n_pred']}")
-    print(f"refine run: {seconds:.1f} s   peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+               resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024     # workers are children
+    print(f"refine run: {seconds:.1f} s   peak RSS {peak:.0f} MB (one process)")
 
 
 def confusion(res: dict) -> dict:

@@ -13,8 +13,9 @@ Schedules, each run in a fresh process (peak RSS is that process's):
   paper    the paper's procedure done naively: FPFH at 0.02 and 0.10 m, three tries each,
            first fitness >= 0.7 wins, no feature caching, one ICP at full resolution
   ours     the default config (extent-relative voxels, best-of with early exit, cached
-           features, coarse-to-fine ICP); disk cache cold on the first run, warm after
-  ours-N   the same with `workers=N` processes
+           features, coarse-to-fine ICP) in one process (`workers=1`; both schedules); disk
+           cache cold on the first run, warm after
+  ours-N   the same with `workers=N` processes (the default `workers: auto` on N cores)
 
 The paper-faithful schedule runs `--paper-runs` times (default 1: it is slow); ours `--runs`.
 Reported per schedule (median over runs): stage wall time (matching + registration +
@@ -41,8 +42,8 @@ CACHE = HERE / ".cache"
 
 SCHEDULES = {
     "paper": ["strategy=paper", "acceptance=threshold", "registrar.voxel_size=[0.02,0.1]", "registrar.cache=false",
-              "registrar.icp_mode=full"],
-    "ours": [],
+              "registrar.icp_mode=full", "workers=1"],
+    "ours": ["workers=1"],        # one process: the default (`workers: auto`) is the ours-<N>w row on N cores
 }
 WORKLOADS = {  # name: (rooms, objects per room)
     "scale-1x": (1, 20), "room": (1, 80), "scale-16x": (4, 80), "house": (10, 80),

@@ -178,7 +178,7 @@ def build_stage(node: DictConfig, embedder=None):
             split=bool(node.get("split", True)),
             output_voxel_size=node.get("output_voxel_size"),
             progress=bool(node.get("progress", True)),
-            workers=int(node.get("workers", 1)),
+            workers=node.get("workers", 1),
         )
     except (TypeError, ValueError, InstantiationException) as exc:
         cause = exc.__cause__ if isinstance(exc, InstantiationException) and exc.__cause__ else exc

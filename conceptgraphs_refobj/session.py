@@ -75,14 +75,20 @@ class RefineSession:
     def refine_live(self, objects, map_voxel: float | None = None):
         """A host's live list (open3d `pcd`, torch `clip_ft`), edited in place: placements
         written, split rests appended. Fragments are not absorbed: the host's own edge map
-        indexes the list, so no object may be removed. Returns the report."""
+        indexes the list, so no object may be removed. `workers: auto` registers in the host's
+        process. Returns the report."""
         from .io.live import apply_in_place, scene_objects_from_live
 
-        absorb, self.stage.absorb = self.stage.absorb, False      # for this call only
+        # for this call only: no absorb, and `workers: auto` stays in the host's process (a
+        # pool of spawned processes imports the host's main module; a number given is used)
+        absorb, self.stage.absorb = self.stage.absorb, False
+        workers = self.stage.workers
+        if workers == "auto":
+            self.stage.workers = 1
         try:
             report = self.stage.run(scene_objects_from_live(objects), self.library,
                                     map_voxel=self.map_voxel(known=map_voxel))
         finally:
-            self.stage.absorb = absorb
+            self.stage.absorb, self.stage.workers = absorb, workers
         apply_in_place(objects, report)
         return report

@@ -104,3 +104,28 @@ def test_a_split_segment_rest_is_appended_to_the_live_list(tmp_path):
     import uuid
 
     assert objects[2]["id"] == uuid.uuid5(objects[0]["id"], "refobj-rest") != objects[0]["id"]
+
+
+def test_refine_live_registers_in_the_hosts_process_with_workers_auto(example_dir, monkeypatch):
+    """Inside a host, `workers: auto` does not spawn a pool (spawned processes import the
+    host's main module): the live call registers in the host's process, and the setting is
+    back to auto afterwards (a later `refine_map` on the session uses the cores)."""
+    from conceptgraphs_refobj.session import RefineSession
+    from conceptgraphs_refobj.stage import runner, search
+
+    sizes = []
+    real_init = search._Pool.__init__
+
+    def recording_init(self, workers, payload, n_pairs):
+        sizes.append(workers)
+        real_init(self, workers, payload, n_pairs)
+
+    monkeypatch.setattr(search._Pool, "__init__", recording_init)
+    monkeypatch.setattr(runner, "AUTO_MIN_PAIRS", 1)           # the example's few pairs count as a long run
+    monkeypatch.setattr(runner, "usable_cores", lambda: 2)     # as on a 2-core machine
+    cfg = stage_node(host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"]))
+    session = RefineSession.from_config(cfg, cfg.refs)
+    assert session.stage.pool_size(10) == 2
+    report = session.refine_live(live_objects(load_map(example_dir / "map.pkl.gz").objects), map_voxel=0.02)
+    assert sizes == [1] and len(report.placements) == 4
+    assert session.stage.workers == "auto" and session.stage.pool_size(10) == 2

@@ -137,7 +137,8 @@ def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, disk_cached,
 
 def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     """The saved map, not just its content: two worker processes write the bytes one wrote
-    (`refined_example` is the default, one-worker job on the same map)."""
+    (`refined_example` is the default job on the same map: `workers: auto` keeps its few pairs
+    in one process)."""
     import hashlib
 
     from conceptgraphs_refobj.refine import run as job
@@ -148,3 +149,20 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     job(compose_app([f"map={ex / 'map.pkl.gz'}", f"refs={ex / 'refs'}", f"out={out}", "progress=false", "workers=2"]))
     assert hashlib.sha256(out.read_bytes()).hexdigest() == hashlib.sha256(refined_example.out.read_bytes()).hexdigest()
     assert len(load_map(out).data["refobj"]["placements"]) == 4
+
+
+def test_workers_auto_starts_a_pool_only_for_a_run_with_many_pairs():
+    """`workers: auto` (the default): one process for a run of a few pairs (a pool of fresh
+    processes would still be importing Open3D), the usable cores for a long run; a number is
+    used as given; anything else is a config error naming the key."""
+    from conceptgraphs_refobj.errors import ConfigError
+    from conceptgraphs_refobj.stage.runner import AUTO_MAX_WORKERS, AUTO_MIN_PAIRS, usable_cores
+
+    stage = build_stage(stage_cfg())
+    assert stage.workers == "auto"
+    assert stage.pool_size(AUTO_MIN_PAIRS - 1) == 1
+    assert stage.pool_size(AUTO_MIN_PAIRS) == max(1, min(usable_cores(), AUTO_MAX_WORKERS))
+    assert build_stage(stage_cfg(["workers=3"])).pool_size(1) == 3
+    for bad in ("0", "-2", "many", "1.5", "true"):
+        with pytest.raises(ConfigError, match="workers must be a positive number of processes or 'auto'"):
+            build_stage(stage_cfg([f"workers={bad}"]))

@@ -28,17 +28,44 @@ from . import assign, candidates, decide, repair, search
 from .report import RefineReport
 
 
+AUTO_MIN_PAIRS = 24       # `workers: auto` starts a pool only for a run with this many pairs ...
+AUTO_MAX_WORKERS = 8      # ... of at most this many processes
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity; the machine's count elsewhere)."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def parse_workers(workers) -> int | str:
+    """`workers`: a positive number of processes, or "auto" (`RefineStage.pool_size`)."""
+    import numbers
+
+    if isinstance(workers, str):
+        word = workers.strip().lower()
+        if word == "auto":
+            return "auto"
+        if word.isdigit() and int(word) >= 1:
+            return int(word)
+    elif isinstance(workers, numbers.Integral) and not isinstance(workers, bool) and workers >= 1:
+        return int(workers)
+    raise ValueError(f"workers must be a positive number of processes or 'auto', got {workers!r}")
+
+
 class RefineStage:
     def __init__(self, embedder, matcher: Matcher, registrars: list, strategy: Strategy,
                  scorer: Scorer, verifier: Verifier | None = None, seed: int = 0,
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
-                 progress: bool = True, workers: int = 1, absorb: bool = True, absorb_min: float = 0.8,
+                 progress: bool = True, workers: int | str = 1, absorb: bool = True, absorb_min: float = 0.8,
                  split: bool = True):
         if not registrars:
             raise ValueError("RefineStage needs at least one registrar")
-        if int(workers) < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
-        self.workers = int(workers)
+        self.workers = parse_workers(workers)
         self.embedder = embedder
         self.matcher = matcher
         self.registrars = list(registrars)
@@ -56,6 +83,16 @@ class RefineStage:
         self.absorb_min = float(absorb_min)
         self.output_voxel_size = output_voxel_size
         self.progress = progress
+
+    def pool_size(self, n_pairs: int) -> int:
+        """Processes for a run of `n_pairs` candidate pairs: the number given, or with `auto`
+        the usable cores (at most `AUTO_MAX_WORKERS`) once the run has `AUTO_MIN_PAIRS` pairs
+        (fewer finish before a pool of fresh processes has imported Open3D)."""
+        if self.workers != "auto":
+            return self.workers
+        if n_pairs < AUTO_MIN_PAIRS:
+            return 1
+        return max(1, min(usable_cores(), AUTO_MAX_WORKERS))
 
     def run(self, objects: list[SceneObject], library: ReferenceLibrary | list[Reference],
             map_voxel: float = 0.01, views=None) -> RefineReport:

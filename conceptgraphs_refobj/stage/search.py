@@ -26,7 +26,7 @@ def search(run: Run) -> None:
     stage = run.stage
     payload = {"strategy": stage.strategy, "registrars": stage.registrars, "scorer": stage.scorer,
                "verifier": stage.verifier, "context": run.context, "seed": stage.seed, "jobs": run.jobs}
-    with _Pool(stage.workers, payload, len(run.jobs)) as pool:
+    with _Pool(stage.pool_size(len(run.jobs)), payload, len(run.jobs)) as pool:
         main_keys = sorted((c.ref_index, c.object_index) for c in run.match.candidates)
         outcomes, full = _outcomes(stage, pool, run.jobs, main_keys)
         # the reserve: objects the words name otherwise, for references nothing above explains

@@ -23,7 +23,8 @@ dataset: null                 # posed RGB-D frames of the map (Replica or Redwoo
 progress: true
 cache_dir: null               # folder for reference features on disk (keyed by content + parameters)
 use_host_clip: true           # host pipelines: embed labels with the host's loaded CLIP (on its device), not refine.embedder
-workers: 1                    # processes registering candidate pairs in parallel (same map for any count)
+workers: auto                 # processes registering candidate pairs in parallel (same map for any count): a number,
+                              # or auto: the usable cores for a run of 24 pairs or more (in a live host: 1)
 # host pipelines only (the refine app has its own render=/obj_json= paths):
 render_png: false             # write exps/<suffix>/refine_before_after.png (top + perspective, before/after)
 rerun:                        # rerun-sdk logging (pip install 'conceptgraphs_refobj[viz]')
