@@ -123,6 +123,7 @@ def test_refine_live_registers_in_the_hosts_process_with_workers_auto(example_di
     monkeypatch.setattr(search._Pool, "__init__", recording_init)
     monkeypatch.setattr(runner, "AUTO_MIN_PAIRS", 1)           # the example's few pairs count as a long run
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)     # as on a 2-core machine
+    monkeypatch.setattr(runner, "pool_safe", lambda: True)      # as under the package's own job
     cfg = stage_node(host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"]))
     session = RefineSession.from_config(cfg, cfg.refs)
     assert session.stage.pool_size(10) == 2

@@ -151,15 +151,20 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     assert len(load_map(out).data["refobj"]["placements"]) == 4
 
 
-def test_workers_auto_starts_a_pool_only_for_a_run_with_many_pairs():
+def test_workers_auto_starts_a_pool_only_for_a_run_with_many_pairs(monkeypatch):
     """`workers: auto` (the default): one process for a run of a few pairs (a pool of fresh
-    processes would still be importing Open3D), the usable cores for a long run; a number is
-    used as given; anything else is a config error naming the key."""
+    processes would still be importing Open3D), the usable cores for a long run under the
+    package's own command-line jobs, one process under any other main module (here pytest's:
+    spawned workers would import it); a number is used as given; anything else is a config
+    error naming the key."""
     from conceptgraphs_refobj.errors import ConfigError
+    from conceptgraphs_refobj.stage import runner
     from conceptgraphs_refobj.stage.runner import AUTO_MAX_WORKERS, AUTO_MIN_PAIRS, usable_cores
 
     stage = build_stage(stage_cfg())
     assert stage.workers == "auto"
+    assert not runner.pool_safe() and stage.pool_size(10 * AUTO_MIN_PAIRS) == 1
+    monkeypatch.setattr(runner, "pool_safe", lambda: True)       # as under python -m conceptgraphs_refobj.refine
     assert stage.pool_size(AUTO_MIN_PAIRS - 1) == 1
     assert stage.pool_size(AUTO_MIN_PAIRS) == max(1, min(usable_cores(), AUTO_MAX_WORKERS))
     assert build_stage(stage_cfg(["workers=3"])).pool_size(1) == 3

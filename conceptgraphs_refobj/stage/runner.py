@@ -42,6 +42,18 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def pool_safe() -> bool:
+    """Whether `workers: auto` may start a pool here: spawned workers import the main module, and
+    a script without an `if __name__ == "__main__":` guard would run again in each of them (and
+    a worker that dies starting up can hang the pool's start). So only under this package's own
+    command-line jobs (`python -m conceptgraphs_refobj.<job>`, which are guarded); anywhere else
+    `auto` registers in this process, and a number of workers is the caller's choice."""
+    import sys
+
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    return bool(spec is not None and (spec.name or "").startswith("conceptgraphs_refobj."))
+
+
 def parse_workers(workers) -> int | str:
     """`workers`: a positive number of processes, or "auto" (`RefineStage.pool_size`)."""
     import numbers
@@ -87,10 +99,11 @@ class RefineStage:
     def pool_size(self, n_pairs: int) -> int:
         """Processes for a run of `n_pairs` candidate pairs: the number given, or with `auto`
         the usable cores (at most `AUTO_MAX_WORKERS`) once the run has `AUTO_MIN_PAIRS` pairs
-        (fewer finish before a pool of fresh processes has imported Open3D)."""
+        (fewer finish before a pool of fresh processes has imported Open3D), under this
+        package's command-line jobs only (`pool_safe`)."""
         if self.workers != "auto":
             return self.workers
-        if n_pairs < AUTO_MIN_PAIRS:
+        if n_pairs < AUTO_MIN_PAIRS or not pool_safe():
             return 1
         return max(1, min(usable_cores(), AUTO_MAX_WORKERS))
 

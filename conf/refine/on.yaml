@@ -24,7 +24,8 @@ progress: true
 cache_dir: null               # folder for reference features on disk (keyed by content + parameters)
 use_host_clip: true           # host pipelines: embed labels with the host's loaded CLIP (on its device), not refine.embedder
 workers: auto                 # processes registering candidate pairs in parallel (same map for any count): a number,
-                              # or auto: the usable cores for a run of 24 pairs or more (in a live host: 1)
+                              # or auto: the usable cores for a run of 24 pairs or more under python -m conceptgraphs_refobj.<job>
+                              # (anywhere else, a script or a live host, one process)
 # host pipelines only (the refine app has its own render=/obj_json= paths):
 render_png: false             # write exps/<suffix>/refine_before_after.png (top + perspective, before/after)
 rerun:                        # rerun-sdk logging (pip install 'conceptgraphs_refobj[viz]')
