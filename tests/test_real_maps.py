@@ -615,7 +615,7 @@ def test_one_mesh_at_two_sizes_are_twins_and_other_chairs_are_not():
     refs = [Reference("tall", "chair", None, chair), Reference("low", "chair", None, chair * [1.0, 1.0, 0.87]),
             Reference("other", "chair", None, _pts("chair", 4000, 2, back_h=0.25, seat_h=0.55)),
             Reference("same", "chair", None, _pts("chair", 4000, 3))]
-    assert scale_twins(refs, 0.02) == {"tall": {1}, "low": {0}}
+    assert scale_twins(refs, 0.02) == {0: {1}, 1: {0}}
     assert scale_twins(refs, 0.0) == {}
 
 

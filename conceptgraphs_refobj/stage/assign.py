@@ -278,11 +278,9 @@ def scale_fits(run: Run) -> list:
 
     keep = []
     for key in run.ranked:
-        ref = run.refs[key[0]]
         mine = error(key)
-        better = [(e, run.refs[t].id) for t in twins.get(ref.id, ())
-                  if (e := error((t, key[1]))) is not None]
-        better = [b for b in better if mine is not None and b[0] + v.twin_margin < mine]
+        better = [] if mine is None else [(e, run.refs[t].id) for t in twins.get(key[0], ())
+                                          if (e := error((t, key[1]))) is not None and e + v.twin_margin < mine]
         if better:
             e, tid = min(better)
             run.decisions[key].reason = (f"one shape at another size fits its height: '{tid}' stands "
@@ -294,7 +292,7 @@ def scale_fits(run: Run) -> list:
 
 
 def scale_twins(refs: list[Reference], tol: float, min_ratio: float = 1.05) -> dict:
-    """Reference id -> indices of the references that are its shape at another size: in their
+    """Reference index -> indices of the references that are its shape at another size: in their
     own frames, each scaled to a unit box, their surfaces lie within `tol` of each other (mean
     nearest distance, both ways), and their boxes differ by more than `min_ratio` on some axis
     (one mesh at two sizes, as Scan2CAD aligns one CAD model to two chairs). Deterministic: an
@@ -317,8 +315,8 @@ def scale_twins(refs: list[Reference], tol: float, min_ratio: float = 1.05) -> d
             a, b = unit[i].data, unit[j].data
             d = 0.5 * (unit[j].query(a, k=1)[0].mean() + unit[i].query(b, k=1)[0].mean())
             if d <= tol:
-                twins.setdefault(refs[i].id, set()).add(j)
-                twins.setdefault(refs[j].id, set()).add(i)
+                twins.setdefault(i, set()).add(j)
+                twins.setdefault(j, set()).add(i)
     return twins
 
 
@@ -327,11 +325,15 @@ def stand_error(scorer, out: Outcome, pair: Pair, context, band: float = 0.15) -
     observation's (99th percentiles along up), and, when its base lies within `band` of the
     floor plane (it stands on the floor), its base against the floor: a model too short
     for the observation reaches its top only by floating, one too tall only by sinking."""
-    up = context.up
-    placed = transform_points(out.chosen.result.transformation, scorer.model_sample(pair.ref.points)) @ up
-    top = float(np.percentile(placed, 99) - np.percentile(pair.obj.points @ up, 99))
+    placed = _placed_heights(scorer, out, pair, context.up)
+    top = float(np.percentile(placed, 99) - np.percentile(pair.obj.points @ context.up, 99))
     base = float(np.percentile(placed, 1) - context.floor.height)
     return float(np.hypot(top, base if abs(base) <= band else 0.0))
+
+
+def _placed_heights(scorer, out: Outcome, pair: Pair, up: np.ndarray) -> np.ndarray:
+    """The chosen pose's placed model sample, as heights along `up`."""
+    return transform_points(out.chosen.result.transformation, scorer.model_sample(pair.ref.points)) @ up
 
 
 def height_fit(scorer, out: Outcome, pair: Pair, context) -> float:
@@ -342,8 +344,7 @@ def height_fit(scorer, out: Outcome, pair: Pair, context) -> float:
     if context is None or context.up is None or pair.oversize:
         return 1.0
     up = context.up
-    placed = transform_points(out.chosen.result.transformation, scorer.model_sample(pair.ref.points))
-    dh = float(np.percentile(placed @ up, 99) - np.percentile(pair.obj.points @ up, 99))
+    dh = float(np.percentile(_placed_heights(scorer, out, pair, up), 99) - np.percentile(pair.obj.points @ up, 99))
     return float(np.exp(-(dh / 0.1) ** 2))
 
 
