@@ -151,6 +151,37 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     assert len(load_map(out).data["refobj"]["placements"]) == 4
 
 
+UNGUARDED = """
+from hydra import compose, initialize_config_module
+from conceptgraphs_refobj.refine import run
+with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+    cfg = compose(config_name="refine_app", overrides={overrides!r})
+run(cfg)
+print("WROTE", flush=True)
+"""
+
+
+def test_an_unguarded_script_with_workers_falls_back_to_one_process_and_writes_the_same_map(refined_example, tmp_path):
+    """A script without the `if __name__ == "__main__":` guard asks for two workers: each
+    spawned worker re-runs the script and dies starting its own pool. The stage must not hang
+    (it used to, writing the run's data down the dead worker's start pipe): it warns, naming
+    the guard, computes in its own process and writes the map one process writes."""
+    import hashlib
+    import subprocess
+    import sys
+
+    ex = refined_example.dir
+    out = tmp_path / "unguarded.pkl.gz"
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED.format(overrides=[f"map={ex / 'map.pkl.gz'}", f"refs={ex / 'refs'}", f"out={out}",
+                                                  "progress=false", "workers=2"]))
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "WROTE" in proc.stdout
+    assert "computing in this process instead" in proc.stderr and '__name__ == "__main__"' in proc.stderr
+    assert hashlib.sha256(out.read_bytes()).hexdigest() == hashlib.sha256(refined_example.out.read_bytes()).hexdigest()
+
+
 def test_workers_auto_starts_a_pool_only_for_a_run_with_many_pairs(monkeypatch):
     """`workers: auto` (the default): one process for a run of a few pairs (a pool of fresh
     processes would still be importing Open3D), the usable cores for a long run under the

@@ -85,19 +85,31 @@ def coverage_bound(scorer, reference: np.ndarray, observed: np.ndarray) -> float
 class _Pool:
     """Where outcomes are computed: in this process, or in `workers` spawned processes started
     once per run (Open3D holds the GIL, so threads would not run in parallel, and fork is
-    unsafe with OpenMP). The run's data (`payload`: settings, context, every pair) goes to each
-    worker once, at its start; a task is a pair's key, its budget and its earlier outcome."""
+    unsafe with OpenMP). The run's data (`payload`: settings, context, every pair) is pickled
+    once to a private file that each worker reads at its start (not sent down the start pipe:
+    a worker that dies starting up would leave the parent blocked writing a large payload to
+    it); a task is a pair's key, its budget and its earlier outcome. A pool whose worker dies
+    (a script without the `__main__` guard, a worker killed) is given up, with a warning, and
+    its pairs are computed here: outcomes are pure functions of (pair, seed), so the map is
+    the same."""
 
     def __init__(self, workers: int, payload: dict, n_pairs: int):
         self.payload, self.workers, self.executor = payload, min(int(workers), max(n_pairs, 1)), None
+        self._dir = None
 
     def __enter__(self) -> "_Pool":
         return self
 
     def __exit__(self, *exc) -> None:
+        self._close()
+
+    def _close(self) -> None:
         if self.executor is not None:
-            self.executor.shutdown()
+            self.executor.shutdown(wait=True, cancel_futures=True)
             self.executor = None
+        if self._dir is not None:
+            self._dir.cleanup()
+            self._dir = None
 
     def compute(self, keys: list, budget, desc: str, progress: bool, resume: dict | None = None) -> dict:
         """Outcome per (ref_index, object_index)."""
@@ -106,7 +118,9 @@ class _Pool:
         resume = resume or {}
         jobs = self.payload["jobs"]
         if self.workers > 1 and len(keys) > 1:
-            return self._parallel(keys, budget, resume)
+            done = self._parallel(keys, budget, resume)
+            if done is not None:
+                return done
         iterator = keys
         if progress and len(keys) > 1:
             from tqdm import tqdm
@@ -114,9 +128,21 @@ class _Pool:
             iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
         return {k: _pair_outcome(self.payload, k, jobs[k], budget, resume.get(k)) for k in iterator}
 
-    def _parallel(self, keys: list, budget, resume: dict) -> dict:
+    def _start(self) -> None:
         import multiprocessing as mp
+        import pickle
+        import tempfile
         from concurrent.futures import ProcessPoolExecutor
+
+        self._dir = tempfile.TemporaryDirectory(prefix="refobj-pool-")
+        path = f"{self._dir.name}/payload.pkl"
+        with open(path, "wb") as f:
+            pickle.dump(self.payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+        self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                            initializer=_worker_init, initargs=(path,))
+
+    def _parallel(self, keys: list, budget, resume: dict) -> dict | None:
+        """Outcomes from the pool, or None when the pool broke (then one process computes them)."""
         from concurrent.futures.process import BrokenProcessPool
 
         jobs = self.payload["jobs"]
@@ -124,15 +150,18 @@ class _Pool:
         order = sorted(keys, key=lambda k: -len(jobs[k].obj.points))
         try:
             if self.executor is None:
-                self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                                                    initializer=_worker_init, initargs=(self.payload,))
+                self._start()
             results = list(self.executor.map(_worker_pair, order, [budget] * len(order),
                                              [resume.get(k) for k in order], chunksize=1))
         except BrokenProcessPool as exc:
-            raise RuntimeError(
-                f"a registration worker process died ({exc}); with workers > 1 a script that runs the stage "
-                "must guard its entry point with `if __name__ == \"__main__\":` (Python's spawn start method "
-                "imports the main module in every worker), or use workers=1") from exc
+            log.warning(
+                "a registration worker process died (%s); computing in this process instead (same map, "
+                "slower). A script that runs the stage with workers > 1 must guard its entry point with "
+                "`if __name__ == \"__main__\":` (Python's spawn start method imports the main module in "
+                "every worker); else set workers=1", exc)
+            self._close()
+            self.workers = 1
+            return None
         return dict(zip(order, results))
 
 
@@ -151,10 +180,14 @@ def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Out
 _WORKER: dict = {}
 
 
-def _worker_init(payload: dict) -> None:
+def _worker_init(path: str) -> None:
+    import pickle
+
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    with open(path, "rb") as f:
+        payload = pickle.load(f)
     _WORKER.clear()
     _WORKER.update(payload)
 
