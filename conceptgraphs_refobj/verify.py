@@ -211,6 +211,7 @@ class Verifier:
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1, split_min_rest: int = 30,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
                  copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7,
+                 copy_coverage: float = 0.5,
                  colour_ratio: float = 2.0, colour_margin: float = 0.1, twin_tol: float = 0.02,
                  twin_margin: float = 0.05):
         self.policy = acceptance_policy(policy)    # a policy object, or a rule set's name (MODES)
@@ -219,7 +220,8 @@ class Verifier:
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
                         ("split_min_claim", split_min_claim),
                         ("split_attached_max", split_attached_max), ("strict_min_coverage", strict_min_coverage),
-                        ("strict_min_extent", strict_min_extent), ("copy_min_quality", copy_min_quality)):
+                        ("strict_min_extent", strict_min_extent), ("copy_min_quality", copy_min_quality),
+                        ("copy_coverage", copy_coverage)):
             if not 0.0 <= float(v) <= 1.0:
                 raise ValueError(f"verify.{name} must be in [0, 1], got {v}")
         if ambiguity_margin < 0 or exact_ratio < 1 or ambiguity_ratio < 1:
@@ -251,6 +253,7 @@ class Verifier:
             raise ValueError(f"verify.copy_ratio must be >= 1, got {copy_ratio}")
         self.copy_ratio = float(copy_ratio)
         self.copy_min_quality = float(copy_min_quality)
+        self.copy_coverage = float(copy_coverage)
         if not 0.0 <= float(reserve_min_coverage) <= 1.0:
             raise ValueError(f"verify.reserve_min_coverage must be in [0, 1], got {reserve_min_coverage}")
         self.reserve_min_coverage = float(reserve_min_coverage)

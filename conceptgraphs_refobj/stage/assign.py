@@ -219,9 +219,10 @@ def poor_copy(v, d: Decision, placed: Decision) -> str:
     if v.poor_copy(d.quality, placed.quality):
         return (f"not a copy: leaves {1 - d.quality:.0%} unexplained, the placement of '{d.ref.id}' on object "
                 f"{placed.object_index} {1 - placed.quality:.0%}")
-    need = max(v.strict_min_coverage, 0.5 * (placed.coverage or 0.0))
+    need = max(v.strict_min_coverage, v.copy_coverage * (placed.coverage or 0.0))
     if (d.coverage or 0.0) < need:
-        return f"not a copy: model coverage {d.coverage:.2f} < {need:.2f} (half the placement's)"
+        return (f"not a copy: model coverage {d.coverage:.2f} < {need:.2f} ({v.copy_coverage:g}x the placement's "
+                f"{placed.coverage:.2f})")
     return ""
 
 

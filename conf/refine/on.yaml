@@ -88,7 +88,7 @@ verify:
   strict_min_extent: 0.6      # ... the observation spans this share of the placed model's width (maps with a floor) ...
   strict_exact_ratio: 1.5     # ... and explains its object about as well as the reference's best (1.5x unexplained)
   copy_ratio: 1.2             # a copy leaves at most 1.2x (+ ambiguity_margin) the unexplained share of the placement it copies,
-                              # ... with at least half its coverage
+  copy_coverage: 0.5          # ... with at least this share of its model coverage
   copy_min_quality: 0.7       # ... and only of a placement that explains its object at least this well (else a look-alike)
   reserve_min_coverage: 0.4   # a reserve pair (the words name another kind) covers at least this much of the model
   colour_ratio: 2.0           # with colours on both sides: a placement's colour difference at most 2x ... (0: off)
