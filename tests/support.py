@@ -12,6 +12,7 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import yaml
 import open3d as o3d
 from hydra import compose, initialize_config_dir, initialize_config_module
 
@@ -148,3 +149,15 @@ def chair_with_floor_and_blob(seed=0):
     patch = np.c_[fx.ravel() + centre[0], fy.ravel() + centre[1], rng.normal(0, 0.002, fx.size)]
     blob = transform_points(t.T_map_ref, rng.uniform(-0.03, 0.03, (80, 3)) + np.array([0.37, 0.0, 0.3]))
     return t, patch, blob
+
+
+def library_part(refs: Path, out: Path, ids) -> Path:
+    """A folder with the references `ids` of the library at `refs` (their files linked)."""
+    manifest = yaml.safe_load((refs / "refs.yaml").read_text())
+    manifest["references"] = [e for e in manifest["references"] if e["id"] in ids]
+    out.mkdir(parents=True)
+    for e in manifest["references"]:
+        (out / e["file"]).parent.mkdir(parents=True, exist_ok=True)
+        (out / e["file"]).symlink_to((refs / e["file"]).resolve())
+    (out / "refs.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    return out

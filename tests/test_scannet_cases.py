@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
+from support import library_part
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "scannet_scenes"
 CASE = "0005-real"          # map scene0005_01, references from scene0005_00 (another scan), realistic
@@ -185,18 +187,6 @@ def _strip_timing(x):
 SAME_EVERY_TIME = ("chair_04", "chair_05", "chair_17", "table_10")   # a part of the library (test time)
 
 
-def _library_part(refs: Path, out: Path, ids) -> Path:
-    """A folder with the references `ids` of the library at `refs` (their files linked)."""
-    manifest = yaml.safe_load((refs / "refs.yaml").read_text())
-    manifest["references"] = [e for e in manifest["references"] if e["id"] in ids]
-    out.mkdir(parents=True)
-    for e in manifest["references"]:
-        (out / e["file"]).parent.mkdir(parents=True, exist_ok=True)
-        (out / e["file"]).symlink_to((refs / e["file"]).resolve())
-    (out / "refs.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
-    return out
-
-
 def test_a_real_case_refines_the_same_every_time(case, tmp_path):
     """Three refine sessions in the test runner's own process (whatever the tests before it
     left: a trainer's torch thread setting once changed the text similarities in the 7th
@@ -215,7 +205,7 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
     from conceptgraphs_refobj.refine import run
 
     out_dir, _ = case
-    refs = _library_part(out_dir / "refs", tmp_path / "refs", SAME_EVERY_TIME)
+    refs = library_part(out_dir / "refs", tmp_path / "refs", SAME_EVERY_TIME)
     args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={refs}", "progress=false", "overwrite=true"]
     records = []
     for k in range(3):
