@@ -47,7 +47,9 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
 9. it is **unique**: every plausible hypothesis with a *different* placed shape (more than 15 %
    of either placed model farther than tau from the other: a symmetric model turned onto
    itself is the same shape) leaves clearly more unexplained:
-   ``1 - Q_rival >= ambiguity_ratio * (1 - Q) + ambiguity_margin``,
+   ``1 - Q_rival >= ambiguity_ratio * (1 - Q) + ambiguity_margin``; so does one just under
+   `min_quality` (within 2x `ambiguity_margin` of Q) that passes every other rule (near the
+   bar, 0.51 against 0.49 says nothing),
 10. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
    where Q_best is the reference's best plausible quality in the map. An exact reference that
    explains its own instance at noise level does not also sit on a look-alike that leaves a
@@ -454,7 +456,9 @@ class PairJudge:
             return ev
         return ev.but(free_space=self.context.free_space(self.placed(T), self.tol.loose))
 
-    def __call__(self, T: np.ndarray, score: Score | None = None) -> Verdict:
+    def __call__(self, T: np.ndarray, score: Score | None = None, quality_bar: bool = True) -> Verdict:
+        """The pose's verdict under the rules; `quality_bar=False` judges it by every rule but
+        `min_quality` (is a pose just under the bar otherwise plausible: rule 9's rivals)."""
         ev = self.evidence(T, score)
         s = ev.score
         v = self.v
@@ -466,7 +470,7 @@ class PairJudge:
             if ev.collision > v.collision_max:
                 return Verdict(ev, False, self._collision_reason(ev))
             return Verdict(ev, True)
-        if s.quality < v.min_quality:
+        if quality_bar and s.quality < v.min_quality:
             return Verdict(ev, False, f"quality {s.quality:.3f} < {v.min_quality:.2f} (observation not explained)")
         if s.coverage < v.min_coverage:
             return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.min_coverage:.2f} "

@@ -68,3 +68,27 @@ def test_most_references_are_placed(scored):
     assert len(record["placements"]) >= 5
     assert res["within_20"] >= 5
     assert res["after"]["giou"] > res["before"]["giou"] + 0.05
+
+
+def test_a_pose_just_under_the_bar_makes_a_look_alike_ambiguous(tmp_path):
+    """Rule 9's rivals include a pose just under the quality bar that every other rule finds
+    plausible: the look-alike trash-can CAD (seed 1) fits the scan's bin at 0.51 in a pose
+    turned about 80 deg from one at 0.49; placing the 0.51 one put it 88 deg off Scan2CAD's
+    pose. It is refused as ambiguous instead (a miss, not a wrong pose)."""
+    if not (CASE / "truth.json").exists():
+        pytest.skip(f"shared real-scan case not present: {CASE}")
+    from conceptgraphs_refobj.eval.scan2cad import score_case
+    from conceptgraphs_refobj.refine import run
+    from support import library_part
+
+    refs = library_part(CASE / "refs", tmp_path / "refs", ("trash_can_0",))
+    out = tmp_path / "refined.pkl.gz"
+    record = run(compose_app([f"map={CASE / 'map.pkl.gz'}", f"refs={refs}", f"out={out}", "progress=false",
+                              "seed=1"]))
+    res = score_case(CASE, record, out)
+    assert res["wrong_pose"] == 0 and res["wrong_object"] == 0, res["rows"]
+    truth = json.loads((CASE / "truth.json").read_text())
+    own = [r for r in record["rejected"] if r["ref_id"] == "trash_can_0"
+           and r["object_index"] == truth["trash_can_0"]["object_index"]]
+    assert not record["placements"] and own, record["placements"]
+    assert own[0]["reason"].startswith("ambiguous pose") and "0.49 vs 0.51" in own[0]["reason"], own[0]["reason"]
