@@ -44,30 +44,29 @@ def search(run: Run) -> None:
 
 
 def _outcomes(stage, pool: "_Pool", jobs: dict, keys: list) -> tuple[dict, set]:
-    """Outcomes of `keys`: a first look at every pair, the full schedule for every pair the
-    first look does not rule out. (outcomes, keys that got the full schedule)."""
+    """Outcomes of `keys`: a first look at every pair, the full schedule (resumed from the
+    first look) for every pair `_promising` keeps, pair by pair: which pairs get it does not
+    depend on any pose, so no step waits for the whole first look (a pool's workers never
+    idle between the two). (outcomes, keys that got the full schedule)."""
     if stage.strategy.screens and stage.verifier.policy.first_look:
-        first = pool.compute(keys, budget=1, desc="first look", progress=stage.progress)
-        full_keys = _promising(stage, first, jobs)
+        full_keys = _promising(stage, keys, jobs)
         log.info("first look at %d pair(s); the full schedule for %d", len(keys), len(full_keys))
-    else:
-        first, full_keys = {}, keys
-    outcomes = dict(first)
-    outcomes.update(pool.compute(full_keys, budget=None, desc="registering", progress=stage.progress, resume=first))
-    return outcomes, set(full_keys)
+        return pool.compute(keys, budget=1, desc="registering", progress=stage.progress,
+                            then_full=set(full_keys)), set(full_keys)
+    return pool.compute(keys, budget=None, desc="registering", progress=stage.progress), set(keys)
 
 
-def _promising(stage, first: dict, jobs: dict) -> list:
+def _promising(stage, keys: list, jobs: dict) -> list:
     """Pairs worth the full schedule after the first look: all but those no pose can make
-    plausible, by a measure independent of the first draw's pose: the observation covers
-    at most `coverage_bound` of the model, under half the minimum coverage (a fragment far
-    too small a part of the model). A poor first pose never prunes a pair."""
+    plausible, by a measure independent of any pose: the observation covers at most
+    `coverage_bound` of the model, under half the minimum coverage (a fragment far too small a
+    part of the model). A poor first pose never prunes a pair."""
     keep = []
-    for (ri, oi), out in first.items():
-        pair = jobs[(ri, oi)]
+    for key in keys:
+        pair = jobs[key]
         if coverage_bound(stage.scorer, pair.ref.points, pair.obj.points) < stage.verifier.min_coverage * 0.5:
             continue
-        keep.append((ri, oi))
+        keep.append(key)
     return sorted(keep)
 
 
@@ -88,7 +87,7 @@ class _Pool:
     unsafe with OpenMP). The run's data (`payload`: settings, context, every pair) is pickled
     once to a private file that each worker reads at its start (not sent down the start pipe:
     a worker that dies starting up would leave the parent blocked writing a large payload to
-    it); a task is a pair's key, its budget and its earlier outcome. A pool whose worker dies
+    it); a task is a pair's key, its budget and whether the whole schedule follows. A pool whose worker dies
     (a script without the `__main__` guard, a worker killed) is given up, with a warning, and
     its pairs are computed here: outcomes are pure functions of (pair, seed), so the map is
     the same."""
@@ -111,14 +110,15 @@ class _Pool:
             self._dir.cleanup()
             self._dir = None
 
-    def compute(self, keys: list, budget, desc: str, progress: bool, resume: dict | None = None) -> dict:
-        """Outcome per (ref_index, object_index)."""
+    def compute(self, keys: list, budget, desc: str, progress: bool, then_full: set | None = None) -> dict:
+        """Outcome per (ref_index, object_index): `budget` registrations (None: the whole
+        schedule), then, for the keys in `then_full`, the whole schedule resumed from that."""
         if not keys:
             return {}
-        resume = resume or {}
+        then_full = then_full or set()
         jobs = self.payload["jobs"]
         if self.workers > 1 and len(keys) > 1:
-            done = self._parallel(keys, budget, resume)
+            done = self._parallel(keys, budget, then_full)
             if done is not None:
                 return done
         iterator = keys
@@ -126,7 +126,7 @@ class _Pool:
             from tqdm import tqdm
 
             iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
-        return {k: _pair_outcome(self.payload, k, jobs[k], budget, resume.get(k)) for k in iterator}
+        return {k: _screened(self.payload, k, budget, k in then_full) for k in iterator}
 
     def _start(self) -> None:
         import multiprocessing as mp
@@ -141,7 +141,7 @@ class _Pool:
         self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
                                             initializer=_worker_init, initargs=(path,))
 
-    def _parallel(self, keys: list, budget, resume: dict) -> dict | None:
+    def _parallel(self, keys: list, budget, then_full: set) -> dict | None:
         """Outcomes from the pool, or None when the pool broke (then one process computes them)."""
         from concurrent.futures.process import BrokenProcessPool
 
@@ -152,7 +152,7 @@ class _Pool:
             if self.executor is None:
                 self._start()
             results = list(self.executor.map(_worker_pair, order, [budget] * len(order),
-                                             [resume.get(k) for k in order], chunksize=1))
+                                             [k in then_full for k in order], chunksize=1))
         except BrokenProcessPool as exc:
             log.warning(
                 "a registration worker process died (%s); computing in this process instead (same map, "
@@ -163,6 +163,13 @@ class _Pool:
             self.workers = 1
             return None
         return dict(zip(order, results))
+
+
+def _screened(w: dict, key: tuple[int, int], budget, full: bool) -> Outcome:
+    """A pair's outcome with `budget` registrations, then (`full`) the whole schedule resumed
+    from it: the same outcome as the two computed apart."""
+    out = _pair_outcome(w, key, w["jobs"][key], budget)
+    return _pair_outcome(w, key, w["jobs"][key], None, out) if full and budget is not None else out
 
 
 def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Outcome | None = None) -> Outcome:
@@ -192,5 +199,5 @@ def _worker_init(path: str) -> None:
     _WORKER.update(payload)
 
 
-def _worker_pair(key: tuple[int, int], budget, resume: Outcome | None) -> Outcome:
-    return _pair_outcome(_WORKER, key, _WORKER["jobs"][key], budget, resume)
+def _worker_pair(key: tuple[int, int], budget, full: bool) -> Outcome:
+    return _screened(_WORKER, key, budget, full)
