@@ -108,7 +108,7 @@ def print_report(res: dict, seconds: float) -> None:
         print(f"{name:8s}{m['miou']:8.3f}{m['giou']:8.3f}  {m['unmatched']:>4d}/{m['n_gt']:<4d}  {m['orphans']:>3d}/{m['n_pred']}")
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024     # workers are children
-    print(f"refine run: {seconds:.1f} s   peak RSS {peak:.0f} MB (one process)")
+    print(f"refine run: {seconds:.1f} s   peak RSS {peak:.0f} MB (the largest process: this one or a worker)")
 
 
 def confusion(res: dict) -> dict:
