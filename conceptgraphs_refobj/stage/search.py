@@ -1,6 +1,6 @@
 """Step 2, search: a `strategy.Outcome` per pair. A first look (one registration) at every
-candidate pair, the full attempt schedule for every pair the first look does not rule out
-(pruned only by `coverage_bound`, which no pose changes), then the reserve for references
+candidate pair and, in the same task, the full attempt schedule resumed from it for every pair
+`coverage_bound` does not prune (a measure no pose changes), then the reserve for references
 nothing explained. Outcomes are pure functions of (pair, seed), so `workers` processes
 compute them in any order and the map does not change."""
 
@@ -87,10 +87,10 @@ class _Pool:
     unsafe with OpenMP). The run's data (`payload`: settings, context, every pair) is pickled
     once to a private file that each worker reads at its start (not sent down the start pipe:
     a worker that dies starting up would leave the parent blocked writing a large payload to
-    it); a task is a pair's key, its budget and whether the whole schedule follows. A pool whose worker dies
-    (a script without the `__main__` guard, a worker killed) is given up, with a warning, and
-    its pairs are computed here: outcomes are pure functions of (pair, seed), so the map is
-    the same."""
+    it); a task is a pair's key, its budget and whether the whole schedule follows. A pool
+    whose worker dies (a script without the `__main__` guard, a worker killed) is given up,
+    with a warning, and its pairs are computed here: outcomes are pure functions of (pair,
+    seed), so the map is the same."""
 
     def __init__(self, workers: int, payload: dict, n_pairs: int):
         self.payload, self.workers, self.executor = payload, min(int(workers), max(n_pairs, 1)), None
