@@ -215,21 +215,21 @@ class Strategy:
             rivals = [a for a in out.attempts if a.passed and a is not out.chosen
                       and judge.differs(T, a.result.transformation)]
             out.rival = max(rivals, key=rank) if rivals else None
-            # a pose just under the quality bar, plausible by every other rule, is as much a rival
-            # of a pose just over it (a look-alike model's turn at 0.49 against a chosen 0.51: the
-            # bar, not the data, would pick one): rule 9 counts it within 2x ambiguity_margin
-            near = sorted((a for a in out.attempts if not a.passed and a is not out.chosen and a.evidence is not None
-                           and a.score.quality < judge.v.min_quality
-                           and a.score.quality >= out.chosen.score.quality - 2.0 * judge.v.ambiguity_margin
-                           and judge.v.ambiguous(out.chosen.evidence, a.evidence)
-                           and (out.rival is None or a.score.quality > out.rival.score.quality)),
-                          key=lambda a: -a.score.quality)
-            for a in near:
-                if judge.differs(T, a.result.transformation) and \
-                        judge(a.result.transformation, a.score, quality_bar=False).passed:
-                    out.rival = a
-                    break
+            if out.rival is None:        # (a plausible rival is over the bar: it outranks any under it)
+                out.rival = self._near_bar_rival(out, judge)
         return out
+
+    @staticmethod
+    def _near_bar_rival(out: Outcome, judge) -> Attempt | None:
+        """A pose just under the quality bar, plausible by every other rule, is as much a rival
+        of a pose just over it (a look-alike model's turn at 0.49 against a chosen 0.51: the bar,
+        not the data, would pick one): rule 9 counts it within 2x `ambiguity_margin`."""
+        v, T = judge.v, out.chosen.result.transformation
+        near = sorted((a for a in out.attempts if not a.passed and a.evidence is not None
+                       and out.chosen.score.quality - 2.0 * v.ambiguity_margin <= a.score.quality < v.min_quality
+                       and v.ambiguous(out.chosen.evidence, a.evidence)), key=lambda a: -a.score.quality)
+        return next((a for a in near if judge.differs(T, a.result.transformation)
+                     and judge(a.result.transformation, a.score, quality_bar=False).passed), None)
 
     def _add_alternates(self, out: Outcome, best: Attempt | None, schedule, reference, observed, judge) -> None:
         if best is None or best.evidence is None or best.score.threshold == 0.0:
