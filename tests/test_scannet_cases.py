@@ -234,9 +234,11 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
 
 
 def test_text_embeddings_do_not_depend_on_the_thread_setting(case):
-    """The real case's labels and class names, embedded in one padded batch with torch set to
-    1 and to 2 threads, give the same bits (they differed by 1.5e-7 before the embedder fixed
-    its own thread count)."""
+    """With the sentence-transformers backend: the real case's labels and class names, embedded
+    in one padded batch with torch set to 1 and to 2 threads, give the same bits (they differed
+    by 1.5e-7 before the embedder fixed its own thread count). The default numpy backend:
+    `tests/test_embedder.py`."""
+    pytest.importorskip("sentence_transformers")
     import torch
 
     from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
@@ -251,7 +253,7 @@ def test_text_embeddings_do_not_depend_on_the_thread_setting(case):
         outs = []
         for n in (1, 2):
             torch.set_num_threads(n)
-            outs.append(SentenceEmbedder().embed_texts(texts))
+            outs.append(SentenceEmbedder(backend="sentence_transformers").embed_texts(texts))
         assert torch.get_num_threads() == 2, "the embedder restores the process's setting"
     finally:
         torch.set_num_threads(previous)

@@ -4,3 +4,4 @@ model_path: null              # null: the copy inside the installed wheel
 name: all-MiniLM-L6-v2
 prompt: "{}"
 device: cpu
+backend: numpy                # numpy: our own forward pass (fast to load) | sentence_transformers: that library
