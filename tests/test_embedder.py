@@ -13,9 +13,6 @@ import pytest
 
 from support import SHARED_DATA
 
-pytestmark = pytest.mark.quick
-
-
 def _texts() -> list[str]:
     """Words people and detectors use: the bench's wordings, the vocabulary's concepts, the
     real scans' NYU40 class names, generic names, an empty label, accents and punctuation."""
@@ -57,6 +54,7 @@ def test_numpy_forward_pass_agrees_with_sentence_transformers(numpy_embedder):
     assert a @ b > a @ c + 0.2
 
 
+@pytest.mark.quick
 def test_loading_the_numpy_backend_imports_neither_torch_nor_transformers():
     code = ("import sys; from conceptgraphs_refobj.embed.sentence import SentenceEmbedder; "
             "v = SentenceEmbedder().embed_texts(['chair', 'table']); assert v.shape == (2, 384); "
@@ -65,6 +63,7 @@ def test_loading_the_numpy_backend_imports_neither_torch_nor_transformers():
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 
+@pytest.mark.quick
 def test_numpy_embeddings_do_not_depend_on_the_blas_thread_count(numpy_embedder):
     threadpoolctl = pytest.importorskip("threadpoolctl")
     from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
@@ -77,14 +76,14 @@ def test_numpy_embeddings_do_not_depend_on_the_blas_thread_count(numpy_embedder)
     assert np.array_equal(outs[0], outs[1])
 
 
+@pytest.mark.quick
 def test_a_text_gets_the_same_vector_alone_and_among_others(numpy_embedder):
     """No padding: a text's tokens never meet another text's, so its vector does not depend on
     the batch it came in (to float32, the precision the embedder returns)."""
-    from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
-
     texts = _texts()
-    together = numpy_embedder.embed_texts(texts)
-    alone = np.stack([SentenceEmbedder().embed_texts([t])[0] for t in texts[:40]])
+    encoder = numpy_embedder._load()
+    together = encoder.encode(texts).astype(np.float32)
+    alone = np.stack([encoder.encode([t])[0] for t in texts[:40]]).astype(np.float32)
     assert np.abs(together[:40] - alone).max() < 1e-7
 
 
@@ -94,6 +93,7 @@ def _model_folder() -> str:
     return str(SentenceEmbedder()._resolve_path())
 
 
+@pytest.mark.quick
 def test_a_broken_model_folder_is_named_in_the_error(tmp_path):
     from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
     from conceptgraphs_refobj.errors import ConfigError
