@@ -193,9 +193,13 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, target_normals: n
         q, n = tgt[idx], nrm[idx]
         r = np.einsum("ij,ij->i", moved - q, n)
         if axis is None:
-            J = np.concatenate([np.cross(moved, n), n], axis=1)          # d r / d (omega, t)
+            J = np.empty((len(moved), 6))                                 # d r / d (omega, t)
+            _cross(moved, n, J[:, :3])
+            J[:, 3:] = n
         else:
-            J = np.concatenate([(np.cross(moved, n) @ axis)[:, None], n], axis=1)   # d r / d (yaw, t)
+            J = np.empty((len(moved), 4))                                 # d r / d (yaw, t)
+            J[:, 0] = _cross(moved, n, np.empty_like(moved)) @ axis
+            J[:, 1:] = n
         A = np.einsum("ki,kj->ij", J, J)
         b = -np.einsum("ki,k->i", J, r)
         try:
@@ -215,6 +219,17 @@ def point_to_plane_icp(source: np.ndarray, target: np.ndarray, target_normals: n
         if abs(prev_fit - fit) < relative_fitness and abs(prev_rmse - rmse) < relative_rmse:
             break
     return IcpResult(T, fit, rmse, it)
+
+
+def _cross(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays into `out`: the same products and differences as
+    `np.cross`, bit for bit, without its generic-axis overhead (a fifth of an ICP iteration)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
 
 
 def unit_vector(v, name: str = "axis") -> np.ndarray:

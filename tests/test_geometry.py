@@ -50,3 +50,14 @@ def test_scorer_direction_is_observed_to_model():
     moved = np.eye(4)
     moved[0, 3] = 5.0
     assert Scorer(min_distance=0.05).score(model, observed, moved).fitness == 0.0
+
+
+def test_the_icp_cross_product_is_numpys_bit_for_bit():
+    """The ICP's row-wise cross product (`geometry._cross`) does numpy's products and
+    differences without its overhead: the same bits, so the same poses."""
+    from conceptgraphs_refobj.geometry import _cross
+
+    rng = np.random.default_rng(3)
+    for n in (1, 5, 2000):
+        a, b = rng.normal(size=(n, 3)) * 10.0, rng.normal(size=(n, 3))
+        assert np.array_equal(_cross(a, b, np.empty_like(a)), np.cross(a, b))
