@@ -161,3 +161,18 @@ def library_part(refs: Path, out: Path, ids) -> Path:
         (out / e["file"]).symlink_to((refs / e["file"]).resolve())
     (out / "refs.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
     return out
+
+
+class NudgedEmbedder:
+    """The offline text embedder with every vector moved by about 1e-7 (a deterministic
+    pattern, then renormalised): what another backend or device of one model gives."""
+
+    def __new__(cls, **kwargs):
+        from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
+
+        class _Nudged(SentenceEmbedder):
+            def _encode(self, texts):
+                vecs = np.asarray(super()._encode(texts), dtype=np.float64)
+                return vecs + 2e-7 * np.sin(np.arange(vecs.size).reshape(vecs.shape))
+
+        return _Nudged(**kwargs)

@@ -122,8 +122,10 @@ class RefineStage:
         assign.assign(run)
         repair.split_all(run)
         report = run.report
+        # the record lists decisions by similarity to 1e-4 (two embedders of one model differ in the 7th
+        # digit: the same decisions must be listed in the same order), then by pair
         report.decisions = [run.decisions[k] for k in sorted(run.decisions,
-                                                             key=lambda k: (-run.decisions[k].similarity, k))]
+                                                             key=lambda k: (-round(run.decisions[k].similarity, 4), k))]
         repair.ungroup(run, report.decisions)
         if self.absorb:
             report.absorbed += repair.absorb(run)
