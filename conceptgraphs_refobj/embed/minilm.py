@@ -7,10 +7,10 @@ Why not sentence-transformers: importing it (with transformers, torch and scikit
 milliseconds. This encoder needs numpy, scipy (erf) and the `tokenizers` package (the same
 WordPiece tokenizer file sentence-transformers reads).
 
-Each text is encoded alone (no padding), in float64, so an embedding is a pure function of its
-text: not of which other texts shared its batch, nor of a BLAS or torch thread setting. It
-agrees with sentence-transformers' float32 output to about 1e-6 (cosine 1 - 1e-12;
-`tests/test_embedder.py`)."""
+No padding and float64 throughout: a text attends to its own tokens only, so the other texts of
+its batch change its vector by float64 rounding at most (below the float32 the embedder
+returns), and the BLAS thread count not at all (tested). It agrees with sentence-transformers'
+float32 output to about 2e-7 per component (`tests/test_embedder.py`)."""
 
 from __future__ import annotations
 

@@ -71,10 +71,11 @@ class SentenceEmbedder(Embedder):
         return self._model
 
     def _encode(self, texts):
-        """numpy: float64, rounded to float32 by the caller. sentence_transformers: one thread, whatever the process's torch setting: the matrix products of a padded
-        batch round differently with 1 and 2 threads (1.5e-7 on a real map's class names), and
-        a host or a trainer in the same process may have changed the setting; the same texts
-        then give the same bits in every process."""
+        """numpy: float64 (the caller rounds to float32). sentence_transformers: one torch
+        thread, whatever the process's setting: the matrix products of a padded batch round
+        differently with 1 and 2 threads (1.5e-7 on a real map's class names), and a host or a
+        trainer in the same process may have changed the setting; the same texts then give the
+        same bits in every process."""
         model = self._load()
         if self.backend == "numpy":
             return model.encode(list(texts))
