@@ -163,16 +163,15 @@ def library_part(refs: Path, out: Path, ids) -> Path:
     return out
 
 
-class NudgedEmbedder:
+def nudged_embedder(**kwargs):
     """The offline text embedder with every vector moved by about 1e-7 (a deterministic
-    pattern, then renormalised): what another backend or device of one model gives."""
+    pattern, then renormalised): what another backend or device of one model gives. A Hydra
+    `_target_` (`embedder._target_=support.nudged_embedder`)."""
+    from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
 
-    def __new__(cls, **kwargs):
-        from conceptgraphs_refobj.embed.sentence import SentenceEmbedder
+    class Nudged(SentenceEmbedder):
+        def _encode(self, texts):
+            vecs = np.asarray(super()._encode(texts), dtype=np.float64)
+            return vecs + 2e-7 * np.sin(np.arange(vecs.size).reshape(vecs.shape))
 
-        class _Nudged(SentenceEmbedder):
-            def _encode(self, texts):
-                vecs = np.asarray(super()._encode(texts), dtype=np.float64)
-                return vecs + 2e-7 * np.sin(np.arange(vecs.size).reshape(vecs.shape))
-
-        return _Nudged(**kwargs)
+    return Nudged(**kwargs)

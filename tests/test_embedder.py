@@ -123,7 +123,7 @@ def test_the_record_does_not_depend_on_the_similaritys_last_digits(example_copy)
                 for key in ("placements", "rejected")}
 
     plain, _ = refine_job(example_copy, "plain.pkl.gz")
-    nudged, _ = refine_job(example_copy, "nudged.pkl.gz", ["embedder._target_=support.NudgedEmbedder"])
+    nudged, _ = refine_job(example_copy, "nudged.pkl.gz", ["embedder._target_=support.nudged_embedder"])
     sims = [(a["similarity"], b["similarity"]) for a, b in zip(plain["placements"], nudged["placements"])]
     assert any(a != b for a, b in sims), "the nudge must change the similarities, or the test proves nothing"
     assert max(abs(a - b) for a, b in sims) < 1e-5

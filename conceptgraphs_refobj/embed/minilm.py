@@ -67,7 +67,6 @@ class BertEncoder:
 
     def __init__(self, folder: str | Path):
         folder = Path(folder)
-        self.folder = folder
         config = self._json(folder / "config.json")
         if config.get("model_type") != "bert" or config.get("hidden_act") != "gelu" \
                 or config.get("position_embedding_type", "absolute") != "absolute":
@@ -80,7 +79,7 @@ class BertEncoder:
             if set(modes) != {"pooling_mode_mean_tokens"}:
                 raise ConfigError(f"{pooling}: only mean pooling is supported, got {sorted(modes)}")
         st_config = folder / "sentence_bert_config.json"
-        self.max_tokens = int(self._json(st_config).get("max_seq_length", 512)) if st_config.exists() else 512
+        max_tokens = int(self._json(st_config).get("max_seq_length", 512)) if st_config.exists() else 512
         self.heads = int(config["num_attention_heads"])
         self.layers = int(config["num_hidden_layers"])
         self.eps = float(config.get("layer_norm_eps", 1e-12))
@@ -111,7 +110,7 @@ class BertEncoder:
                 "down": (np.ascontiguousarray(w(p + "output.dense.weight").T), w(p + "output.dense.bias")),
                 "norm2": (w(p + "output.LayerNorm.weight"), w(p + "output.LayerNorm.bias")),
             })
-        self.max_tokens = min(self.max_tokens, len(self.position))
+        self.max_tokens = min(max_tokens, len(self.position))
         self._tokenizer = self._load_tokenizer(folder / "tokenizer.json")
 
     @staticmethod

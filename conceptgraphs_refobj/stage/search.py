@@ -116,7 +116,6 @@ class _Pool:
         if not keys:
             return {}
         then_full = then_full or set()
-        jobs = self.payload["jobs"]
         if self.workers > 1 and len(keys) > 1:
             done = self._parallel(keys, budget, then_full)
             if done is not None:
@@ -167,18 +166,28 @@ class _Pool:
 
 def _screened(w: dict, key: tuple[int, int], budget, full: bool) -> Outcome:
     """A pair's outcome with `budget` registrations, then (`full`) the whole schedule resumed
-    from it: the same outcome as the two computed apart."""
-    out = _pair_outcome(w, key, w["jobs"][key], budget)
-    return _pair_outcome(w, key, w["jobs"][key], None, out) if full and budget is not None else out
-
-
-def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Outcome | None = None) -> Outcome:
-    """One pair's outcome: its judge (the acceptance rules bound to the pair), then the strategy."""
+    from it: the same outcome as the two computed apart. One judge serves both (what it
+    builds per pair, such as a split segment's graph, is built once)."""
+    pair = w["jobs"][key]
     with digest_memo():
-        judge = w["verifier"].judge(w["scorer"], pair.ref.points, pair.obj.points, w["context"], pair.obj.index,
-                                    exempt=pair.same, supported=pair.ref.supported, up=pair.ref.up,
-                                    split=pair.oversize, strict=pair.strict, members=pair.members,
-                                    reserve=pair.prior == "reserve")
+        judge = _judge(w, pair)
+        out = _pair_outcome(w, key, pair, budget, judge=judge)
+        return _pair_outcome(w, key, pair, None, out, judge) if full and budget is not None else out
+
+
+def _judge(w: dict, pair: Pair):
+    """The pair's judge: the acceptance rules bound to the pair."""
+    return w["verifier"].judge(w["scorer"], pair.ref.points, pair.obj.points, w["context"], pair.obj.index,
+                               exempt=pair.same, supported=pair.ref.supported, up=pair.ref.up,
+                               split=pair.oversize, strict=pair.strict, members=pair.members,
+                               reserve=pair.prior == "reserve")
+
+
+def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Outcome | None = None,
+                  judge=None) -> Outcome:
+    """One pair's outcome: its judge (`judge`, or one built here), then the strategy."""
+    with digest_memo():
+        judge = judge if judge is not None else _judge(w, pair)
         return w["strategy"].run(w["registrars"], pair.ref.points, pair.obj.points, judge, w["seed"], key,
                                  budget=budget, resume=resume)
 
