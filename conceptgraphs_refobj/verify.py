@@ -40,7 +40,12 @@ that every citation names a rule of this list). A hypothesis is *plausible* when
    least `split_min_claim` of the segment, and at most `split_attached_max` of the rest may be
    connected to that part while on neither the floor nor another map object (fewer than
    `split_min_rest` such points are noise at the edge of the model's box, as a rest that small
-   is no new object).
+   is no new object), unless that rest touches the claimed part along a narrow contact (at most
+   `split_contact_max` of the claimed points lie within the connection radius of it): a
+   neighbour fused into the segment (two chairs side by side) meets the object at a contact, a
+   pose shifted along the object or a small model on a part of a larger one leaves the object's
+   own other part attached along a whole cross-section. A separable rest becomes its own object
+   (`stage/repair.py`).
 
 It is *accepted* when, in addition (stage level, `RefineStage`):
 
@@ -175,6 +180,7 @@ class Evidence:
     attached: float | None = None      # ... share of the rest that continues the claimed part
     extent: float | None = None        # strict pairs: observed span / placed model's width (`width_share`)
     base_gap: float | None = None      # unsupported upright models: base height above the observation's base (m)
+    contact: float | None = None       # split: share of the claimed points touching the attached rest
 
     def record(self) -> dict:
         out = {"quality": round(self.score.quality, 4), "coverage": round(self.score.coverage, 4),
@@ -183,7 +189,7 @@ class Evidence:
         for k in ("support", "below_floor", "free_space", "tilt"):
             v = getattr(self, k)
             out[k] = None if v is None else round(float(v), 4)
-        for k in ("claimed", "attached", "extent", "base_gap"):
+        for k in ("claimed", "attached", "contact", "extent", "base_gap"):
             v = getattr(self, k)
             if v is not None:
                 out[k] = round(float(v), 4)
@@ -211,6 +217,7 @@ class Verifier:
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
                  exact_ratio: float = 3.0, exact_floor: float = 0.1,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1, split_min_rest: int = 30,
+                 split_contact_max: float = 0.03,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
                  copy_ratio: float = 1.2, reserve_min_coverage: float = 0.4, copy_min_quality: float = 0.7,
                  copy_coverage: float = 0.5,
@@ -221,7 +228,8 @@ class Verifier:
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
                         ("split_min_claim", split_min_claim),
-                        ("split_attached_max", split_attached_max), ("strict_min_coverage", strict_min_coverage),
+                        ("split_attached_max", split_attached_max), ("split_contact_max", split_contact_max),
+                        ("strict_min_coverage", strict_min_coverage),
                         ("strict_min_extent", strict_min_extent), ("copy_min_quality", copy_min_quality),
                         ("copy_coverage", copy_coverage)):
             if not 0.0 <= float(v) <= 1.0:
@@ -243,6 +251,7 @@ class Verifier:
         self.exact_floor = float(exact_floor)
         self.split_min_claim = float(split_min_claim)
         self.split_attached_max = float(split_attached_max)
+        self.split_contact_max = float(split_contact_max)
         if split_min_rest < 0:
             raise ValueError(f"verify.split_min_rest must be >= 0, got {split_min_rest}")
         self.split_min_rest = int(split_min_rest)
@@ -279,6 +288,12 @@ class Verifier:
     def fitness_threshold(self) -> float | None:
         """The paper's fitness bar (None under our rules): the policy's."""
         return self.policy.fitness_threshold
+
+    def continues(self, ev: "Evidence") -> bool:
+        """Rule 8's separability: the rest of an oversize segment continues the claimed part
+        (attached to it, along a wide contact), so the pose is not on a separable part."""
+        return (ev.attached is not None and ev.attached > self.split_attached_max
+                and (ev.contact is None or ev.contact > self.split_contact_max))
 
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
@@ -377,25 +392,33 @@ class PairJudge:
         lo, hi = self._box
         return np.all((local >= lo) & (local <= hi), axis=1)
 
-    def attached_share(self, claimed: np.ndarray) -> float:
-        """Share of the unclaimed points that *continue* the claimed part: connected to it (a
-        radius graph at a few point spacings) and neither on the floor nor on another map
-        object. A correct pose leaves a rest that is something else (floor, a neighbour, a
-        separate cluster: ~0); a pose shifted off the object leaves the object's own other half
-        attached to it."""
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
+    def attached_share(self, claimed: np.ndarray) -> tuple[float, float]:
+        """(share of the unclaimed points that are *attached* to the claimed part: connected to
+        it by a radius graph at a few point spacings, and neither on the floor nor on another
+        map object; share of the claimed points that touch them: the *contact*). A correct pose
+        leaves a rest that is something else (floor, a neighbour, a separate cluster: ~0); a
+        pose shifted off the object, or a small model on a part of a larger one, leaves the
+        object's own other part attached along a whole cross-section of it (a wide contact); a
+        neighbour fused into the segment touches the claimed part along a narrow contact only
+        (two chairs side by side, a chair against a table)."""
         rest = ~claimed
         if not rest.any():
-            return 0.0
+            return 0.0, 0.0
         other, comp = self._rest_graph()
         touching = np.zeros(comp.max() + 1, bool)
         touching[np.unique(comp[claimed & ~other])] = True
         attached = rest & ~other & touching[comp]
         if attached.sum() < self.v.split_min_rest:
-            return 0.0              # a few points at the edge of the model's box: noise, not a part
-        return float(attached.sum() / rest.sum())
+            return 0.0, 0.0         # a few points at the edge of the model's box: noise, not a part
+        inside = claimed & ~other
+        d, _ = cKDTree(self.observed[attached]).query(self.observed[inside], k=1,
+                                                       distance_upper_bound=self._graph_radius())
+        contact = float(np.isfinite(d).sum() / max(int(inside.sum()), 1))
+        return float(attached.sum() / rest.sum()), contact
+
+    def _graph_radius(self) -> float:
+        voxel = self.context.voxel if self.context is not None else 0.0
+        return max(2.5 * voxel, 1.5 * self.tol.fit)
 
     def _rest_graph(self) -> tuple[np.ndarray, np.ndarray]:
         """(points on the floor or on another object, connected components of the others):
@@ -409,7 +432,7 @@ class PairJudge:
             other = np.zeros(len(pts), bool)
             if self.context is not None:
                 other = self.context.elsewhere(pts, self.own_index, max(2.0 * voxel, self.tol.fit))
-            r = max(2.5 * voxel, 1.5 * self.tol.fit)
+            r = self._graph_radius()
             pairs = cKDTree(pts).query_pairs(r, output_type="ndarray")
             if len(pairs):
                 pairs = pairs[~other[pairs[:, 0]] & ~other[pairs[:, 1]]]
@@ -419,17 +442,17 @@ class PairJudge:
         return self._graph
 
     def evidence(self, T: np.ndarray, score: Score | None = None) -> Evidence:
-        claimed_share = attached = None
+        claimed_share = attached = touch = None
         if self.split:
             mask = self.claimed_mask(T)
             claimed_share = float(mask.mean())
             sub = self.observed[mask] if mask.sum() >= 10 else self.observed
             score = score or self.scorer.score(self.reference, sub, T, threshold=self.tol)
-            attached = self.attached_share(mask)
+            attached, touch = self.attached_share(mask)
         score = score or self.scorer.score(self.reference, self.observed, T, threshold=self.tol)
         ctx = self.context
         if ctx is None:
-            return Evidence(score, claimed=claimed_share, attached=attached)
+            return Evidence(score, claimed=claimed_share, attached=attached, contact=touch)
         placed = self.placed(T)
         contact = self.contact()
         band = max(2.0 * ctx.voxel, 0.02)
@@ -445,7 +468,7 @@ class PairJudge:
         if support is not None and support < self.v.min_support and tilt is not None:
             base_gap = base_height_gap(placed, self.observed, ctx.up, band)
         return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent,
-                        base_gap)
+                        base_gap, touch)
 
     def contact(self) -> float:
         """How close (m) a model's base must come to a surface to rest on it (maps with a context)."""
@@ -487,9 +510,10 @@ class PairJudge:
         if ev.claimed is not None and ev.claimed < v.split_min_claim:
             return Verdict(ev, False, f"explains only {ev.claimed:.0%} of a segment larger than the model "
                                       f"(< {v.split_min_claim:.0%})")
-        if ev.attached is not None and ev.attached > v.split_attached_max:
+        if v.continues(ev):
             return Verdict(ev, False, f"{ev.attached:.0%} of the segment outside the model continues it "
-                                      f"(> {v.split_attached_max:.0%}): not a separable part")
+                                      f"(> {v.split_attached_max:.0%}) along {ev.contact:.0%} of the claimed part "
+                                      f"(> {v.split_contact_max:.0%}): not a separable part")
         if v.support and ev.support is not None and ev.support < v.min_support and (self.reserve or not (
                 ev.base_gap is not None and ev.base_gap <= self.contact())):
             return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "

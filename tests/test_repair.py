@@ -246,11 +246,81 @@ def test_a_pose_shifted_off_the_object_leaves_its_other_half_attached():
     assert wrong.evidence.attached > 0.1 or wrong.evidence.score.quality < 0.5
 
 
+def _fused_chairs(overlap=0.02, yaw=0.5):
+    """A chair and a second one turned by `yaw` beside it, the two touching (`overlap` metres
+    into each other along x) and fused into one segment, as a detector's mask fuses two chairs
+    side by side."""
+    t, _, _ = split_chair(1)
+    c = t.T_map_ref[:3, 3]
+    ca, sa = np.cos(yaw), np.sin(yaw)
+    other = (t.observed - c) @ np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]]).T + c
+    other[:, 0] += t.observed[:, 0].max() - other[:, 0].min() - overlap
+    return t, other
+
+
+def test_a_neighbour_fused_into_the_segment_touches_it_at_a_contact_and_is_separable():
+    """Rule 8's contact: the other chair is attached to the claimed chair (connected, on
+    neither the floor nor another object) but meets it along a narrow contact (a few per cent of
+    the claimed points), so the true pose passes; the pose shifted half a chair along the first
+    one leaves that chair's own other half attached along its whole cross-section and is
+    refused. With `split_contact_max=0` (attachment alone decides) the true pose is refused."""
+    from conceptgraphs_refobj.context import SceneContext
+    from conceptgraphs_refobj.domain import SceneObject
+    from conceptgraphs_refobj.registration.base import Scorer
+    from conceptgraphs_refobj.verify import Verifier
+
+    t, other = _fused_chairs()
+    segment = np.concatenate([t.observed, other])
+    objs = [SceneObject(0, "c", "chair", [], segment, None, None),
+            SceneObject(1, "f", "floor", [], floor_grid(np.random.default_rng(0)), None, None, is_background=True)]
+    ctx = SceneContext(objs, 0.01)
+    judge = Verifier().judge(Scorer(), t.reference, segment, ctx, 0, split=True)
+    right = judge(t.T_map_ref)
+    assert right.passed, right.reason
+    assert right.evidence.attached > 0.9 and 0 < right.evidence.contact < 0.03
+    shifted = t.T_map_ref.copy()
+    shifted[:3, 3] += t.T_map_ref[:3, 0] * 0.25
+    wrong = judge(shifted)
+    assert not wrong.passed and "not a separable part" in wrong.reason, wrong.reason
+    assert wrong.evidence.contact > 2 * right.evidence.contact
+    old = Verifier(split_contact_max=0.0).judge(Scorer(), t.reference, segment, ctx, 0, split=True)(t.T_map_ref)
+    assert not old.passed and "not a separable part" in old.reason
+
+
+def test_two_fused_chairs_the_reference_takes_one_and_the_other_becomes_its_own_object(tmp_path):
+    """End to end: the fused segment gets the chair in its true pose, and the other chair,
+    split off, is a new object of the refined map."""
+    t, other = _fused_chairs()
+    write_chair_refs(tmp_path, t.reference)
+    rng = np.random.default_rng(4)
+    objs = [make_object(np.concatenate([t.observed, other]), "chair", rng),
+            make_object(floor_grid(rng), "floor", rng, is_background=True)]
+    data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair"], "class_colors": {},
+            "edges": None}
+    rec, out = _run(tmp_path, data)
+    [p] = rec["placements"]
+    from conceptgraphs_refobj.geometry import rotation_angle_deg
+
+    T = np.asarray(p["T_map_ref"])
+    assert rotation_angle_deg(T[:3, :3], t.T_map_ref[:3, :3]) < 3.0
+    assert np.linalg.norm(T[:3, 3] - t.T_map_ref[:3, 3]) < 0.03
+    [s] = rec["splits"]
+    assert s["new_index"] == 2 and len(out.objects) == 3
+    new = out.objects[2]["pcd_np"]
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(other).query(new)
+    assert np.all(d < 1e-9)                                   # the new object is made of the other chair ...
+    assert len(new) > 0.8 * len(other)                        # ... and holds most of it
+
+
 def test_a_few_points_past_the_models_box_are_noise_not_a_part():
     """The separability rule counts attached points only when there are at least
     `verify.split_min_rest` of them: a strand of a few points past the model's box (a strap
     hanging off a chair's back) is noise at the box's edge, and the right pose passes; a long
-    strand is a part the model does not explain, and the pose is refused."""
+    strand is a part the model does not explain: judged by attachment alone
+    (`split_contact_max=0`) the pose is refused; by default the strand meets the chair at a
+    narrow contact (its own width), so it is a separable thing of its own and the pose passes."""
     from conceptgraphs_refobj.context import SceneContext
     from conceptgraphs_refobj.domain import SceneObject
     from conceptgraphs_refobj.registration.base import Scorer
@@ -271,16 +341,18 @@ def test_a_few_points_past_the_models_box_are_noise_not_a_part():
         return np.c_[gx.ravel(), np.full(gx.size, top[1]), gz.ravel()]
 
     verdicts = {}
-    for length, min_rest in ((0.03, 30), (0.2, 30), (0.03, 0)):
+    for length, min_rest, contact in ((0.03, 30, 0.0), (0.2, 30, 0.0), (0.03, 0, 0.0), (0.2, 30, 0.03)):
         extra = strand(length)
         segment = np.concatenate([t.observed, extra])
         objs = [SceneObject(0, "c", "chair", [], segment, None, None),
                 SceneObject(1, "f", "floor", [], floor_grid(rng), None, None, is_background=True)]
-        judge = Verifier(split_min_rest=min_rest).judge(Scorer(), t.reference, segment, SceneContext(objs, 0.01), 0,
-                                                        split=True)
+        judge = Verifier(split_min_rest=min_rest, split_contact_max=contact).judge(
+            Scorer(), t.reference, segment, SceneContext(objs, 0.01), 0, split=True)
         outside = int((~judge.claimed_mask(t.T_map_ref)).sum())
-        verdicts[length, min_rest] = (outside, judge(t.T_map_ref))
-    few, many, counted = verdicts[0.03, 30], verdicts[0.2, 30], verdicts[0.03, 0]
+        verdicts[length, min_rest, contact] = (outside, judge(t.T_map_ref))
+    few, many, counted = verdicts[0.03, 30, 0.0], verdicts[0.2, 30, 0.0], verdicts[0.03, 0, 0.0]
     assert 0 < few[0] < 30 and few[1].passed and few[1].evidence.attached == 0.0, (few[0], few[1].reason)
     assert many[0] >= 30 and not many[1].passed and "separable" in many[1].reason, (many[0], many[1].reason)
     assert not counted[1].passed and "separable" in counted[1].reason      # every point counted: refused
+    _, apart = verdicts[0.2, 30, 0.03]
+    assert apart.passed and apart.evidence.attached > 0.9 and apart.evidence.contact < 0.03, apart.reason

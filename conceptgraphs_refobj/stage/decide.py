@@ -90,7 +90,7 @@ def _credible(run: Run, key) -> bool:
     if out.accepted:
         return True
     v, ev = run.verifier, best.evidence
-    return (ev.attached is not None and ev.attached > v.split_attached_max
+    return (v.continues(ev)
             and best.score.quality >= v.min_quality and best.score.coverage >= v.strict_min_coverage
             and (ev.tilt is None or ev.tilt <= v.max_tilt) and ev.collision <= v.collision_max)
 
