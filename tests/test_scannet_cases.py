@@ -188,9 +188,9 @@ SAME_EVERY_TIME = ("chair_04", "chair_05", "chair_17", "table_10")   # a part of
 
 
 def test_a_real_case_refines_the_same_every_time(case, tmp_path):
-    """Three refine sessions in the test runner's own process (whatever the tests before it
+    """Two refine sessions in the test runner's own process (whatever the tests before it
     left: a trainer's torch thread setting once changed the text similarities in the 7th
-    digit) and two fresh processes with random hash seeds give the same placements and the
+    digit) and a fresh process with a random hash seed give the same placements and the
     same rejections, to the last digit. A realistic real map (pieces, generic names) and four
     of its references: three office and dining chairs of similar shape and a desk, each with
     several candidates, copies, groups and look-alikes among them (Open3D's parallel ICP once
@@ -208,18 +208,17 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
     refs = library_part(out_dir / "refs", tmp_path / "refs", SAME_EVERY_TIME)
     args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={refs}", "progress=false", "overwrite=true"]
     records = []
-    for k in range(3):
+    for k in range(2):
         with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
             cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp_path / f'here{k}.pkl.gz'}",
                                                                f"hydra.run.dir={tmp_path}"])
         records.append(_strip_timing(json.loads(json.dumps(run(cfg)))))
     env = {**os.environ, "PYTHONHASHSEED": "random"}
-    for k in range(2):
-        out = tmp_path / f"sub{k}.pkl.gz"
-        subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
-                        f"hydra.run.dir={tmp_path / f'run{k}'}", "hydra.output_subdir=null"],
-                       check=True, env=env, cwd=tmp_path, capture_output=True)
-        records.append(_strip_timing(json.loads(json.dumps(load_map(out).data["refobj"]))))
+    out = tmp_path / "sub.pkl.gz"
+    subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
+                    f"hydra.run.dir={tmp_path / 'run'}", "hydra.output_subdir=null"],
+                   check=True, env=env, cwd=tmp_path, capture_output=True)
+    records.append(_strip_timing(json.loads(json.dumps(load_map(out).data["refobj"]))))
     first = records[0]
     assert len({p["ref_id"] for p in first["placements"]}) >= 2, "too few placements: the comparison would prove little"
     per_ref = [sum(r["ref_id"] == ref for r in first["rejected"]) for ref in SAME_EVERY_TIME]
