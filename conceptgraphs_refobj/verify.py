@@ -54,7 +54,10 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    itself is the same shape) leaves clearly more unexplained:
    ``1 - Q_rival >= ambiguity_ratio * (1 - Q) + ambiguity_margin``; so does one just under
    `min_quality` (within 2x `ambiguity_margin` of Q) that passes every other rule (near the
-   bar, 0.51 against 0.49 says nothing),
+   bar, 0.51 against 0.49 says nothing); on an oversize segment (rule 8) each quality is
+   measured on the part its pose claims, so a rival that claims less of the segment than the
+   best pose counts as explaining ``Q_rival x claimed_rival / claimed_best`` (what it leaves
+   unclaimed, the best pose explains),
 10. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
    where Q_best is the reference's best plausible quality in the map. An exact reference that
    explains its own instance at noise level does not also sit on a look-alike that leaves a
@@ -315,10 +318,14 @@ class Verifier:
         """Rule 9: the rival leaves less than `ambiguity_ratio` times the best's unexplained
         share (plus `ambiguity_margin`) unexplained. An exact model that explains 99 % of a view
         is clearly better than a flip that explains 94 %; a look-alike at 70 % is not clearly
-        better than a flip at 66 %."""
+        better than a flip at 66 %. On an oversize segment, a rival that claims less than the
+        best pose is charged for the part it leaves unclaimed."""
         if rival is None:
             return False
         u_best, u_rival = 1.0 - best.score.quality, 1.0 - rival.score.quality
+        if best.claimed is not None and rival.claimed is not None and rival.claimed < best.claimed:
+            # an oversize segment: the rival leaves unclaimed a part the best pose explains
+            u_rival = 1.0 - rival.score.quality * rival.claimed / best.claimed
         return u_rival < self.ambiguity_ratio * u_best + self.ambiguity_margin
 
     def poor_copy(self, quality: float, placed_quality: float) -> bool:

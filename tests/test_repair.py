@@ -287,6 +287,26 @@ def test_a_neighbour_fused_into_the_segment_touches_it_at_a_contact_and_is_separ
     assert not old.passed and "not a separable part" in old.reason
 
 
+def test_on_an_oversize_segment_a_rival_that_claims_less_leaves_the_rest_unexplained():
+    """Rule 9 on a split segment: each pose's quality is measured on the part it claims, so a
+    rival slid along a desk that claims 70 % of the segment, where the best pose claims 90 %,
+    explains what it claims nearly as well (0.68 against 0.78) but leaves the part the best pose
+    explains unclaimed: it counts as explaining 0.68 x 0.7 / 0.9 of it, clearly worse, and the
+    pose is not ambiguous. Without the split (nothing claimed), or when the rival claims as much,
+    the qualities alone decide, as before."""
+    from conceptgraphs_refobj.registration.base import Score
+    from conceptgraphs_refobj.verify import Evidence, Verifier
+
+    def ev(q, claimed=None):
+        return Evidence(Score(0.5, 0.01, 0.5, 0.02, q, 0.01), claimed=claimed)
+
+    v = Verifier()
+    assert not v.ambiguous(ev(0.78, 0.9), ev(0.68, 0.7))
+    assert v.ambiguous(ev(0.78), ev(0.68))
+    assert v.ambiguous(ev(0.78, 0.9), ev(0.68, 0.9))
+    assert v.ambiguous(ev(0.78, 0.7), ev(0.68, 0.9))          # a rival that claims more: qualities decide
+
+
 def test_two_fused_chairs_the_reference_takes_one_and_the_other_becomes_its_own_object(tmp_path):
     """End to end: the fused segment gets the chair in its true pose, and the other chair,
     split off, is a new object of the refined map."""
