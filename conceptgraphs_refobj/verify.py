@@ -21,7 +21,7 @@ that every citation names a rule of this list). A hypothesis is *plausible* when
    band of the model rests on a horizontal surface of another object or on the fitted floor
    plane: furniture turned on its side or upside down floats above the floor or sinks into it;
    an upright model (declared `up`, within `max_tilt`) whose base lies where the base of its
-   observation lies (`base_height_gap` within the contact tolerance) is supported as well as
+   observation lies (`base_height_gap` within `PairJudge.support_distance`) is supported as well as
    what was seen: real scans miss thin legs, in a reference and in a map alike; not so a
    *reserve* pair (the words name another kind of object): its model must rest on a surface
    (a cabinet model on a television on the wall floats, however well it fits),
@@ -180,7 +180,7 @@ class Evidence:
     free_space: float | None = None
     tilt: float | None = None          # degrees between the model's declared up and the map's
     claimed: float | None = None       # split (oversize segment): share of its points in the model's box
-    attached: float | None = None      # ... share of the rest that continues the claimed part
+    attached: float | None = None      # ... share of the rest attached to the claimed part
     extent: float | None = None        # strict pairs: observed span / placed model's width (`width_share`)
     base_gap: float | None = None      # unsupported upright models: base height above the observation's base (m)
     contact: float | None = None       # split: share of the claimed points touching the attached rest
@@ -449,21 +449,21 @@ class PairJudge:
         return self._graph
 
     def evidence(self, T: np.ndarray, score: Score | None = None) -> Evidence:
-        claimed_share = attached = touch = None
+        claimed_share = attached = contact = None
         if self.split:
             mask = self.claimed_mask(T)
             claimed_share = float(mask.mean())
             sub = self.observed[mask] if mask.sum() >= 10 else self.observed
             score = score or self.scorer.score(self.reference, sub, T, threshold=self.tol)
-            attached, touch = self.attached_share(mask)
+            attached, contact = self.attached_share(mask)
         score = score or self.scorer.score(self.reference, self.observed, T, threshold=self.tol)
         ctx = self.context
         if ctx is None:
-            return Evidence(score, claimed=claimed_share, attached=attached, contact=touch)
+            return Evidence(score, claimed=claimed_share, attached=attached, contact=contact)
         placed = self.placed(T)
-        contact = self.contact()
+        reach = self.support_distance()
         band = max(2.0 * ctx.voxel, 0.02)
-        support = ctx.support(placed, self.own, contact, band) if self.supported else None
+        support = ctx.support(placed, self.own, reach, band) if self.supported else None
         below = ctx.below_floor(placed, self.tol.loose)
         coll, who = ctx.collisions(placed, self.exempt, self.tol.fit)
         tilt = None
@@ -475,9 +475,9 @@ class PairJudge:
         if support is not None and support < self.v.min_support and tilt is not None:
             base_gap = base_height_gap(placed, self.observed, ctx.up, band)
         return Evidence(score, support, below, coll, tuple(who), None, tilt, claimed_share, attached, extent,
-                        base_gap, touch)
+                        base_gap, contact)
 
-    def contact(self) -> float:
+    def support_distance(self) -> float:
         """How close (m) a model's base must come to a surface to rest on it (maps with a context)."""
         return max(self.tol.loose, 3.0 * self.context.voxel)
 
@@ -522,7 +522,7 @@ class PairJudge:
                                       f"(> {v.split_attached_max:.0%}) along {ev.contact:.0%} of the claimed part "
                                       f"(> {v.split_contact_max:.0%}): not a separable part")
         if v.support and ev.support is not None and ev.support < v.min_support and (self.reserve or not (
-                ev.base_gap is not None and ev.base_gap <= self.contact())):
+                ev.base_gap is not None and ev.base_gap <= self.support_distance())):
             return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "
                                       f"(< {v.min_support:.0%}; turned over, or floating)")
         if ev.tilt is not None and ev.tilt > v.max_tilt:
