@@ -171,8 +171,8 @@ def _screened(w: dict, key: tuple[int, int], budget, full: bool) -> Outcome:
     pair = w["jobs"][key]
     with digest_memo():
         judge = _judge(w, pair)
-        out = _pair_outcome(w, key, pair, budget, judge=judge)
-        return _pair_outcome(w, key, pair, None, out, judge) if full and budget is not None else out
+        out = _pair_outcome(w, key, pair, judge, budget)
+        return _pair_outcome(w, key, pair, judge, None, out) if full and budget is not None else out
 
 
 def _judge(w: dict, pair: Pair):
@@ -183,13 +183,10 @@ def _judge(w: dict, pair: Pair):
                                reserve=pair.prior == "reserve")
 
 
-def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, budget, resume: Outcome | None = None,
-                  judge=None) -> Outcome:
-    """One pair's outcome: its judge (`judge`, or one built here), then the strategy."""
-    with digest_memo():
-        judge = judge if judge is not None else _judge(w, pair)
-        return w["strategy"].run(w["registrars"], pair.ref.points, pair.obj.points, judge, w["seed"], key,
-                                 budget=budget, resume=resume)
+def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, judge, budget, resume: Outcome | None = None) -> Outcome:
+    """One pair's outcome: the strategy under the pair's judge (`_screened` holds the digest memo)."""
+    return w["strategy"].run(w["registrars"], pair.ref.points, pair.obj.points, judge, w["seed"], key,
+                             budget=budget, resume=resume)
 
 
 # -- worker processes (module level: the spawn context pickles them by qualified name) ----------
