@@ -1,7 +1,7 @@
 """The stage on real ScanNet scans: maps from one scan, references cut from another scan of the room.
 
     python bench/scannet_scenes.py [--cases 0001-real,0005-clean | all] [--quick] [--seeds 0,1]
-                                   [--rot-tol 10] [--trans-tol 0.10] [--no-anchor] [overrides ...]
+                                   [--rot-tol 10] [--trans-tol 0.10] [--no-anchor] [--views] [overrides ...]
 
 Each case (`synth.scannet.CASES`: 9 cases, 7 rooms; `--quick`: 3 of them) is built once by
 `synth.scannet.build_case` and cached in `bench/.cache/scannet/<case>-s<seed>/`:
@@ -14,7 +14,16 @@ Each case (`synth.scannet.CASES`: 9 cases, 7 rooms; `--quick`: 3 of them) is bui
 * the references: the furniture instances of *another* scan of the room (true poses by ICP,
   kept only when tight both ways; furniture that moved is re-found by its own ICP or dropped),
   or of the same scan for rooms scanned once; each in a frame of its own (random yaw and
-  offset, `up: [0, 0, 1]`), labelled as a person types it ("settee", "loo", "bedside table").
+  offset, `up: [0, 0, 1]`), labelled as a person types it ("settee", "loo", "bedside table");
+* the views: the sweep's frames (five depth images from each of its camera positions, drawn from
+  the scan's points), which a ConceptGraphs run always has beside its map.
+
+With `--views` the refine job gets them too (`dataset=<case>/views`: every pose is checked
+against the space the cameras saw empty); without (the default, as every result in
+docs/RESULTS.md before 2026-12-21 was measured) it gets the map alone. The views are drawn from a
+reconstruction, not taken by a camera: where the map's scan holds no surface (a thin part the
+reconstruction lost, or one that moved between the scans: the top of a chair's back), they see
+the wall behind it (docs/RESULTS.md).
 
 Runs the refine job with the default config (composed by Hydra like the command line; extra
 arguments are overrides, e.g. `registrar=predator`), then checks every placement against
@@ -255,6 +264,8 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=CACHE / "results.json")
     ap.add_argument("--anchor", action=argparse.BooleanOptionalAction, default=True,
                     help="also run the plain FPFH pipeline (bench/naive_fpfh.py) on every case")
+    ap.add_argument("--views", action=argparse.BooleanOptionalAction, default=False,
+                    help="hand the refine job the sweep's frames (dataset=<case>/views)")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     if not (args.data / "nyu40.json").exists():
@@ -279,13 +290,14 @@ def main() -> int:
             build_s = time.perf_counter() - t0
             refined = folder / "refined.pkl.gz"
             with open(folder / "refine.log", "w") as log, contextlib.redirect_stdout(log):
-                rec, seconds = run_case(folder, [f"seed={seed}", *args.overrides], refined)
+                views = [f"dataset={folder / 'views'}"] if args.views else []
+                rec, seconds = run_case(folder, [f"seed={seed}", *views, *args.overrides], refined)
             res = score(folder, info, rec, args.rot_tol, args.trans_tol)
             before = metrics(folder / "map.pkl.gz", folder / "gt.npz", Path(tmp))
             after = metrics(refined, folder / "gt.npz", Path(tmp))
             print_case(name, info, res, before, after, seconds, build_s)
             n_attempts = sum(int(p.get("attempts", 0)) for p in rec.get("placements", []) + rec.get("rejected", []))
-            results.append({"case": name, "seed": seed, "key": info["key"], "edits": info["edits"],
+            results.append({"case": name, "seed": seed, "key": info["key"], "edits": info["edits"], "views": args.views,
                             **{k: v for k, v in res.items()}, "before": before, "after": after,
                             "seconds": seconds, "build_seconds": build_s, "attempts": n_attempts})
             if args.anchor:
@@ -298,8 +310,9 @@ def main() -> int:
                 print_anchor(anchor, anchor_s)
                 results[-1]["anchor"] = {**anchor, "seconds": anchor_s,
                                          "attempts": sum(p["attempts"] for p in anchor_rec["placements"])}
+    condition = "with the sweep's views" if args.views else "the map alone, no views"
     print(f"\nsummary (right: placed within {args.rot_tol:g} deg / {args.trans_tol * 100:g} cm on a piece of its "
-          f"instance or of an identical copy; wrong: placements)")
+          f"instance or of an identical copy; wrong: placements; {condition})")
     print(f"{'case':11s} {'seed':>4s} {'seg':9s} {'refs':>4s} {'right':>5s} {'wrong':>5s} {'(same cls)':>10s} "
           f"{'missed':>6s} {'gIoU':>13s} {'gIoU folded':>13s} {'mIoU':>13s} {'gIoU@5cm':>13s} {'folded@5cm':>13s} "
           f"{'s':>5s} {'attempts':>8s}")

@@ -257,3 +257,26 @@ def test_text_embeddings_do_not_depend_on_the_thread_setting(case):
     finally:
         torch.set_num_threads(previous)
     assert np.array_equal(outs[0], outs[1])
+
+
+def test_the_views_never_see_through_what_the_sweep_saw(case):
+    """`views/` is a posed RGB-D sequence the refine command reads (`dataset=`): five frames per
+    camera position of the sweep. Read the way the command reads it (4x pooled), no camera
+    looks through the map's own points (a pose on them is never refuted by free space), but it
+    does look through the space between a camera and the surfaces it saw."""
+    from conceptgraphs_refobj.context import Views
+    from conceptgraphs_refobj.io.mapfile import load_map
+    from conceptgraphs_refobj.io.replica import load_replica_sequence
+
+    out, info = case
+    views = Views.from_sequence(load_replica_sequence(out / "views"))
+    assert len(views) == 5 * len(info["cameras"])
+    objs = [o for o in load_map(out / "map.pkl.gz").objects if not o["is_background"]]
+    points = np.concatenate([o["pcd_np"] for o in objs])
+    through, counted = views.seen_through(points, 0.05)
+    assert counted > 0.5 * len(points) and through < 0.02, (through, counted, len(points))
+    cams = np.asarray(info["cameras"])
+    near = cams[np.argmin(np.linalg.norm(points[:, None] - cams[None], axis=2), axis=1)]
+    halfway = near + 0.5 * (points - near)          # in front of what the nearest camera saw
+    through, counted = views.seen_through(halfway, 0.05)
+    assert counted > 0.3 * len(points) and through > 0.5, (through, counted)

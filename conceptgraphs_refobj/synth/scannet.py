@@ -21,6 +21,12 @@ Writes `out/` in the layout of the synthetic maps (`synth.direct`):
   other instance of its class the reference fits as tightly (identical chairs);
 * `gt.npz`      the map scan's full instances (map frame), NYU40 labels;
   (the map frame is the scan's, levelled when its floor is more than 2 degrees off z);
+* `views/`      the sweep's frames as a Replica-layout sequence (`io.replica`: `traj.txt`,
+  `results/depth*.png`, `cam_params.json`; grey colour images): five depth images from each
+  camera position of the sweep (four horizontal, one down; 90 degree field of view, 256 x 256),
+  the scan's points drawn as squares of its point spacing, the nearest kept per pixel. What a
+  ConceptGraphs run has beside its map (its RGB-D frames): `refine ... dataset=<case>/views`
+  checks every pose against the space these cameras saw empty;
 * `case.json`   what was built (counts, fits, the segmentation's edits), returned by `build_case`.
 
 True poses: the reference scan is aligned to the map scan (point-to-plane ICP of the whole
@@ -51,6 +57,8 @@ from .direct import DirectMap, write_truth
 
 VERSION = 3
 VOXEL = 0.02                    # the map's downsample_voxel_size (the scans: 1.6-1.9 cm spacing)
+VIEW_SIZE = 256                 # the views' pixels (square, 90 deg); the refine command pools them 4x to 64 x 64
+SPLAT = 0.025                   # a scan point drawn as a square this wide (m; the scans' point spacing)
 
 #: NYU40 classes a user would hand over as a reference (furniture, appliances)
 REFERENCE_CLASSES = ("bed", "chair", "sofa", "table", "bookshelf", "desk", "dresser", "night stand", "toilet",
@@ -518,6 +526,8 @@ def build_case(scan_map: str | Path, scan_ref: str | Path | None, out: str | Pat
     if cache and done.exists():
         info = json.loads(done.read_text())
         if info.get("key") == key:
+            if not (out / "views" / "traj.txt").exists():      # a case built before the views were written
+                write_views(load_scan(scan_map), np.asarray(info["cameras"], np.float64), out / "views")
             return info
     if segmentation not in ("clean", "realistic"):
         raise ValueError(f"segmentation must be 'clean' or 'realistic', got {segmentation!r}")
@@ -650,6 +660,7 @@ def build_case(scan_map: str | Path, scan_ref: str | Path | None, out: str | Pat
             "class_colors": {str(k): rng.uniform(0, 1, 3).tolist() for k in range(len(dm.class_names))},
             "edges": None}
     save_map(MapFile(data, "ali-dev"), out / "map.pkl.gz")
+    write_views(mscan, np.round(cams, 4), out / "views")
     gt_mask = mscan.instance > 0
     with atomic_write(out / "gt.npz", "wb") as fh:
         np.savez_compressed(fh, points=mscan.points[gt_mask], instance=mscan.instance[gt_mask],
@@ -664,6 +675,82 @@ def build_case(scan_map: str | Path, scan_ref: str | Path | None, out: str | Pat
     with atomic_write(done, "w") as fh:
         json.dump(info, fh, indent=1)
     return info
+
+
+# -- the sweep's frames ------------------------------------------------------------------------
+def view_rotations() -> list[np.ndarray]:
+    """Camera-to-world rotations (OpenCV axes: x right, y down, z forward) of one camera
+    position's five views: looking along +x, +y, -x, -y (horizontal, image down = -z) and down."""
+    out = []
+    for k in range(4):
+        forward = np.array([np.cos(k * np.pi / 2), np.sin(k * np.pi / 2), 0.0]).round(12)
+        down = np.array([0.0, 0.0, -1.0])
+        out.append(np.column_stack([np.cross(down, forward), down, forward]))
+    forward, down = np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0])
+    out.append(np.column_stack([np.cross(down, forward), down, forward]))
+    return out
+
+
+def view_camera(size: int = VIEW_SIZE) -> dict:
+    """The views' pinhole camera (`domain.Camera` fields): 90 degrees across, centred."""
+    f = size / 2.0
+    return {"width": size, "height": size, "fx": f, "fy": f, "cx": (size - 1) / 2, "cy": (size - 1) / 2,
+            "depth_scale": 6553.5}
+
+
+def render_depth(points: np.ndarray, T_world_cam: np.ndarray, size: int = VIEW_SIZE,
+                 splat: float = SPLAT) -> np.ndarray:
+    """Depth (metres, 0: no point) of `points` seen by the `view_camera` at `T_world_cam`: each
+    point a square about `splat` wide (1 to 17 pixels), the nearest reading kept per pixel, so a
+    sampled surface is closed and the space behind it hidden."""
+    cam = view_camera(size)
+    T = np.asarray(T_world_cam, np.float64)
+    pc = (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
+    pc = pc[pc[:, 2] > 0.1]
+    z = pc[:, 2]
+    u = np.round(cam["fx"] * pc[:, 0] / z + cam["cx"]).astype(np.int64)
+    v = np.round(cam["fy"] * pc[:, 1] / z + cam["cy"]).astype(np.int64)
+    half = np.clip(np.ceil(cam["fx"] * splat / 2 / z), 1, 8).astype(np.int64)
+    depth = np.full(size * size, np.inf, np.float32)
+    zf = z.astype(np.float32)
+    for du in range(-8, 9):
+        for dv in range(-8, 9):
+            m = np.maximum(abs(du), abs(dv)) <= half
+            uu, vv = u[m] + du, v[m] + dv
+            inside = (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size)
+            np.minimum.at(depth, vv[inside] * size + uu[inside], zf[m][inside])
+    depth[~np.isfinite(depth)] = 0.0
+    return depth.reshape(size, size)
+
+
+def write_views(scan: Scan, cameras: np.ndarray, out: Path) -> int:
+    """`out` as a Replica-layout sequence of the sweep (the module's `views/`); returns its
+    frame count. Written beside and renamed into place, so a folder is whole or absent."""
+    import shutil
+
+    import cv2
+
+    cam = view_camera()
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "results").mkdir(parents=True)
+    grey = np.full((cam["height"], cam["width"], 3), 128, np.uint8)
+    poses = []
+    for position in np.asarray(cameras, np.float64):
+        for R in view_rotations():
+            T = rigid(R, position)
+            depth = render_depth(scan.points, T)
+            k = len(poses)
+            png = np.round(depth.astype(np.float64) * cam["depth_scale"]).clip(0, 65535).astype(np.uint16)
+            if not (cv2.imwrite(str(tmp / "results" / f"depth{k:06d}.png"), png)
+                    and cv2.imwrite(str(tmp / "results" / f"frame{k:06d}.jpg"), grey)):
+                raise OSError(f"cannot write the views in {tmp}")
+            poses.append(T.reshape(-1))
+    np.savetxt(tmp / "traj.txt", np.asarray(poses))
+    (tmp / "cam_params.json").write_text(json.dumps(cam))
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return len(poses)
 
 
 def _write_cloud(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
