@@ -59,10 +59,12 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    best pose counts as explaining ``Q_rival x claimed_rival / claimed_best`` (what it leaves
    unclaimed, the best pose explains),
 10. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
-   where Q_best is the reference's best plausible quality in the map. An exact reference that
-   explains its own instance at noise level does not also sit on a look-alike that leaves a
-   structure unexplained; a catalogue model that is approximate everywhere is judged by
-   the other rules alone,
+   where Q_best is the reference's best plausible quality in the map, or the quality of a pose
+   that passed every rule but the cameras' free space (rule 6: the views say the model is not
+   there as placed, not that an object it explains far worse is the reference's). An exact
+   reference that explains its own instance at noise level does not also sit on a look-alike
+   that leaves a structure unexplained; a catalogue model that is approximate everywhere is
+   judged by the other rules alone,
 11. it matches the reference's colours about as well as any other credible object does (when
    the reference and the map both carry colours): where the placed model meets the observed
    surface, the per-channel gain-normalised colour difference (`colour_disagreement`) must not

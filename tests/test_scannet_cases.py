@@ -280,3 +280,32 @@ def test_the_views_never_see_through_what_the_sweep_saw(case):
     halfway = near + 0.5 * (points - near)          # in front of what the nearest camera saw
     through, counted = views.seen_through(halfway, 0.05)
     assert counted > 0.3 * len(points) and through > 0.5, (through, counted)
+
+
+def test_with_the_views_a_reference_refused_on_its_own_object_is_not_placed_on_another(tmp_path_factory):
+    """Rule 10 counts a pose the cameras rule out as the reference's best: 0005-clean at seed 1
+    with its sweep's views, an office chair's true pose on its own chair is refused (11 % of the
+    model where the cameras saw empty space: the top of the back, which the map's scan lacks);
+    it explains its twin's chair far worse (48 % unexplained against 11 %), and without this the
+    global assignment placed it there, 8.5 cm off (a wrong placement). Every placement lies on an
+    object the truth lists for its reference."""
+    from conceptgraphs_refobj.refine import run
+    from conceptgraphs_refobj.synth.scannet import CASES, build_case
+    from support import compose_app
+
+    out = tmp_path_factory.mktemp("scannet") / "0005-clean-s1"
+    scan_map, scan_ref, seg = CASES["0005-clean"]
+    build_case(DATA / f"{scan_map}.npz", DATA / f"{scan_ref}.npz", out, seg, 1, cache=False)
+    refs = library_part(out / "refs", out.parent / "refs", ("chair_10", "chair_11"))
+    record = run(compose_app([f"map={out / 'map.pkl.gz'}", f"refs={refs}", f"out={out / 'refined.pkl.gz'}",
+                              f"dataset={out / 'views'}", "progress=false", "seed=1"]))
+    truth = yaml.safe_load((out / "truth.yaml").read_text())["placements"]
+    allowed = {(t["ref_id"], t["object_index"]) for t in truth}
+    placed = [(p["ref_id"], p["object_index"]) for p in record["placements"]]
+    assert set(placed) <= allowed, (placed, sorted(allowed))
+    own = {t["object_index"] for t in truth if t["ref_id"] == "chair_10" and not t.get("copy")}
+    refused_own = [r for r in record["rejected"] if r["ref_id"] == "chair_10" and r["object_index"] in own]
+    assert refused_own and all("space the cameras saw empty" in r["reason"] for r in refused_own)
+    other = [r for r in record["rejected"] if r["ref_id"] == "chair_10" and (r["ref_id"], r["object_index"]) not in allowed
+             and "a different object" in r["reason"]]
+    assert other and "the cameras saw that space empty" in other[0]["reason"], [r["reason"] for r in record["rejected"]]

@@ -57,23 +57,32 @@ def _ambiguity(out) -> str:
     return reason
 
 
+def _seen_empty(run: Run, out) -> bool:
+    """The pair's best pose passed every rule but the last: the cameras saw the space it fills empty."""
+    ev = out.chosen.evidence if out.chosen is not None else None
+    return ev is not None and ev.free_space is not None and ev.free_space > run.verifier.free_space_max
+
+
 def _within_best(run: Run, plausible: list) -> list:
     """Rule 10: an exact reference does not also sit on look-alikes: a pair that leaves far more
-    unexplained than its reference's best pair is a different object."""
+    unexplained than its reference's best pair is a different object. The best counts a pair
+    whose pose the cameras rule out (free space) too: the views say the model is not there as
+    placed, not that a worse-explained object is the reference's."""
     v = run.verifier
-    best_q: dict[int, tuple[float, int]] = {}
+    best_q: dict[int, tuple[float, int, bool]] = {}
     for key, out in run.outcomes.items():
-        if out.accepted:
+        if out.accepted or _seen_empty(run, out):
             q = out.chosen.score.quality
-            if q > best_q.get(key[0], (-1.0, -1))[0]:
-                best_q[key[0]] = (q, key[1])
+            if q > best_q.get(key[0], (-1.0, -1, False))[0]:
+                best_q[key[0]] = (q, key[1], not out.accepted)
     ranked = []
     for key in plausible:
         q = run.outcomes[key].chosen.score.quality
-        bq, bo = best_q[key[0]]
+        bq, bo, empty = best_q[key[0]]
         if v.policy.beyond_best and v.beyond_best(q, bq, strict=run.jobs[key].strict):
             run.decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
-                                         f"reference explains object {bo} up to {1 - bq:.0%}")
+                                         f"reference explains object {bo} up to {1 - bq:.0%}"
+                                         + (" (refused there: the cameras saw that space empty)" if empty else ""))
             continue
         ranked.append(key)
     return ranked
