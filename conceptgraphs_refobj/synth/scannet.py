@@ -701,7 +701,7 @@ def view_camera(size: int = VIEW_SIZE) -> dict:
 def render_depth(points: np.ndarray, T_world_cam: np.ndarray, size: int = VIEW_SIZE,
                  splat: float = SPLAT) -> np.ndarray:
     """Depth (metres, 0: no point) of `points` seen by the `view_camera` at `T_world_cam`: each
-    point a square about `splat` wide (1 to 17 pixels), the nearest reading kept per pixel, so a
+    point a square about `splat` wide (3 to 17 pixels), the nearest reading kept per pixel, so a
     sampled surface is closed and the space behind it hidden."""
     cam = view_camera(size)
     T = np.asarray(T_world_cam, np.float64)
