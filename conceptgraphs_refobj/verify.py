@@ -300,6 +300,11 @@ class Verifier:
         return (ev.attached is not None and ev.attached > self.split_attached_max
                 and (ev.contact is None or ev.contact > self.split_contact_max))
 
+    def seen_empty(self, ev: "Evidence") -> bool:
+        """Rule 6: more than `free_space_max` of the placed model lies where a camera saw through
+        (never without views: `free_space` is measured only for a pose that passes every other rule)."""
+        return ev.free_space is not None and ev.free_space > self.free_space_max
+
     def judge(self, scorer, reference: np.ndarray, observed: np.ndarray, context=None, own_index: int = -1,
               exempt: set[int] | None = None, supported: bool = True, up=None, split: bool = False,
               strict: bool = False, members: tuple[int, ...] = (), reserve: bool = False,
@@ -534,7 +539,7 @@ class PairJudge:
         if ev.collision > v.collision_max:
             return Verdict(ev, False, self._collision_reason(ev))
         ev = self.with_free_space(T, ev)
-        if ev.free_space is not None and ev.free_space > v.free_space_max:
+        if v.seen_empty(ev):
             return Verdict(ev, False, f"{ev.free_space:.0%} of the model lies in space the cameras saw empty")
         return Verdict(ev, True)
 

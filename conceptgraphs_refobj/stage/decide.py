@@ -57,12 +57,6 @@ def _ambiguity(out) -> str:
     return reason
 
 
-def _seen_empty(run: Run, out) -> bool:
-    """The pair's best pose passed every rule but the last: the cameras saw the space it fills empty."""
-    ev = out.chosen.evidence if out.chosen is not None else None
-    return ev is not None and ev.free_space is not None and ev.free_space > run.verifier.free_space_max
-
-
 def _within_best(run: Run, plausible: list) -> list:
     """Rule 10: an exact reference does not also sit on look-alikes: a pair that leaves far more
     unexplained than its reference's best pair is a different object. The best counts a pair
@@ -71,7 +65,7 @@ def _within_best(run: Run, plausible: list) -> list:
     v = run.verifier
     best_q: dict[int, tuple[float, int, bool]] = {}
     for key, out in run.outcomes.items():
-        if out.accepted or _seen_empty(run, out):
+        if out.accepted or (out.chosen.evidence is not None and v.seen_empty(out.chosen.evidence)):
             q = out.chosen.score.quality
             if q > best_q.get(key[0], (-1.0, -1, False))[0]:
                 best_q[key[0]] = (q, key[1], not out.accepted)

@@ -43,12 +43,13 @@ folder.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from ..domain import Camera
 from ..geometry import box_corners, rigid, transform_points
 from ..io.atomic import atomic_write
 from ..io.mapfile import MapFile, save_map
@@ -691,11 +692,9 @@ def view_rotations() -> list[np.ndarray]:
     return out
 
 
-def view_camera(size: int = VIEW_SIZE) -> dict:
-    """The views' pinhole camera (`domain.Camera` fields): 90 degrees across, centred."""
-    f = size / 2.0
-    return {"width": size, "height": size, "fx": f, "fy": f, "cx": (size - 1) / 2, "cy": (size - 1) / 2,
-            "depth_scale": 6553.5}
+def view_camera(size: int = VIEW_SIZE) -> Camera:
+    """The views' pinhole camera: 90 degrees across, centred (Replica's depth scale)."""
+    return Camera(size, size, size / 2.0, size / 2.0, (size - 1) / 2, (size - 1) / 2)
 
 
 def render_depth(points: np.ndarray, T_world_cam: np.ndarray, size: int = VIEW_SIZE,
@@ -708,13 +707,14 @@ def render_depth(points: np.ndarray, T_world_cam: np.ndarray, size: int = VIEW_S
     pc = (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
     pc = pc[pc[:, 2] > 0.1]
     z = pc[:, 2]
-    u = np.round(cam["fx"] * pc[:, 0] / z + cam["cx"]).astype(np.int64)
-    v = np.round(cam["fy"] * pc[:, 1] / z + cam["cy"]).astype(np.int64)
-    half = np.clip(np.ceil(cam["fx"] * splat / 2 / z), 1, 8).astype(np.int64)
+    u = np.round(cam.fx * pc[:, 0] / z + cam.cx).astype(np.int64)
+    v = np.round(cam.fy * pc[:, 1] / z + cam.cy).astype(np.int64)
+    half = np.clip(np.ceil(cam.fx * splat / 2 / z), 1, 8).astype(np.int64)
     depth = np.full(size * size, np.inf, np.float32)
     zf = z.astype(np.float32)
-    for du in range(-8, 9):
-        for dv in range(-8, 9):
+    r = int(half.max()) if len(half) else 0
+    for du in range(-r, r + 1):
+        for dv in range(-r, r + 1):
             m = np.maximum(abs(du), abs(dv)) <= half
             uu, vv = u[m] + du, v[m] + dv
             inside = (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size)
@@ -734,20 +734,20 @@ def write_views(scan: Scan, cameras: np.ndarray, out: Path) -> int:
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "results").mkdir(parents=True)
-    grey = np.full((cam["height"], cam["width"], 3), 128, np.uint8)
+    grey = np.full((cam.height, cam.width, 3), 128, np.uint8)
     poses = []
     for position in np.asarray(cameras, np.float64):
         for R in view_rotations():
             T = rigid(R, position)
             depth = render_depth(scan.points, T)
             k = len(poses)
-            png = np.round(depth.astype(np.float64) * cam["depth_scale"]).clip(0, 65535).astype(np.uint16)
+            png = np.round(depth.astype(np.float64) * cam.depth_scale).clip(0, 65535).astype(np.uint16)
             if not (cv2.imwrite(str(tmp / "results" / f"depth{k:06d}.png"), png)
                     and cv2.imwrite(str(tmp / "results" / f"frame{k:06d}.jpg"), grey)):
                 raise OSError(f"cannot write the views in {tmp}")
             poses.append(T.reshape(-1))
     np.savetxt(tmp / "traj.txt", np.asarray(poses))
-    (tmp / "cam_params.json").write_text(json.dumps(cam))
+    (tmp / "cam_params.json").write_text(json.dumps(asdict(cam)))
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
     return len(poses)
