@@ -59,26 +59,20 @@ def _ambiguity(out) -> str:
 
 def _within_best(run: Run, plausible: list) -> list:
     """Rule 10: an exact reference does not also sit on look-alikes: a pair that leaves far more
-    unexplained than its reference's best pair on other map objects is a different object. A
-    group is not measured against its own pieces, nor a piece against a group holding it: they
-    are one candidate (a piece alone is easily explained better than the whole object it is
-    part of), and the assignment chooses between them. The best counts a pair whose pose the
-    cameras rule out (free space) too: the views say the model is not there as placed, not that
-    a worse-explained object is the reference's."""
+    unexplained than its reference's best pair is a different object. The best counts a pair
+    whose pose the cameras rule out (free space) too: the views say the model is not there as
+    placed, not that a worse-explained object is the reference's."""
     v = run.verifier
-    by_ref: dict[int, list] = {}
+    best_q: dict[int, tuple[float, int, bool]] = {}
     for key, out in run.outcomes.items():
         if out.accepted or (out.chosen.evidence is not None and v.seen_empty(out.chosen.evidence)):
-            by_ref.setdefault(key[0], []).append(key)
+            q = out.chosen.score.quality
+            if q > best_q.get(key[0], (-1.0, -1, False))[0]:
+                best_q[key[0]] = (q, key[1], not out.accepted)
     ranked = []
     for key in plausible:
-        q, own = run.outcomes[key].chosen.score.quality, set(run.jobs[key].own)
-        bq, bo, empty = q, key[1], False
-        for k in sorted(by_ref[key[0]]):
-            if k == key or own & set(run.jobs[k].own):
-                continue
-            if run.outcomes[k].chosen.score.quality > bq:
-                bq, bo, empty = run.outcomes[k].chosen.score.quality, k[1], not run.outcomes[k].accepted
+        q = run.outcomes[key].chosen.score.quality
+        bq, bo, empty = best_q[key[0]]
         if v.policy.beyond_best and v.beyond_best(q, bq, strict=run.jobs[key].strict):
             run.decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
                                          f"reference explains object {bo} up to {1 - bq:.0%}"
