@@ -59,7 +59,8 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    best pose counts as explaining ``Q_rival x claimed_rival / claimed_best`` (what it leaves
    unclaimed, the best pose explains),
 10. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
-   where Q_best is the reference's best plausible quality in the map, or the quality of a pose
+   where Q_best is the reference's best plausible quality in the map (a group and its own single
+   pieces are one candidate, never measured against each other), or the quality of a pose
    that passed every rule but the cameras' free space (rule 6: the views say the model is not
    there as placed, not that an object it explains far worse is the reference's). An exact
    reference that explains its own instance at noise level does not also sit on a look-alike

@@ -187,7 +187,28 @@ def _strip_timing(x):
 SAME_EVERY_TIME = ("chair_04", "chair_05", "chair_17", "table_10")   # a part of the library (test time)
 
 
-def test_a_real_case_refines_the_same_every_time(case, tmp_path):
+@pytest.fixture(scope="module")
+def same_every_time(case, tmp_path_factory):
+    """Two refine sessions of the realistic case with `SAME_EVERY_TIME`, one after the other
+    in the test runner's own process: (the job's arguments, their two records, a scratch folder)."""
+    from hydra import compose, initialize_config_module
+
+    from conceptgraphs_refobj.refine import run
+
+    out_dir, _ = case
+    tmp = tmp_path_factory.mktemp("same")
+    refs = library_part(out_dir / "refs", tmp / "refs", SAME_EVERY_TIME)
+    args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={refs}", "progress=false", "overwrite=true"]
+    records = []
+    for k in range(2):
+        with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
+            cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp / f'here{k}.pkl.gz'}",
+                                                               f"hydra.run.dir={tmp}"])
+        records.append(_strip_timing(json.loads(json.dumps(run(cfg)))))
+    return args, records, tmp
+
+
+def test_a_real_case_refines_the_same_every_time(same_every_time):
     """Two refine sessions in the test runner's own process (whatever the tests before it
     left: a trainer's torch thread setting once changed the text similarities in the 7th
     digit) and a fresh process with a random hash seed give the same placements and the
@@ -199,20 +220,10 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
     import subprocess
     import sys
 
-    from hydra import compose, initialize_config_module
-
     from conceptgraphs_refobj.io.mapfile import load_map
-    from conceptgraphs_refobj.refine import run
 
-    out_dir, _ = case
-    refs = library_part(out_dir / "refs", tmp_path / "refs", SAME_EVERY_TIME)
-    args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={refs}", "progress=false", "overwrite=true"]
-    records = []
-    for k in range(2):
-        with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
-            cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp_path / f'here{k}.pkl.gz'}",
-                                                               f"hydra.run.dir={tmp_path}"])
-        records.append(_strip_timing(json.loads(json.dumps(run(cfg)))))
+    args, records, tmp_path = same_every_time
+    records = list(records)
     env = {**os.environ, "PYTHONHASHSEED": "random"}
     out = tmp_path / "sub.pkl.gz"
     subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
@@ -230,6 +241,29 @@ def test_a_real_case_refines_the_same_every_time(case, tmp_path):
                 assert not diff, f"run {k}: {key} of {a['ref_id']} on {a['object_index']} differ in {diff}: " \
                                  f"{[(a.get(f), b.get(f)) for f in diff if f != 'T_map_ref'][:3]}"
             assert rec[key] == first[key], f"run {k}: {key} differ"
+
+
+def test_a_group_is_not_refused_for_its_own_piece(case, same_every_time):
+    """Rule 10 measures a pair against the reference's best on *other* objects: chair_04's chair
+    is split in two pieces (objects 10 and 11); the smaller piece alone is explained at 0.94, the
+    two together at 0.81, and the group was refused as "a different object" for its own piece,
+    so the reference sat nowhere and its identical twin's model took the chair. Now chair_04 is
+    placed on its own chair, within 5 deg / 5 cm of its true pose, and every placement of the
+    run lies on an object the truth lists for its reference."""
+    from conceptgraphs_refobj.geometry import rotation_angle_deg
+
+    out_dir, _ = case
+    record = same_every_time[1][0]
+    truth = yaml.safe_load((out_dir / "truth.yaml").read_text())["placements"]
+    allowed = {(t["ref_id"], t["object_index"]) for t in truth}
+    placed = [(p["ref_id"], p["object_index"]) for p in record["placements"]]
+    assert set(placed) <= allowed, (placed, sorted(allowed))
+    own = [t for t in truth if t["ref_id"] == "chair_04" and not t.get("copy")]
+    mine = [p for p in record["placements"] if p["ref_id"] == "chair_04"]
+    assert mine and mine[0]["object_index"] in {t["object_index"] for t in own}, \
+        [r["reason"] for r in record["rejected"] if r["ref_id"] == "chair_04"]
+    T, T_true = np.asarray(mine[0]["T_map_ref"]), np.asarray(own[0]["T_map_ref"])
+    assert rotation_angle_deg(T[:3, :3], T_true[:3, :3]) < 5.0 and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.05
 
 
 def test_text_embeddings_do_not_depend_on_the_thread_setting(case):

@@ -59,20 +59,27 @@ def _ambiguity(out) -> str:
 
 def _within_best(run: Run, plausible: list) -> list:
     """Rule 10: an exact reference does not also sit on look-alikes: a pair that leaves far more
-    unexplained than its reference's best pair is a different object. The best counts a pair
-    whose pose the cameras rule out (free space) too: the views say the model is not there as
-    placed, not that a worse-explained object is the reference's."""
+    unexplained than its reference's best pair is a different object. A group is not measured
+    against its own single pieces, nor a piece against a group holding it: they are one
+    candidate (a piece alone is easily explained better than the whole object it is part of),
+    and the assignment chooses between them. A group is still measured against a smaller group
+    inside it (chair and legs against chair, legs and a box left on the seat). The best counts
+    a pair whose pose the cameras rule out (free space) too: the views say the model is not
+    there as placed, not that a worse-explained object is the reference's."""
     v = run.verifier
-    best_q: dict[int, tuple[float, int, bool]] = {}
+    by_ref: dict[int, list] = {}
     for key, out in run.outcomes.items():
         if out.accepted or (out.chosen.evidence is not None and v.seen_empty(out.chosen.evidence)):
-            q = out.chosen.score.quality
-            if q > best_q.get(key[0], (-1.0, -1, False))[0]:
-                best_q[key[0]] = (q, key[1], not out.accepted)
+            by_ref.setdefault(key[0], []).append(key)
     ranked = []
     for key in plausible:
         q = run.outcomes[key].chosen.score.quality
-        bq, bo, empty = best_q[key[0]]
+        bq, bo, empty = q, key[1], False
+        for k in sorted(by_ref[key[0]]):
+            if k == key or _piece_of(run.jobs[key], run.jobs[k]) or _piece_of(run.jobs[k], run.jobs[key]):
+                continue
+            if run.outcomes[k].chosen.score.quality > bq:
+                bq, bo, empty = run.outcomes[k].chosen.score.quality, k[1], not run.outcomes[k].accepted
         if v.policy.beyond_best and v.beyond_best(q, bq, strict=run.jobs[key].strict):
             run.decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
                                          f"reference explains object {bo} up to {1 - bq:.0%}"
@@ -80,6 +87,11 @@ def _within_best(run: Run, plausible: list) -> list:
             continue
         ranked.append(key)
     return ranked
+
+
+def _piece_of(piece, group) -> bool:
+    """`piece` is a single map object among `group`'s members."""
+    return bool(group.members) and not piece.members and piece.obj.index in group.members
 
 
 def _credible(run: Run, key) -> bool:
