@@ -244,8 +244,8 @@ def test_a_real_case_refines_the_same_every_time(same_every_time):
 
 
 def test_a_group_is_not_refused_for_its_own_piece(case, same_every_time):
-    """Rule 10 measures a pair against the reference's best on *other* objects: chair_04's chair
-    is split in two pieces (objects 10 and 11); the smaller piece alone is explained at 0.94, the
+    """Rule 10 does not measure a group against its own single pieces: chair_04's chair is split
+    in two pieces (objects 10 and 11); the smaller piece alone is explained at 0.94, the
     two together at 0.81, and the group was refused as "a different object" for its own piece,
     so the reference sat nowhere and its identical twin's model took the chair. Now chair_04 is
     placed on its own chair, within 5 deg / 5 cm of its true pose, and every placement of the
