@@ -49,6 +49,27 @@ def example_dir(tmp_path_factory) -> Path:
     return build_example(tmp_path_factory.mktemp("example"), seed=0)
 
 
+@pytest.fixture(scope="session")
+def table_refs(example_dir, tmp_path_factory) -> Path:
+    """The example's library cut to its dining table (one candidate, object 3; seven
+    registrations): for the tests of what surrounds a real refine (layouts, hosts, files,
+    caches, the command line), which need a real placement, not the chair's look-alike
+    decisions (two chairs and a same-class distractor: 27 of the example's 41 registrations)."""
+    from support import library_part
+
+    return library_part(example_dir / "refs", tmp_path_factory.mktemp("lib") / "table", {"dining_table"})
+
+
+@pytest.fixture(scope="session")
+def furniture_refs(example_dir, tmp_path_factory) -> Path:
+    """The example's library cut to its table and sofa (objects 3 and 4), for the tests that
+    need two placements."""
+    from support import library_part
+
+    return library_part(example_dir / "refs", tmp_path_factory.mktemp("lib") / "furniture",
+                        {"dining_table", "sofa_blue"})
+
+
 @pytest.fixture()
 def example_copy(example_dir, tmp_path) -> Path:
     dst = tmp_path / "ex"

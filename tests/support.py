@@ -87,11 +87,12 @@ def host_cfg(overrides):
         return compose(config_name="rerun_realtime_mapping", overrides=list(overrides))
 
 
-def refine_job(ex: Path, out_name="out.pkl.gz", extra=()):
-    """The refine job run in-process on an example folder (map.pkl.gz, refs/): (record, output path)."""
+def refine_job(ex: Path, out_name="out.pkl.gz", extra=(), refs: Path | None = None):
+    """The refine job run in-process on an example folder (map.pkl.gz, refs/, or the library
+    `refs`): (record, output path)."""
     from conceptgraphs_refobj.refine import run
 
-    cfg = compose_app([f"map={ex / 'map.pkl.gz'}", f"refs={ex / 'refs'}", f"out={ex / out_name}",
+    cfg = compose_app([f"map={ex / 'map.pkl.gz'}", f"refs={refs or ex / 'refs'}", f"out={ex / out_name}",
                        "progress=false", *extra])
     return run(cfg), ex / out_name
 

@@ -28,15 +28,15 @@ def live_objects(serialised):
     return out
 
 
-def test_refine_live_objects_in_place(example_dir):
+def test_refine_live_objects_in_place(example_dir, furniture_refs):
     objects = live_objects(load_map(example_dir / "map.pkl.gz").objects)
     before_ids = [id(o) for o in objects]
     before_keys = [sorted(o) for o in objects]
     before_n = [len(o["pcd"].points) for o in objects]
-    cfg = host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"])
+    cfg = host_cfg(["+refine=on", f"refine.refs={furniture_refs}", "refine.progress=false"])
     report = refine_objects(objects, stage_node(cfg), map_voxel=0.02)
     placed = {d.object_index for d in report.placements}
-    assert placed == {0, 1, 3, 4}
+    assert placed == {3, 4}                                     # the table and the sofa
     assert [id(o) for o in objects] == before_ids and [sorted(o) for o in objects] == before_keys
     for i, o in enumerate(objects):
         if i in placed:
@@ -53,13 +53,13 @@ def test_refine_off_and_missing_library(example_dir):
         refine_objects(objects, stage_node(host_cfg(["+refine=on"])))
 
 
-def test_oriented_boxes_stay_oriented_even_when_axis_parallel(example_dir):
+def test_oriented_boxes_stay_oriented_even_when_axis_parallel(example_dir, table_refs):
     """Upstream's save_obj_json reads `bbox.extent`, which only an OrientedBoundingBox has: a
     refined object keeps the box type it came with, also when its edges happen to be axis-parallel."""
     objects = live_objects(load_map(example_dir / "map.pkl.gz").objects)
     for o in objects:
         o["bbox"] = o3d.geometry.OrientedBoundingBox.create_from_axis_aligned_bounding_box(o["bbox"])
-    cfg = host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"])
+    cfg = host_cfg(["+refine=on", f"refine.refs={table_refs}", "refine.progress=false"])
     report = refine_objects(objects, stage_node(cfg), map_voxel=0.02)
     assert report.placements
     for o in objects:
@@ -67,15 +67,15 @@ def test_oriented_boxes_stay_oriented_even_when_axis_parallel(example_dir):
         assert len(np.asarray(o["bbox"].extent)) == 3
 
 
-def test_main_layout_lists_keep_their_type(example_dir):
+def test_main_layout_lists_keep_their_type(example_dir, table_refs):
     """The batch (main) branch keeps `class_name` and `n_points` as per-detection lists."""
     objects = live_objects(load_map(example_dir / "map.pkl.gz").objects)
     for o in objects:
         o["class_name"] = [o["class_name"], o["class_name"], "object"]
         o["n_points"] = [10, 20]
-    cfg = host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"])
+    cfg = host_cfg(["+refine=on", f"refine.refs={table_refs}", "refine.progress=false"])
     report = refine_objects(objects, stage_node(cfg), map_voxel=0.02)
-    assert report.rule == "text" and {d.object_index for d in report.placements} == {0, 1, 3, 4}
+    assert report.rule == "text" and {d.object_index for d in report.placements} == {3}
     for d in report.placements:
         assert objects[d.object_index]["n_points"] == [len(objects[d.object_index]["pcd"].points)]
     assert objects[2]["n_points"] == [10, 20]                  # untouched
@@ -106,7 +106,7 @@ def test_a_split_segment_rest_is_appended_to_the_live_list(tmp_path):
     assert objects[2]["id"] == uuid.uuid5(objects[0]["id"], "refobj-rest") != objects[0]["id"]
 
 
-def test_refine_live_registers_in_the_hosts_process_with_workers_auto(example_dir, monkeypatch):
+def test_refine_live_registers_in_the_hosts_process_with_workers_auto(example_dir, furniture_refs, monkeypatch):
     """Inside a host, `workers: auto` does not spawn a pool (spawned processes import the
     host's main module): the live call registers in the host's process, and the setting is
     back to auto afterwards (a later `refine_map` on the session uses the cores)."""
@@ -121,12 +121,12 @@ def test_refine_live_registers_in_the_hosts_process_with_workers_auto(example_di
         real_init(self, workers, payload, n_pairs)
 
     monkeypatch.setattr(search._Pool, "__init__", recording_init)
-    monkeypatch.setattr(runner, "AUTO_MIN_PAIRS", 1)           # the example's few pairs count as a long run
+    monkeypatch.setattr(runner, "AUTO_MIN_PAIRS", 1)           # two pairs count as a long run
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)     # as on a 2-core machine
     monkeypatch.setattr(runner, "pool_safe", lambda: True)      # as under the package's own job
-    cfg = stage_node(host_cfg(["+refine=on", f"refine.refs={example_dir / 'refs'}", "refine.progress=false"]))
+    cfg = stage_node(host_cfg(["+refine=on", f"refine.refs={furniture_refs}", "refine.progress=false"]))
     session = RefineSession.from_config(cfg, cfg.refs)
     assert session.stage.pool_size(10) == 2
     report = session.refine_live(live_objects(load_map(example_dir / "map.pkl.gz").objects), map_voxel=0.02)
-    assert sizes == [1] and len(report.placements) == 4
+    assert sizes == [1] and len(report.placements) == 2
     assert session.stage.workers == "auto" and session.stage.pool_size(10) == 2

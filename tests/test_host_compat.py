@@ -9,7 +9,6 @@ fails if we ever add a per-object key.
 from __future__ import annotations
 
 from conceptgraphs_refobj.io.mapfile import load_map
-from support import refine_job
 
 UPSTREAM_EXTEND = {"image_idx", "mask_idx", "color_path", "class_id", "mask", "xyxy", "conf", "contain_number", "captions"}
 UPSTREAM_ADD = {"num_detections", "num_obj_in_class"}
@@ -29,11 +28,13 @@ def live_keys(serialised: dict) -> set[str]:
 UPSTREAM_CAPTIONED = {"consolidated_caption"}
 
 
-def test_refined_objects_only_carry_keys_upstream_merging_handles(example_copy):
-    record, out = refine_job(example_copy)
+def test_refined_objects_only_carry_keys_upstream_merging_handles(refined_example):
+    """(The default job on the example, run once for the session: `refined_example`.)"""
+    record = refined_example.record
     handled = UPSTREAM_EXTEND | UPSTREAM_ADD | UPSTREAM_SKIP | UPSTREAM_CUSTOM
-    refined = load_map(out)
-    source = load_map(example_copy / "map.pkl.gz")
+    refined = load_map(refined_example.out)
+    source = load_map(refined_example.dir / "map.pkl.gz")
+    assert record["placements"]
     for p in record["placements"]:
         obj = refined.objects[p["object_index"]]
         assert live_keys(obj) == live_keys(source.objects[p["object_index"]])      # no key added or dropped
@@ -43,7 +44,7 @@ def test_refined_objects_only_carry_keys_upstream_merging_handles(example_copy):
     assert {p["object_id"] for p in refined.data["refobj"]["placements"]} <= ids
 
 
-def test_object_order_and_count_are_kept_so_edges_stay_valid(example_copy):
-    _, out = refine_job(example_copy)
-    src, dst = load_map(example_copy / "map.pkl.gz"), load_map(out)
+def test_object_order_and_count_are_kept_so_edges_stay_valid(refined_example):
+    src, dst = load_map(refined_example.dir / "map.pkl.gz"), load_map(refined_example.out)
+    assert dst.data["refobj"]["placements"]
     assert [o["id"] for o in src.objects] == [o["id"] for o in dst.objects]

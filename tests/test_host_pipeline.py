@@ -150,26 +150,26 @@ def standin(monkeypatch):
     return module
 
 
-def standin_cfg(example_dir: Path, out: Path, overrides=()):
+def standin_cfg(example_dir: Path, out: Path, overrides=(), refs: Path | None = None):
     from hydra import initialize_config_dir
 
-    refine = [f"refine.refs={example_dir / 'refs'}", "refine.progress=false"] if overrides else []
+    refine = [f"refine.refs={refs or example_dir / 'refs'}", "refine.progress=false"] if overrides else []
     with initialize_config_dir(config_dir=str(STANDIN / "conceptgraph" / "hydra_configs"), version_base=None):
         return compose(config_name="rerun_realtime_mapping",
                        overrides=[f"input_map={example_dir / 'map.pkl.gz'}", f"exp_out_path={out}",
                                   *overrides, *refine])
 
 
-def test_upstream_hooks_run_the_stage_once_before_captions(standin, example_dir, tmp_path):
+def test_upstream_hooks_run_the_stage_once_before_captions(standin, example_dir, furniture_refs, tmp_path):
     from conceptgraphs_refobj.upstream import install_hooks
 
     hook = install_hooks(standin)
-    cfg = standin_cfg(example_dir, tmp_path, ["+refine=on"])
+    cfg = standin_cfg(example_dir, tmp_path, ["+refine=on"], refs=furniture_refs)
     objects = standin.run(cfg)
     assert hook.calls == 1 and hook.trigger == "consolidate_captions"
     assert standin.CALLS.count("consolidate_captions") == len(objects)
     placed = {d.object_index: d for d in hook.report.placements}
-    assert len(placed) == 4                                            # the example's four known objects
+    assert set(placed) == {3, 4}                                       # the example's table and sofa
     for i, d in placed.items():                                        # refined in place, same dicts
         np.testing.assert_allclose(np.asarray(objects[i]["pcd"].points), d.points)
     saved = _load(tmp_path / "pcd_r_mapping.pkl.gz")
@@ -194,16 +194,16 @@ def test_upstream_hooks_without_refine_change_nothing(standin, example_dir, tmp_
         np.testing.assert_array_equal(a["pcd_np"], b["pcd_np"])
 
 
-def test_card_command_picks_upstream_and_sweeps_refine_parameters(example_dir, tmp_path):
+def test_card_command_picks_upstream_and_sweeps_refine_parameters(example_dir, furniture_refs, tmp_path):
     """With upstream importable (the stand-in on the path) the card's command runs upstream's
     main() with the stage hooked in (its outputs, `pcd_r_mapping.pkl.gz`, carry the record), and
     a Hydra multirun sweeps a refine parameter against the host's own config."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(STANDIN), os.environ.get("PYTHONPATH", "")]))
     p = subprocess.run([sys.executable, "-m", "conceptgraphs.slam.rerun_realtime_mapping", "-m", "+refine=on",
-                        "refine.acceptance.min_coverage=0.15,0.99", f"input_map={example_dir / 'map.pkl.gz'}",
-                        "exp_out_path=${hydra:sweep.dir}/${hydra:sweep.subdir}", f"refine.refs={example_dir / 'refs'}",
+                        "refine.matcher.min_points=30,7000", f"input_map={example_dir / 'map.pkl.gz'}",
+                        "exp_out_path=${hydra:sweep.dir}/${hydra:sweep.subdir}", f"refine.refs={furniture_refs}",
                         "refine.progress=false", f"hydra.sweep.dir={tmp_path}/sweep"],
                        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     placed = [len(_load(tmp_path / "sweep" / str(k) / "pcd_r_mapping.pkl.gz")["refobj"]["placements"]) for k in (0, 1)]
-    assert placed[0] == 4 and placed[1] < placed[0]     # partial views never cover 99 % of a model
+    assert placed == [2, 1]         # the table's 6,909 points are too few a candidate at min_points=7000

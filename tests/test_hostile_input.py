@@ -424,14 +424,14 @@ def _same(a, b) -> bool:
     return pickle.dumps(a, protocol=4) == pickle.dumps(b, protocol=4)
 
 
-def test_a_map_with_malformed_objects_is_refined_around_them(tmp_path, example_dir, caplog):
+def test_a_map_with_malformed_objects_is_refined_around_them(tmp_path, example_dir, furniture_refs, caplog):
     """Issue: NaN points skipped the object, while colours one row short or (N, 2) points refused
     the whole map. Now every per-object fault leaves that object exactly as it was, names it, and
     the rest of the map is refined."""
     with gzip.open(example_dir / "map.pkl.gz", "rb") as fh:
         data = pickle.load(fh)
     objs = data["objects"]
-    objs[0]["pcd_color_np"] = objs[0]["pcd_color_np"][:-1]          # a chair the stage would place
+    objs[0]["pcd_color_np"] = objs[0]["pcd_color_np"][:-1]          # a chair
     objs[5]["pcd_np"] = objs[5]["pcd_np"][:, :2].copy()
     objs[6]["pcd_np"] = objs[6]["pcd_np"].copy()
     objs[6]["pcd_np"][3] = np.nan
@@ -441,7 +441,7 @@ def test_a_map_with_malformed_objects_is_refined_around_them(tmp_path, example_d
                  8: "expected a dict"}
     src = write_map(tmp_path / "map.pkl.gz", data)
     before = src.read_bytes()
-    record = _job(tmp_path, src, example_dir / "refs", None, f"obj_json={tmp_path / 'g.json'}",
+    record = _job(tmp_path, src, furniture_refs, None, f"obj_json={tmp_path / 'g.json'}",
                   f"render={tmp_path / 'r.png'}")
     assert src.read_bytes() == before
     out = load_map(tmp_path / "out.pkl.gz")
@@ -454,7 +454,7 @@ def test_a_map_with_malformed_objects_is_refined_around_them(tmp_path, example_d
     assert sorted(left) == sorted(malformed) and all(p in left[i] for i, p in malformed.items())
     placed = {p["object_index"] for p in record["placements"]}
     assert placed and not placed & set(malformed)             # the well-formed objects are refined
-    assert {3, 4} <= placed
+    assert placed == {3, 4}                                   # the table and the sofa
     assert (tmp_path / "g.json").is_file() and (tmp_path / "r.png").is_file()
 
 
@@ -552,7 +552,9 @@ def test_the_read_only_check_sees_every_change(tmp_path):
 @pytest.mark.parametrize("workers", [[], ["-n", "2", "--dist", "loadfile"]])
 def test_a_run_that_writes_into_the_read_only_folder_fails(tmp_path, workers):
     """The session fixture of tests/conftest.py, pointed at a scratch folder, fails a pytest run
-    (plain and under pytest-xdist) whose test adds a file there, naming the file."""
+    (plain and under pytest-xdist) whose test adds a file there, naming the file. (That it
+    passes a run that writes nothing there, every run of this suite shows: the fixture watches
+    ../shared throughout.)"""
     if workers:
         pytest.importorskip("xdist")
     shared = tmp_path / "ro"
@@ -571,9 +573,3 @@ def test_a_run_that_writes_into_the_read_only_folder_fails(tmp_path, workers):
                        cwd=tmp_path, env=env)
     assert p.returncode != 0, p.stdout
     assert "which must stay read-only: added latest_pcd_save" in p.stdout, p.stdout[-3000:]
-    (shared / "latest_pcd_save").unlink()
-    (tmp_path / "test_writer.py").write_text("def test_reads():\n    pass\n")
-    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-p", "no:cacheprovider", *workers,
-                        str(tmp_path / "test_writer.py")], capture_output=True, text=True, timeout=300,
-                       cwd=tmp_path, env=env)
-    assert p.returncode == 0, p.stdout[-3000:]

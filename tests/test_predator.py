@@ -264,7 +264,7 @@ def test_registrar_predator_composes_through_hydra():
     assert regs[0].weights == SHIPPED_WEIGHTS
 
 
-def test_refine_job_runs_with_predator(example_copy, tmp_path, capsys):
+def test_refine_job_runs_with_predator(example_copy, table_refs, tmp_path, capsys):
     """The refine job with `registrar=predator` (in-process: the app's composition and run, not
     the process boundary, are what is tested here)."""
     from conceptgraphs_refobj.io.mapfile import load_map
@@ -272,7 +272,7 @@ def test_refine_job_runs_with_predator(example_copy, tmp_path, capsys):
     from support import compose_app
 
     out = tmp_path / "refined.pkl.gz"
-    record = run(compose_app([f"map={example_copy / 'map.pkl.gz'}", f"refs={example_copy / 'refs'}", f"out={out}",
+    record = run(compose_app([f"map={example_copy / 'map.pkl.gz'}", f"refs={table_refs}", f"out={out}",
                               "registrar=predator", "progress=false", "registrar.voxel_size=0.025",
                               "strategy.retries=1"]))
     printed = capsys.readouterr().out

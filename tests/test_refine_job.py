@@ -16,7 +16,7 @@ from omegaconf import DictConfig
 
 from conceptgraphs_refobj.io.mapfile import load_map
 from conceptgraphs_refobj.synth.trials import pose_error
-from support import refine_job, write_map
+from support import library_part, refine_job, write_map
 
 RECORD_FIELDS = {"object_index", "object_id", "ref_id", "ref_label", "T_map_ref", "fitness", "inlier_rmse",
                  "registrar", "voxel_size", "attempts"}
@@ -72,13 +72,12 @@ def test_same_config_same_map(refined_example, example_copy):
     assert sha(again) == sha(refined_example.out)
 
 
-def test_main_layout_survives_the_job(tmp_path, example_dir, main_map_data):
+def test_main_layout_survives_the_job(tmp_path, example_dir, table_refs, main_map_data):
     ex = load_map(example_dir / "map.pkl.gz")
     main_map_data["objects"] = ex.objects
     path = write_map(tmp_path / "map.pkl.gz", main_map_data)
     before = sha(path)
-    (tmp_path / "refs").symlink_to(example_dir / "refs")
-    record, out = refine_job(tmp_path)
+    record, out = refine_job(tmp_path, refs=table_refs)
     dst = load_map(out)
     assert dst.layout == "main" and isinstance(dst.data["cfg"], DictConfig)
     assert set(dst.data["bg_objects"]) == {"wall", "floor"}
@@ -117,13 +116,14 @@ def cli(*args, cwd=None):
 def test_cli_relative_paths_multirun_sweep_and_table(example_copy, tmp_path):
     """One subprocess, the CLI contract: paths relative to where the command runs (also `out`),
     a Hydra multirun over the voxel (one job folder each, with its .hydra config), the table."""
+    library_part(example_copy / "refs", example_copy / "table", {"dining_table"})    # one pair per job
     sweep = tmp_path / "sweep"
-    p = cli("-m", "map=map.pkl.gz", "refs=refs", "out=refined_${registrar.voxel_size}.pkl.gz",
+    p = cli("-m", "map=map.pkl.gz", "refs=table", "out=refined_${registrar.voxel_size}.pkl.gz",
             "registrar.voxel_size=0.03,0.05", "strategy.voxel_mode=fixed", f"hydra.sweep.dir={sweep}",
             "progress=false", cwd=example_copy)
     assert p.returncode == 0, p.stderr
-    assert "Reference refinement" in p.stdout and "placed on obj 0, obj 1" in p.stdout
-    assert "chair_oak" in p.stdout and "fitness" in p.stdout
+    assert "Reference refinement" in p.stdout and "placed on obj 3" in p.stdout
+    assert "dining_table" in p.stdout and "fitness" in p.stdout
     outs = sorted(example_copy.glob("refined_*.pkl.gz"))
     assert [o.name for o in outs] == ["refined_0.03.pkl.gz", "refined_0.05.pkl.gz"]
     assert {p["voxel_size"] for o in outs for p in load_map(o).data["refobj"]["placements"]} == {0.03, 0.05}
@@ -216,7 +216,7 @@ def test_obj_json_uses_upstream_layout_for_oriented_boxes():
     assert entry["object_caption"] == "a chair"
 
 
-def test_obj_json_on_a_map_with_oriented_boxes(example_copy):
+def test_obj_json_on_a_map_with_oriented_boxes(example_copy, table_refs):
     """Upstream saves oriented boxes; refine ... obj_json= used to crash on them (exit 1)."""
     from conceptgraphs_refobj.geometry import random_rotation
     from conceptgraphs_refobj.io.mapfile import save_map
@@ -228,7 +228,7 @@ def test_obj_json_on_a_map_with_oriented_boxes(example_copy):
         o["bbox_np"] = np.asarray(box.get_box_points())
         o["curr_obj_num"] = int(rng.integers(1, 100))
     save_map(mf, example_copy / "map.pkl.gz")
-    _, out = refine_job(example_copy, extra=[f"obj_json={example_copy / 'obj.json'}"])
+    _, out = refine_job(example_copy, extra=[f"obj_json={example_copy / 'obj.json'}"], refs=table_refs)
     import json
 
     graph = json.loads((example_copy / "obj.json").read_text())

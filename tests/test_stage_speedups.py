@@ -1,5 +1,6 @@
 """The stage's speed-ups change nothing but speed: disk cache, in-memory caches, worker processes,
-extent-relative voxels and the consensus stop (real registrations on the example map)."""
+extent-relative voxels and the consensus stop (real registrations on the example map; the cache
+and consensus tests with its table and sofa only, `furniture_refs`)."""
 
 from __future__ import annotations
 
@@ -32,20 +33,20 @@ def signature(report) -> list:
 
 
 @pytest.fixture(scope="module")
-def disk_cached(example_dir, embedder, tmp_path_factory):
+def disk_cached(example_dir, furniture_refs, embedder, tmp_path_factory):
     """One cold and one warm run with a disk cache, shared by the cache tests."""
     cache = tmp_path_factory.mktemp("features") / "features"
-    cold = run(example_dir, [f"cache_dir={cache}"], embedder)
+    cold = run(example_dir, [f"cache_dir={cache}"], embedder, furniture_refs)
     n_files = len(list(cache.iterdir()))
-    warm = run(example_dir, [f"cache_dir={cache}"], embedder)
+    warm = run(example_dir, [f"cache_dir={cache}"], embedder, furniture_refs)
     return cache, cold, warm, n_files
 
 
-def test_cached_and_uncached_runs_give_identical_maps(example_dir, embedder, disk_cached):
+def test_cached_and_uncached_runs_give_identical_maps(example_dir, furniture_refs, embedder, disk_cached):
     cache, cold, warm, n_files = disk_cached
-    plain = run(example_dir, ["registrar.cache=false"], embedder)
+    plain = run(example_dir, ["registrar.cache=false"], embedder, furniture_refs)
     assert n_files > 0 and len(list(cache.iterdir())) == n_files          # the warm run only read
-    assert len(plain.placements) == 4
+    assert len(plain.placements) == 2
     assert signature(plain) == signature(cold) == signature(warm)
     for a, b in zip(cold.placements, warm.placements):
         np.testing.assert_array_equal(a.points, b.points)
@@ -57,20 +58,24 @@ def test_cache_is_invalidated_by_a_parameter_or_a_reference_file_change(example_
                                                                        tmp_path):
     import shutil
 
+    from support import library_part
+
     cache = tmp_path / "features"
     shutil.copytree(disk_cached[0], cache)             # the example's entries (example_copy: the same files)
     first = {p.name for p in cache.iterdir()}
-    run(example_copy, [f"cache_dir={cache}", "registrar.feature_radius_factor=5.5"], embedder)
+    refs = library_part(example_copy / "refs", tmp_path / "furniture", {"dining_table", "sofa_blue"})
+    run(example_copy, [f"cache_dir={cache}", "registrar.feature_radius_factor=5.5"], embedder, refs)
     second = {p.name for p in cache.iterdir()}
     new_fpfh = {n for n in second - first if n.startswith("fpfh-")}
     assert new_fpfh and not {n for n in second - first if n.startswith(("icp-", "scorer-"))}
     # edit one reference model on disk: its entries are recomputed under new keys
-    manifest = yaml.safe_load((example_copy / "refs" / "refs.yaml").read_text())["references"]
-    model = example_copy / "refs" / manifest[0]["file"]
+    manifest = yaml.safe_load((refs / "refs.yaml").read_text())["references"]
+    model = refs / manifest[0]["file"]
     mesh = trimesh.load(model, force="mesh")
     mesh.apply_scale(1.02)
+    model.unlink()                                     # (a link into example_copy's library: replaced, not written through)
     mesh.export(model)
-    run(example_copy, [f"cache_dir={cache}"], embedder)
+    run(example_copy, [f"cache_dir={cache}"], embedder, refs)
     third = {p.name for p in cache.iterdir()}
     kinds = {n.split("-")[0] for n in third - second}
     assert {"fpfh", "icp", "scorer"} <= kinds
@@ -90,12 +95,12 @@ def test_relative_voxels_follow_the_reference_extent():
         Strategy(voxel_mode="auto")
 
 
-def test_consensus_stop_ends_the_schedule_early_and_keeps_the_pose(example_dir, embedder):
-    full = run(example_dir, ["strategy.consensus_stop=false", "strategy.stop_quality=null"], embedder)
-    quick = run(example_dir, ["strategy.consensus_stop=true", "strategy.stop_quality=null"], embedder)
+def test_consensus_stop_ends_the_schedule_early_and_keeps_the_pose(example_dir, furniture_refs, embedder):
+    full = run(example_dir, ["strategy.consensus_stop=false", "strategy.stop_quality=null"], embedder, furniture_refs)
+    quick = run(example_dir, ["strategy.consensus_stop=true", "strategy.stop_quality=null"], embedder, furniture_refs)
     assert quick.n_attempts < full.n_attempts
     by_pair = {(d.ref.id, d.object_index): d for d in full.placements}
-    assert len(quick.placements) == len(full.placements) == 4
+    assert len(quick.placements) == len(full.placements) == 2
     for d in quick.placements:
         ref = by_pair[(d.ref.id, d.object_index)]
         R = np.asarray(d.T_map_ref)[:3, :3].T @ np.asarray(ref.T_map_ref)[:3, :3]
@@ -121,7 +126,7 @@ def test_benchmark_workload_has_its_references_and_truth(tmp_path):
         assert np.median(d) < 0.02
 
 
-def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, disk_cached, tmp_path):
+def test_a_corrupt_cache_entry_is_recomputed(example_dir, furniture_refs, embedder, disk_cached, tmp_path):
     import shutil
 
     source, first, _, _ = disk_cached
@@ -130,7 +135,7 @@ def test_a_corrupt_cache_entry_is_recomputed(example_dir, embedder, disk_cached,
     entries = sorted(cache.iterdir())
     entries[0].write_bytes(b"PK\x03\x04 half a file")            # a truncated copy
     entries[1].write_bytes(b"")
-    again = run(example_dir, [f"cache_dir={cache}"], embedder)
+    again = run(example_dir, [f"cache_dir={cache}"], embedder, furniture_refs)
     assert signature(again) == signature(first)
     assert entries[0].stat().st_size > 100 and entries[1].stat().st_size > 100   # replaced
 
