@@ -62,13 +62,16 @@ DATA = ROOT.parent / "shared" / "data" / "scannet_scenes"
 CACHE = ROOT / "bench" / ".cache" / "scannet"
 
 
+FITS: dict = {}      # the scans' alignments and instance fits, shared by the builds of one run
+
+
 def build(case: str, seed: int, data: Path) -> tuple[Path, dict]:
     from conceptgraphs_refobj.synth.scannet import CASES, build_case
 
     scan_map, scan_ref, seg = CASES[case]
     out = CACHE / f"{case}-s{seed}"
     info = build_case(data / f"{scan_map}.npz", data / f"{scan_ref}.npz" if scan_ref else None, out, seg, seed,
-                      progress=True)
+                      progress=True, shared_fits=FITS)
     return out, info
 
 

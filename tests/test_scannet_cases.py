@@ -21,11 +21,16 @@ pytestmark = pytest.mark.skipif(not (DATA / "nyu40.json").exists(),
                                 reason=f"{DATA} not found (the shared ScanNet scans are not part of a user's checkout)")
 
 
-def _build(out: Path, seed: int = 0) -> dict:
+# the scans' alignment and instance fits, computed by the first build and shared by the others
+# (`build_case(shared_fits=)`; the ICP they come from is bit-for-bit deterministic: tests/test_real_maps.py)
+FITS: dict = {}
+
+
+def _build(out: Path, seed: int = 0, fits: dict | None = FITS) -> dict:
     from conceptgraphs_refobj.synth.scannet import CASES, build_case
 
     scan_map, scan_ref, seg = CASES[CASE]
-    return build_case(DATA / f"{scan_map}.npz", DATA / f"{scan_ref}.npz", out, seg, seed, cache=False)
+    return build_case(DATA / f"{scan_map}.npz", DATA / f"{scan_ref}.npz", out, seg, seed, cache=False, shared_fits=fits)
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +53,12 @@ def _scan_lookup(scan):
 
 
 def test_same_seed_same_case(case, tmp_path):
+    """Two builds of one seed write the same case; the second reads the scans' fits the first
+    computed (`FITS`), as the bench's builds of one run do, and the truth is the same too."""
     from conceptgraphs_refobj.io.mapfile import load_map
 
     out, info = case
+    assert FITS, "the first build keeps its fits"
     again = tmp_path / "again"
     info2 = _build(again)
     assert info2 == json.loads(json.dumps(info))

@@ -42,6 +42,7 @@ folder.
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -512,15 +513,34 @@ def _supported(scan: Scan, inst: int) -> bool:
 
 
 # -- the case ---------------------------------------------------------------------------------
+class _FitMemo:
+    """`build_case`'s view of a caller's `shared_fits` dict, keyed by the two scans' names: a value is
+    computed on first use and a copy handed out (None: nothing is kept)."""
+
+    def __init__(self, store: dict | None, ref_scan: str, map_scan: str):
+        self.store, self.scans = store, (ref_scan, map_scan)
+
+    def __call__(self, key, compute):
+        if self.store is None:
+            return compute()
+        full = (*self.scans, key)
+        if full not in self.store:
+            self.store[full] = compute()
+        return copy.deepcopy(self.store[full])
+
+
 def case_key(scan_map: Path, scan_ref: Path | None, segmentation: str, seed: int) -> dict:
     return {"version": VERSION, "map_scan": Path(scan_map).stem, "ref_scan": Path(scan_ref).stem if scan_ref else None,
             "segmentation": segmentation, "seed": int(seed)}
 
 
 def build_case(scan_map: str | Path, scan_ref: str | Path | None, out: str | Path, segmentation: str = "realistic",
-               seed: int = 0, progress: bool = False, cache: bool = True) -> dict:
+               seed: int = 0, progress: bool = False, cache: bool = True, shared_fits: dict | None = None) -> dict:
     """Write one case to `out` (see the module's doc); returns its `case.json` summary. With
-    `cache`, a folder already built from the same inputs (same `case_key`) is returned as it is."""
+    `cache`, a folder already built from the same inputs (same `case_key`) is returned as it is.
+    `shared_fits`: a dict the caller shares between builds in one process: the scans' alignment and
+    each instance pair's ICP fit (pure functions of the two scans, whatever the seed or the
+    segmentation) are computed once and read from it after (most of a build's time)."""
     out = Path(out)
     key = case_key(Path(scan_map), Path(scan_ref) if scan_ref else None, segmentation, seed)
     done = out / "case.json"
@@ -550,14 +570,16 @@ def build_case(scan_map: str | Path, scan_ref: str | Path | None, out: str | Pat
     fits: dict[tuple[str, int, int], tuple[np.ndarray, dict]] = {}
     pairs: dict[int, tuple[str, int]] = {}
     bar = _bar(progress, f"{mscan.name}: fits")
+    memo = _FitMemo(shared_fits, rscan.name, mscan.name)
     if not same:
-        T_align = align_scans(rscan, mscan)
+        T_align = memo("align", lambda: align_scans(rscan, mscan))
         cands = []
         jobs = [(j, i) for i in eligible for j in rscan.ids() if rscan.classes[j] == mscan.classes[i]
                 and len(rscan.of(j)) >= MIN_REF_POINTS]
         bar.reset(total=len(jobs))
         for j, i in jobs:
-            T, st = fit_instance(rscan.points[rscan.of(j)], mscan.points[mscan.of(i)], T_align)
+            T, st = memo(("ref", j, i), lambda: fit_instance(rscan.points[rscan.of(j)], mscan.points[mscan.of(i)],
+                                                             T_align))
             bar.update()
             if not is_tight(st):
                 continue
@@ -590,7 +612,8 @@ def build_case(scan_map: str | Path, scan_ref: str | Path | None, out: str | Pat
     for i, i2 in jobs:
         src, j = pairs[i]
         if src == "map" and (src, j, i2) not in fits:     # (the other scan's pairs were all fitted above)
-            T, st = fit_instance(mscan.points[mscan.of(j)], mscan.points[mscan.of(i2)], None)
+            T, st = memo(("map", j, i2), lambda: fit_instance(mscan.points[mscan.of(j)], mscan.points[mscan.of(i2)],
+                                                              None))
             if is_tight(st):
                 fits[(src, j, i2)] = (T, st)
         bar.update()
