@@ -514,8 +514,8 @@ def _supported(scan: Scan, inst: int) -> bool:
 
 # -- the case ---------------------------------------------------------------------------------
 class _FitMemo:
-    """`build_case`'s view of a caller's `shared_fits` dict, keyed by the two scans' names: a value is
-    computed on first use and a copy handed out (None: nothing is kept)."""
+    """`build_case`'s view of a caller's `shared_fits` dict, keyed by the two scans' files: a value
+    is computed on first use and a copy handed out (no dict: nothing is kept)."""
 
     def __init__(self, store: dict | None, ref_scan: str, map_scan: str):
         self.store, self.scans = store, (ref_scan, map_scan)
@@ -570,7 +570,7 @@ def build_case(scan_map: str | Path, scan_ref: str | Path | None, out: str | Pat
     fits: dict[tuple[str, int, int], tuple[np.ndarray, dict]] = {}
     pairs: dict[int, tuple[str, int]] = {}
     bar = _bar(progress, f"{mscan.name}: fits")
-    memo = _FitMemo(shared_fits, rscan.name, mscan.name)
+    memo = _FitMemo(shared_fits, str(Path(scan_ref or scan_map).resolve()), str(Path(scan_map).resolve()))
     if not same:
         T_align = memo("align", lambda: align_scans(rscan, mscan))
         cands = []
