@@ -20,10 +20,10 @@ install:
 test:
 	$(PYTHON) -m pytest -q -n auto --dist loadfile
 
-# the inner loop (about a minute): input handling, matching, repair, metrics, the stage's rules;
-# a test file joins it with `pytestmark = pytest.mark.quick`
+# the inner loop (about two minutes on 2 cores): input handling, matching, repair, metrics, the
+# stage's rules; a test file joins it with `pytestmark = pytest.mark.quick`
 test-quick:
-	$(PYTHON) -m pytest -q -m quick
+	$(PYTHON) -m pytest -q -n auto -m quick
 
 # the property-based fuzz suite with many more examples and fresh randomness (make test runs 20
 # derandomised examples of each property)
