@@ -5,6 +5,11 @@ from __future__ import annotations
 from .stage import RefineReport
 
 
+def _where(d) -> str:
+    """A decision's object as a person reads it: `obj 17`, or `obj 17+21` for a group of pieces."""
+    return "obj " + ("+".join(str(m) for m in d.members) if d.members else str(d.object_index))
+
+
 def summary_rows(report: RefineReport, refs) -> list[dict]:
     rows = []
     for ref in refs:
@@ -13,10 +18,10 @@ def summary_rows(report: RefineReport, refs) -> list[dict]:
         best = max(decs, key=lambda d: (d.accepted, d.fitness or -1.0), default=None)
         parts = []
         if placed:
-            parts.append("placed on " + ", ".join(f"obj {d.object_index}" for d in placed))
+            parts.append("placed on " + ", ".join(_where(d) for d in placed))
         for d in decs:
             if not d.accepted:
-                parts.append(f"obj {d.object_index} rejected: {d.reason}")
+                parts.append(f"{_where(d)} rejected: {d.reason}")
         if not parts and report.match is not None:
             ref_index = next((k for k, r in enumerate(refs) if r.id == ref.id), None)
             gated = [r for r in report.match.rejected if r.ref_index == ref_index]

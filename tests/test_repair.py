@@ -376,3 +376,13 @@ def test_a_few_points_past_the_models_box_are_noise_not_a_part():
     assert not counted[1].passed and "separable" in counted[1].reason      # every point counted: refused
     _, apart = verdicts[0.2, 30, 0.03]
     assert apart.passed and apart.evidence.attached > 0.9 and apart.evidence.contact < 0.03, apart.reason
+
+
+def test_the_summary_names_a_group_by_its_pieces(tmp_path, split_map, capsys):
+    """The printed summary calls a group candidate by all its pieces (`obj 1+2`): the record's
+    `object_index` alone would name the group's first piece and read like that object alone."""
+    _, data = split_map
+    rec, _ = _run(tmp_path, data)
+    assert rec["placements"][0].get("group") == [1, 2]
+    printed = capsys.readouterr().out
+    assert "placed on obj 1+2" in printed and "placed on obj 1;" not in printed
