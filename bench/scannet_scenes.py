@@ -315,11 +315,11 @@ def main() -> int:
                                          "attempts": sum(p["attempts"] for p in anchor_rec["placements"])}
     condition = "with the sweep's views" if args.views else "the map alone, no views"
     print(f"\nsummary (right: placed within {args.rot_tol:g} deg / {args.trans_tol * 100:g} cm on a piece of its "
-          f"instance or of an identical copy; wrong: placements; {condition})")
+          f"instance or of an identical copy; wrong: placements; the metrics before -> after; {condition})")
     print(f"{'case':11s} {'seed':>4s} {'seg':9s} {'refs':>4s} {'right':>5s} {'wrong':>5s} {'(same cls)':>10s} "
           f"{'missed':>6s} {'gIoU':>13s} {'gIoU folded':>13s} {'mIoU':>13s} {'gIoU@5cm':>13s} {'folded@5cm':>13s} "
           f"{'s':>5s} {'attempts':>8s}")
-    ba = lambda r, k: f"{r['before'][k]:6.3f}>{r['after'][k]:6.3f}"  # noqa: E731
+    ba = lambda r, k: f" {r['before'][k]:5.3f}->{r['after'][k]:5.3f}"  # noqa: E731   (before -> after)
     for r in results:
         print(f"{r['case']:11s} {r['seed']:4d} {r['key']['segmentation']:9s} {r['n']:4d} {r['right']:5d} "
               f"{r['wrong']:5d} {r['wrong_same_class']:10d} {r['missed']:6d} {ba(r, 'giou')} {ba(r, 'giou_folded')} "
