@@ -55,19 +55,18 @@ def table_refs(example_dir, tmp_path_factory) -> Path:
     registrations): for the tests of what surrounds a real refine (layouts, hosts, files,
     caches, the command line), which need a real placement, not the chair's look-alike
     decisions (two chairs and a same-class distractor: 27 of the example's 41 registrations)."""
-    from support import library_part
+    from support import TABLE, library_part
 
-    return library_part(example_dir / "refs", tmp_path_factory.mktemp("lib") / "table", {"dining_table"})
+    return library_part(example_dir / "refs", tmp_path_factory.mktemp("lib") / "table", TABLE)
 
 
 @pytest.fixture(scope="session")
 def furniture_refs(example_dir, tmp_path_factory) -> Path:
     """The example's library cut to its table and sofa (objects 3 and 4), for the tests that
     need two placements."""
-    from support import library_part
+    from support import FURNITURE, library_part
 
-    return library_part(example_dir / "refs", tmp_path_factory.mktemp("lib") / "furniture",
-                        {"dining_table", "sofa_blue"})
+    return library_part(example_dir / "refs", tmp_path_factory.mktemp("lib") / "furniture", FURNITURE)
 
 
 @pytest.fixture()

@@ -152,6 +152,12 @@ def chair_with_floor_and_blob(seed=0):
     return t, patch, blob
 
 
+#: parts of the example's library (`library_part`): its dining table (one candidate, object 3), and
+#: its table and sofa (objects 3 and 4)
+TABLE = ("dining_table",)
+FURNITURE = ("dining_table", "sofa_blue")
+
+
 def library_part(refs: Path, out: Path, ids) -> Path:
     """A folder with the references `ids` of the library at `refs` (their files linked)."""
     manifest = yaml.safe_load((refs / "refs.yaml").read_text())

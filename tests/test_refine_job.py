@@ -16,7 +16,7 @@ from omegaconf import DictConfig
 
 from conceptgraphs_refobj.io.mapfile import load_map
 from conceptgraphs_refobj.synth.trials import pose_error
-from support import library_part, refine_job, write_map
+from support import TABLE, library_part, refine_job, write_map
 
 RECORD_FIELDS = {"object_index", "object_id", "ref_id", "ref_label", "T_map_ref", "fitness", "inlier_rmse",
                  "registrar", "voxel_size", "attempts"}
@@ -116,7 +116,7 @@ def cli(*args, cwd=None):
 def test_cli_relative_paths_multirun_sweep_and_table(example_copy, tmp_path):
     """One subprocess, the CLI contract: paths relative to where the command runs (also `out`),
     a Hydra multirun over the voxel (one job folder each, with its .hydra config), the table."""
-    library_part(example_copy / "refs", example_copy / "table", {"dining_table"})    # one pair per job
+    library_part(example_copy / "refs", example_copy / "table", TABLE)    # one pair per job
     sweep = tmp_path / "sweep"
     p = cli("-m", "map=map.pkl.gz", "refs=table", "out=refined_${registrar.voxel_size}.pkl.gz",
             "registrar.voxel_size=0.03,0.05", "strategy.voxel_mode=fixed", f"hydra.sweep.dir={sweep}",

@@ -58,12 +58,12 @@ def test_cache_is_invalidated_by_a_parameter_or_a_reference_file_change(example_
                                                                        tmp_path):
     import shutil
 
-    from support import library_part
+    from support import FURNITURE, library_part
 
     cache = tmp_path / "features"
     shutil.copytree(disk_cached[0], cache)             # the example's entries (example_copy: the same files)
     first = {p.name for p in cache.iterdir()}
-    refs = library_part(example_copy / "refs", tmp_path / "furniture", {"dining_table", "sofa_blue"})
+    refs = library_part(example_copy / "refs", tmp_path / "furniture", FURNITURE)
     run(example_copy, [f"cache_dir={cache}", "registrar.feature_radius_factor=5.5"], embedder, refs)
     second = {p.name for p in cache.iterdir()}
     new_fpfh = {n for n in second - first if n.startswith("fpfh-")}
