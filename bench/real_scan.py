@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -130,6 +131,8 @@ def main() -> int:
     ap.add_argument("--kinds", default="approximate,exact")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--declare-up", action="store_true", help="references declare their up axis")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="copy each refined map here (refined_<kind>_<seed>.pkl.gz) for inspection")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     if not (args.data / "truth.json").exists():
@@ -151,6 +154,9 @@ def main() -> int:
                 out = Path(tmp) / f"refined_{kind}_{seed}.pkl.gz"
                 rec, seconds = run_case(cases[kind], [f"seed={seed}", *args.overrides], out)
                 res = score_case(cases[kind], rec, out)
+                if args.keep:
+                    args.keep.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(out, args.keep / out.name)
                 print(f"\n== {kind} references, seed {seed} ==")
                 print_report(res, seconds)
                 res["attempts"] = attempts(rec)
