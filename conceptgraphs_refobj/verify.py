@@ -60,7 +60,10 @@ It is *accepted* when, in addition (stage level, `RefineStage`):
    unclaimed, the best pose explains),
 10. it is as good as this reference gets: ``1 - Q <= max(exact_ratio * (1 - Q_best), exact_floor)``
    where Q_best is the reference's best plausible quality in the map (a group and its own single
-   pieces are one candidate, never measured against each other), or the quality of a pose
+   pieces are one candidate, never measured against each other; a pair that covers at least
+   `whole_cover` of its model, seen nearly whole, is measured only against pairs covering at least
+   `best_min_cover` of its coverage: a patch a third of the model's size, a cabinet's side panel,
+   is explained better by many models than a whole object with clutter on it), or the quality of a pose
    that passed every rule but the cameras' free space (rule 6: the views say the model is not
    there as placed, not that an object it explains far worse is the reference's). An exact
    reference that explains its own instance at noise level does not also sit on a look-alike
@@ -221,7 +224,8 @@ class Verifier:
                  support: bool = True, min_support: float = 0.1, max_below_floor: float = 0.05,
                  collision_max: float = 0.2, free_space_max: float = 0.05, max_tilt: float = 10.0,
                  ambiguity_ratio: float = 1.5, ambiguity_margin: float = 0.02,
-                 exact_ratio: float = 3.0, exact_floor: float = 0.1,
+                 exact_ratio: float = 3.0, exact_floor: float = 0.1, whole_cover: float = 0.8,
+                 best_min_cover: float = 0.5,
                  split_min_claim: float = 0.4, split_attached_max: float = 0.1, split_min_rest: int = 30,
                  split_contact_max: float = 0.03,
                  strict_min_coverage: float = 0.4, strict_min_extent: float = 0.6, strict_exact_ratio: float = 1.5,
@@ -233,6 +237,7 @@ class Verifier:
         for name, v in (("min_quality", min_quality), ("min_support", min_support),
                         ("max_below_floor", max_below_floor), ("collision_max", collision_max),
                         ("free_space_max", free_space_max), ("exact_floor", exact_floor),
+                        ("whole_cover", whole_cover), ("best_min_cover", best_min_cover),
                         ("split_min_claim", split_min_claim),
                         ("split_attached_max", split_attached_max), ("split_contact_max", split_contact_max),
                         ("strict_min_coverage", strict_min_coverage),
@@ -255,6 +260,8 @@ class Verifier:
         self.ambiguity_margin = float(ambiguity_margin)
         self.exact_ratio = float(exact_ratio)
         self.exact_floor = float(exact_floor)
+        self.whole_cover = float(whole_cover)
+        self.best_min_cover = float(best_min_cover)
         self.split_min_claim = float(split_min_claim)
         self.split_attached_max = float(split_attached_max)
         self.split_contact_max = float(split_contact_max)

@@ -136,3 +136,30 @@ def test_floor_is_found_in_a_floor_segment_that_also_holds_furniture_and_wall():
     assert f is not None
     assert f.up @ np.array([0.0, 0.0, 1.0]) > 0.999 and abs(f.height) < 0.01 and f.noise < 0.01
     assert fit_floor(rng.uniform(0, 1, (3000, 3)), None) is None            # a blob is no floor
+
+
+def test_an_object_seen_whole_is_not_refused_for_a_patch_explained_better(stage, embedder):
+    """Rule 10 measures a pair seen nearly whole (coverage >= `verify.whole_cover`) only against
+    pairs covering at least `verify.best_min_cover` of its coverage: a stool seen whole, with
+    1.5 cm of noise (quality about 0.82, coverage 1.00), is its reference's object, though a third
+    of an identical stool 3 m away is explained at 1.00 (a patch is easily explained better than
+    a whole object). With the patch counted (`best_min_cover=0`, rule 10 as it was) the stool is
+    refused as "a different object" and the reference sits nowhere."""
+    trial = make_trial("stool", 3)
+    ref = trial.reference
+    full, _ = voxel_downsample(trial.full_observed, 0.01)
+    whole = full + np.random.default_rng(0).normal(0.0, 0.015, full.shape)
+    axis = np.linalg.svd(ref - ref.mean(axis=0), full_matrices=False)[2][0]
+    along = (ref - ref.mean(axis=0)) @ axis
+    third = ref[along > np.quantile(along, 2 / 3)]
+    T = trial.T_map_ref.copy()
+    T[:3, 3] += [3.0, 0.0, 0.0]
+    patch, _ = voxel_downsample(transform_points(T, third), 0.01)
+    objs = [_obj(0, "stool", whole), _obj(1, "stool", patch)]
+    report = stage.run(objs, [Reference("s", "stool", None, ref)], map_voxel=0.01)
+    by = {d.object_index: d for d in report.decisions}
+    assert by[0].accepted and by[0].coverage >= 0.8 and by[0].quality < 0.9, (by[0].reason, by[0].coverage)
+    assert by[1].quality > by[0].quality and by[1].coverage < 0.5 * by[0].coverage and not by[1].accepted
+    old = build_stage(compose_app(["progress=false", "verify.best_min_cover=0"]), embedder=embedder)
+    before = {d.object_index: d for d in old.run(objs, [Reference("s", "stool", None, ref)], map_voxel=0.01).decisions}
+    assert not before[0].accepted and before[0].reason.startswith("a different object"), before[0].reason

@@ -65,7 +65,10 @@ def _within_best(run: Run, plausible: list) -> list:
     and the assignment chooses between them. A group is still measured against a smaller group
     inside it (chair and legs against chair, legs and a box left on the seat). The best counts
     a pair whose pose the cameras rule out (free space) too: the views say the model is not
-    there as placed, not that a worse-explained object is the reference's."""
+    there as placed, not that a worse-explained object is the reference's. A pair seen nearly
+    whole (coverage >= `whole_cover`) is measured only against pairs covering at least
+    `best_min_cover` of its coverage: a patch a third of the model's size is explained well by
+    many models."""
     v = run.verifier
     by_ref: dict[int, list] = {}
     for key, out in run.outcomes.items():
@@ -74,9 +77,13 @@ def _within_best(run: Run, plausible: list) -> list:
     ranked = []
     for key in plausible:
         q = run.outcomes[key].chosen.score.quality
+        cov = run.outcomes[key].chosen.score.coverage
+        cover = v.best_min_cover * cov if cov >= v.whole_cover else 0.0
         bq, bo, empty = q, key[1], False
         for k in sorted(by_ref[key[0]]):
             if k == key or _piece_of(run.jobs[key], run.jobs[k]) or _piece_of(run.jobs[k], run.jobs[key]):
+                continue
+            if run.outcomes[k].chosen.score.coverage < cover:
                 continue
             if run.outcomes[k].chosen.score.quality > bq:
                 bq, bo, empty = run.outcomes[k].chosen.score.quality, k[1], not run.outcomes[k].accepted
