@@ -144,6 +144,8 @@ def main() -> int:
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     summary, dump = [], []
+    if args.keep:
+        args.keep.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         cases = {"approximate": with_declared_up(args.data, Path(tmp) / "approximate") if args.declare_up
                  else args.data}
@@ -155,7 +157,6 @@ def main() -> int:
                 rec, seconds = run_case(cases[kind], [f"seed={seed}", *args.overrides], out)
                 res = score_case(cases[kind], rec, out)
                 if args.keep:
-                    args.keep.mkdir(parents=True, exist_ok=True)
                     shutil.copyfile(out, args.keep / out.name)
                 print(f"\n== {kind} references, seed {seed} ==")
                 print_report(res, seconds)
