@@ -87,7 +87,7 @@ def run(cfg: DictConfig) -> dict:
     views = session.views(_path(cfg, "dataset") if cfg.get("dataset") else None)
     refined, report = session.refine_map(mapfile, views=views)
     _write(out_path, "out", lambda: save_map(refined, out_path))
-    print_summary(report, library)
+    print_summary(report, library, refusals=int(cfg.get("summary_refusals", 3)))
     print(f"wrote {out_path}")
     if cfg.get("obj_json"):
         from .io.objjson import write_obj_json

@@ -380,9 +380,12 @@ def test_a_few_points_past_the_models_box_are_noise_not_a_part():
 
 def test_the_summary_names_a_group_by_its_pieces(tmp_path, split_map, capsys):
     """The printed summary calls a group candidate by all its pieces (`obj 1+2`): the record's
-    `object_index` alone would name the group's first piece and read like that object alone."""
+    `object_index` alone would name the group's first piece and read like that object alone.
+    `summary_refusals=1`: one refusal named, the other three counted (the record keeps all)."""
     _, data = split_map
-    rec, _ = _run(tmp_path, data)
+    rec, _ = _run(tmp_path, data, "summary_refusals=1")
     assert rec["placements"][0].get("group") == [1, 2]
     printed = capsys.readouterr().out
     assert "placed on obj 1+2" in printed and "placed on obj 1;" not in printed
+    assert printed.count(" rejected: ") == 1 and "3 more candidates refused" in printed, printed
+    assert len(rec["rejected"]) == 4

@@ -163,3 +163,30 @@ def test_an_object_seen_whole_is_not_refused_for_a_patch_explained_better(stage,
     old = build_stage(compose_app(["progress=false", "verify.best_min_cover=0"]), embedder=embedder)
     before = {d.object_index: d for d in old.run(objs, [Reference("s", "stool", None, ref)], map_voxel=0.01).decisions}
     assert not before[0].accepted and before[0].reason.startswith("a different object"), before[0].reason
+
+
+def test_the_summary_names_the_nearest_misses_first_and_counts_the_rest(stage, capsys):
+    """A reference with several refused candidates: the printed row names the best explained
+    refusals first (quality x coverage: the share of the model explained; `summary_refusals`, 3 by
+    default) and counts the others; -1 names every one."""
+    from conceptgraphs_refobj.report import print_summary, summary_rows
+
+    a, b = make_trial("chair", 1), make_trial("chair", 1, observed_variant=LOOKALIKE)
+    rng = np.random.default_rng(3)
+    boxes = [rng.uniform(0.0, s, (600, 3)) for s in (0.5, 0.6)]
+    objs = [_obj(i, "chair", p) for i, p in enumerate(_apart(a.observed, b.observed, *boxes))]
+    ref = Reference("a", "chair", None, a.reference)
+    report = stage.run(objs, [ref], map_voxel=0.01)
+    assert [d.object_index for d in report.placements] == [0], [(d.object_index, d.reason) for d in report.decisions]
+    refused = sorted(report.rejected, key=lambda d: 1.0 if d.quality is None or d.coverage is None
+                     else -d.quality * d.coverage)
+    assert len(refused) == 3, [(d.object_index, d.reason) for d in report.decisions]
+    [row] = summary_rows(report, [ref], refusals=1)
+    assert row["result"] == f"placed on obj 0; obj {refused[0].object_index} rejected: {refused[0].reason}; " \
+                            "2 more candidates refused", row["result"]
+    assert row["quality"] == f"{report.placements[0].quality:.2f}"
+    [every] = summary_rows(report, [ref], refusals=-1)
+    assert all(f"obj {d.object_index} rejected: {d.reason}" in every["result"] for d in refused)
+    assert "more candidate" not in every["result"]
+    print_summary(report, [ref])                               # the default names all three here
+    assert "more candidate" not in capsys.readouterr().out
