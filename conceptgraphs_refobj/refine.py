@@ -59,6 +59,17 @@ def max_map_bytes(cfg: DictConfig) -> int:
     return value
 
 
+def summary_refusals(cfg: DictConfig) -> int:
+    """`summary_refusals` (refusals named per reference in the printed summary; -1: all) as an
+    integer >= -1, or a ConfigError (checked before the stage runs, not after)."""
+    from .errors import ConfigError
+
+    value = cfg.get("summary_refusals", 3)
+    if isinstance(value, bool) or not isinstance(value, int) or value < -1:
+        raise ConfigError(f"summary_refusals must be a whole number of refusals (-1: all), got {value!r}")
+    return value
+
+
 def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
@@ -75,6 +86,7 @@ def run(cfg: DictConfig) -> dict:
     for key in ("out", "obj_json", "render"):
         if cfg.get(key):
             _check_writable(_path(cfg, key), key)      # before the stage runs, not after
+    refusals = summary_refusals(cfg)
     mapfile = load_map(map_path, max_bytes=max_map_bytes(cfg))
     library = load_stage_library(cfg, refs_path)
     log.info("map %s: %d objects (%s layout); %d references", map_path, len(mapfile.objects),
@@ -87,7 +99,7 @@ def run(cfg: DictConfig) -> dict:
     views = session.views(_path(cfg, "dataset") if cfg.get("dataset") else None)
     refined, report = session.refine_map(mapfile, views=views)
     _write(out_path, "out", lambda: save_map(refined, out_path))
-    print_summary(report, library, refusals=int(cfg.get("summary_refusals", 3)))
+    print_summary(report, library, refusals=refusals)
     print(f"wrote {out_path}")
     if cfg.get("obj_json"):
         from .io.objjson import write_obj_json

@@ -288,7 +288,8 @@ def test_fuzz_gt_npz(tmp_path, points, labels):
 # -- command-line values --------------------------------------------------------------------------
 CLI_KEYS = ["seed", "reference_points", "workers", "output_voxel_size", "fallback_voxel_size", "duplicate_max",
             "absorb_min", "matcher.min_points", "matcher.window", "matcher.split_max_ratio", "verify.min_quality",
-            "verify.max_tilt", "strategy.retries", "strategy.voxel_sizes", "registrar.voxel_size", "max_map_bytes"]
+            "verify.max_tilt", "strategy.retries", "strategy.voxel_sizes", "registrar.voxel_size", "max_map_bytes",
+            "summary_refusals"]
 CLI_VALUES = st.one_of(st.integers(-10**12, 10**12), st.floats(allow_nan=True, allow_infinity=True),
                        st.text(alphabet=st.characters(codec="ascii", exclude_characters="'\\"), max_size=12),
                        st.lists(st.floats(-1, 1, allow_nan=False), max_size=3))
@@ -312,9 +313,10 @@ def test_fuzz_command_line_values(tmp_path, key_i, value):
     def use():
         build_stage(cfg)
         load_stage_library(cfg, d)
-        from conceptgraphs_refobj.refine import max_map_bytes
+        from conceptgraphs_refobj.refine import max_map_bytes, summary_refusals
 
         max_map_bytes(cfg)
+        summary_refusals(cfg)
 
     _expect_clean(use, key.split(".")[-1], "config", str(d))
 

@@ -316,10 +316,14 @@ def test_evaluate_out_an_existing_directory_exits_2(tmp_path, alidev_map_data):
 
 
 @pytest.mark.parametrize("override,match", [("seed=abc", "invalid stage config"),
-                                            ("reference_points=-1", "reference_points must be")])
+                                            ("reference_points=-1", "reference_points must be"),
+                                            ("summary_refusals=abc", "summary_refusals must be"),
+                                            ("summary_refusals=-2", "summary_refusals must be")])
 def test_bad_numbers_on_the_command_line(tmp_path, example_dir, override, match):
+    """Refused before the stage runs: nothing is written."""
     with pytest.raises(ConfigError, match=match):
         _job(tmp_path, example_dir / "map.pkl.gz", example_dir / "refs", None, override)
+    assert not (tmp_path / "out.pkl.gz").exists()
 
 
 def _refine_cli(tmp_path, *words, module="conceptgraphs_refobj.refine", run_dir=True):
