@@ -123,7 +123,7 @@ def test_cli_relative_paths_multirun_sweep_and_table(example_copy, tmp_path):
             "progress=false", cwd=example_copy)
     assert p.returncode == 0, p.stderr
     assert "Reference refinement" in p.stdout and "placed on obj 3" in p.stdout
-    assert "dining_table" in p.stdout and "fitness" in p.stdout
+    assert "dining_table" in p.stdout and "quality" in p.stdout
     outs = sorted(example_copy.glob("refined_*.pkl.gz"))
     assert [o.name for o in outs] == ["refined_0.03.pkl.gz", "refined_0.05.pkl.gz"]
     assert {p["voxel_size"] for o in outs for p in load_map(o).data["refobj"]["placements"]} == {0.03, 0.05}
