@@ -112,17 +112,18 @@ def test_a_broken_model_folder_is_named_in_the_error(tmp_path):
         SentenceEmbedder(backend="onnx")
 
 
-def test_the_record_does_not_depend_on_the_similaritys_last_digits(example_copy):
+def test_the_record_does_not_depend_on_the_similaritys_last_digits(refined_example, example_copy):
     """Two embedders of one model (numpy and torch, CPU and GPU) differ in the 7th digit; the
     refined record lists the same decisions in the same order (it listed them by exact
-    similarity, so ties of 1.0 against 0.9999999 reordered the placements)."""
+    similarity, so ties of 1.0 against 0.9999999 reordered the placements). The plain run is
+    the session's default job on the example."""
     from support import refine_job
 
     def strip(rec):
         return {key: [{k: v for k, v in d.items() if k not in ("similarity", "runtime_s")} for d in rec[key]]
                 for key in ("placements", "rejected")}
 
-    plain, _ = refine_job(example_copy, "plain.pkl.gz")
+    plain = refined_example.record
     nudged, _ = refine_job(example_copy, "nudged.pkl.gz", ["embedder._target_=support.nudged_embedder"])
     sims = [(a["similarity"], b["similarity"]) for a, b in zip(plain["placements"], nudged["placements"])]
     assert any(a != b for a, b in sims), "the nudge must change the similarities, or the test proves nothing"
