@@ -40,6 +40,7 @@ class PipelineRun:
     rerun_path: Path | None = None
     report: object | None = None
     library: object | None = None
+    summary_refusals: int = 3
     events: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -102,7 +103,7 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     """Map the sequence, refine (when configured), consolidate captions, save; see the module doc."""
     import open3d as o3d
 
-    from .config import stage_node
+    from .config import stage_node, summary_refusals
     from .io.mapfile import MapFile, save_map
     from .io.objjson import write_obj_json
     from .io.replica import load_replica_sequence
@@ -113,9 +114,10 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     progress = bool(cfg.get("progress", True)) if progress is None else progress
     node = stage_node(cfg)                       # fails loudly on `refine` as a plain string
+    refusals = summary_refusals(node) if node is not None else 3      # a bad value stops here, not at the end
     root = ensure_dataset(cfg)
     exp_dir = root / "exps" / str(cfg.exp_suffix)
-    run = PipelineRun(exp_dir=exp_dir)
+    run = PipelineRun(exp_dir=exp_dir, summary_refusals=refusals)
 
     known = set(MapperConfig.__dataclass_fields__)
     extra = OmegaConf.to_container(cfg.mapper, resolve=True) if cfg.get("mapper") is not None else {}
@@ -188,7 +190,7 @@ def _print_run(run: PipelineRun) -> None:
     if run.report is not None:
         from .report import print_summary
 
-        print_summary(run.report, run.library)
+        print_summary(run.report, run.library, refusals=run.summary_refusals)
     for label, path in (("map", run.pcd_path), ("scene graph", run.obj_json_path),
                         ("render", run.render_path), ("rerun recording", run.rerun_path)):
         if path is not None:

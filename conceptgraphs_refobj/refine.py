@@ -59,22 +59,11 @@ def max_map_bytes(cfg: DictConfig) -> int:
     return value
 
 
-def summary_refusals(cfg: DictConfig) -> int:
-    """`summary_refusals` (refusals named per reference in the printed summary; -1: all) as an
-    integer >= -1, or a ConfigError (checked before the stage runs, not after)."""
-    from .errors import ConfigError
-
-    value = cfg.get("summary_refusals", 3)
-    if isinstance(value, bool) or not isinstance(value, int) or value < -1:
-        raise ConfigError(f"summary_refusals must be a whole number of refusals (-1: all), got {value!r}")
-    return value
-
-
 def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
 
-    from .config import load_stage_library
+    from .config import load_stage_library, summary_refusals
     from .io.mapfile import load_map, save_map
     from .report import print_summary
     from .session import RefineSession

@@ -12,5 +12,3 @@ overwrite: false  # allow out == map (the input is then replaced atomically)
 render: null      # optional PNG path: before/after top and perspective views
 obj_json: null    # optional scene-graph JSON (upstream's obj_json layout + reference metadata)
 max_map_bytes: 4294967296   # refuse maps that decompress to more than this (4 GiB)
-summary_refusals: 3         # refused candidates the printed summary names per reference, the nearest
-                            # misses (quality x coverage) first (-1: all); every refusal is in the output's record

@@ -103,6 +103,13 @@ def test_refine_as_plain_string_fails_loudly(scene_root):
         run_pipeline(cfg)
 
 
+def test_a_bad_summary_setting_stops_the_host_run_before_any_work(tmp_path):
+    """`refine.summary_refusals` is checked before the dataset is read or mapped, not when the
+    summary is printed at the end (the folder here holds no sequence: no other error comes first)."""
+    with pytest.raises(ConfigError, match="summary_refusals must be"):
+        run_pipeline(embedded_cfg(tmp_path, ["scene_id=office7", "+refine=on", "refine.summary_refusals=many"]))
+
+
 def test_missing_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(InputError, match="no sequence here"):
         run_pipeline(embedded_cfg(tmp_path, ["scene_id=office7"]))
@@ -112,11 +119,12 @@ def test_card_command_runs_embedded_when_upstream_is_absent(scene_root):
     env = dict(os.environ, CONCEPTGRAPHS_REFOBJ_HOST="auto")
     p = subprocess.run([sys.executable, "-m", "conceptgraphs.slam.rerun_realtime_mapping", "+refine=on",
                         f"dataset_root={scene_root}", *SMALL, "stride=24", "exp_suffix=cli", "refine.progress=false",
-                        "refine.render_png=true", f"hydra.run.dir={scene_root}/hydra"],
+                        "refine.render_png=true", "refine.summary_refusals=0", f"hydra.run.dir={scene_root}/hydra"],
                        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-3000:]
     exp = scene_root / "room0_like" / "exps" / "cli"
     assert "phases: frames -> refine -> captions -> save" in p.stdout
+    assert "more candidates refused" in p.stdout and " rejected: " not in p.stdout  # summary_refusals=0: counted only
     assert (exp / "pcd_cli.pkl.gz").exists() and (exp / "obj_json_cli.json").exists()
     assert (exp / "refine_before_after.png").stat().st_size > 10_000
 

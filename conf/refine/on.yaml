@@ -21,6 +21,8 @@ split: true                   # a segment larger than its reference (floor, a ne
                               # the part the model explains; the rest stays a map object (record: splits)
 dataset: null                 # posed RGB-D frames of the map (Replica or Redwood layout): free-space check
 progress: true
+summary_refusals: 3           # refused candidates the printed summary names per reference, the nearest
+                              # misses (quality x coverage) first (-1: all); every refusal is in the output's record
 cache_dir: null               # folder for reference features on disk (keyed by content + parameters)
 use_host_clip: true           # host pipelines: embed labels with the host's loaded CLIP (on its device), not refine.embedder
 workers: auto                 # processes registering candidate pairs in parallel (same map for any count): a number,
