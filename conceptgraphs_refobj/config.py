@@ -19,15 +19,6 @@ from .errors import ConfigError
 CONFIG_MODULE = "conceptgraphs_refobj.conf"
 
 
-def summary_refusals(cfg: DictConfig) -> int:
-    """`summary_refusals` of a stage node (refusals named per reference in the printed summary;
-    -1: all) as an integer >= -1, or a ConfigError (checked before the stage runs, not after)."""
-    value = cfg.get("summary_refusals", 3)
-    if isinstance(value, bool) or not isinstance(value, int) or value < -1:
-        raise ConfigError(f"summary_refusals must be a whole number of refusals (-1: all), got {value!r}")
-    return value
-
-
 def stage_node(cfg: DictConfig) -> DictConfig | None:
     """The `refine` node of a host config; fail loudly if Hydra never found our group.
 

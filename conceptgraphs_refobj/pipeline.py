@@ -40,7 +40,7 @@ class PipelineRun:
     rerun_path: Path | None = None
     report: object | None = None
     library: object | None = None
-    summary_refusals: int = 3
+    summary_refusals: int = 3                  # report.SUMMARY_REFUSALS; set from the stage node
     events: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -103,18 +103,19 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     """Map the sequence, refine (when configured), consolidate captions, save; see the module doc."""
     import open3d as o3d
 
-    from .config import stage_node, summary_refusals
+    from .config import stage_node
     from .io.mapfile import MapFile, save_map
     from .io.objjson import write_obj_json
     from .io.replica import load_replica_sequence
     from .mapping.mapper import Mapper, MapperConfig
+    from .report import summary_refusals
     from .session import RefineSession
     from .synth.detector import SimulatedDetector
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     progress = bool(cfg.get("progress", True)) if progress is None else progress
     node = stage_node(cfg)                       # fails loudly on `refine` as a plain string
-    refusals = summary_refusals(node) if node is not None else 3      # a bad value stops here, not at the end
+    refusals = summary_refusals(node)            # a bad value stops here, not when the summary prints
     root = ensure_dataset(cfg)
     exp_dir = root / "exps" / str(cfg.exp_suffix)
     run = PipelineRun(exp_dir=exp_dir, summary_refusals=refusals)

@@ -63,9 +63,9 @@ def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
 
-    from .config import load_stage_library, summary_refusals
+    from .config import load_stage_library
     from .io.mapfile import load_map, save_map
-    from .report import print_summary
+    from .report import print_summary, summary_refusals
     from .session import RefineSession
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)

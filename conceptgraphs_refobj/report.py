@@ -2,7 +2,20 @@
 
 from __future__ import annotations
 
+from .errors import ConfigError
 from .stage import RefineReport
+
+SUMMARY_REFUSALS = 3     # refusals the printed summary names per reference (conf/refine/on.yaml's default)
+
+
+def summary_refusals(cfg) -> int:
+    """`summary_refusals` of a stage node (refusals named per reference in the printed summary;
+    -1: all) as an integer >= -1, or a ConfigError (checked before the stage runs, not after);
+    no node: the default."""
+    value = SUMMARY_REFUSALS if cfg is None else cfg.get("summary_refusals", SUMMARY_REFUSALS)
+    if isinstance(value, bool) or not isinstance(value, int) or value < -1:
+        raise ConfigError(f"summary_refusals must be a whole number of refusals (-1: all), got {value!r}")
+    return value
 
 
 def _where(d) -> str:
@@ -19,7 +32,7 @@ def _closeness(d) -> float:
     return float(d.quality) * float(d.coverage)
 
 
-def summary_rows(report: RefineReport, refs, refusals: int = 3) -> list[dict]:
+def summary_rows(report: RefineReport, refs, refusals: int = SUMMARY_REFUSALS) -> list[dict]:
     """One row per reference. `refusals`: how many refused candidates a row names, the nearest
     misses first (`_closeness`); the rest are counted (negative: all). Every refusal and its
     reason is in the record written into the refined map (`refobj.rejected`)."""
@@ -53,7 +66,7 @@ def summary_rows(report: RefineReport, refs, refusals: int = 3) -> list[dict]:
     return rows
 
 
-def print_summary(report: RefineReport, refs, console=None, refusals: int = 3) -> None:
+def print_summary(report: RefineReport, refs, console=None, refusals: int = SUMMARY_REFUSALS) -> None:
     """The summary table (`summary_rows`), then the counts; `refusals` as there."""
     from rich.console import Console
     from rich.table import Table

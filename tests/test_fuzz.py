@@ -313,8 +313,8 @@ def test_fuzz_command_line_values(tmp_path, key_i, value):
     def use():
         build_stage(cfg)
         load_stage_library(cfg, d)
-        from conceptgraphs_refobj.config import summary_refusals
         from conceptgraphs_refobj.refine import max_map_bytes
+        from conceptgraphs_refobj.report import summary_refusals
 
         max_map_bytes(cfg)
         summary_refusals(cfg)
