@@ -1,10 +1,13 @@
 """The stage on real ScanNet scans: maps from one scan, references cut from another scan of the room.
 
-    python bench/scannet_scenes.py [--cases 0001-real,0005-clean | all] [--quick] [--seeds 0,1]
+    python bench/scannet_scenes.py [--cases 0001-real,0005-clean | all | tuned | held_out] [--quick] [--seeds 0,1]
                                    [--rot-tol 10] [--trans-tol 0.10] [--no-anchor] [--views] [overrides ...]
 
-Each case (`synth.scannet.CASES`: 9 cases, 7 rooms; `--quick`: 3 of them) is built once by
-`synth.scannet.build_case` and cached in `bench/.cache/scannet/<case>-s<seed>/`:
+Each case (`synth.scannet.CASES`: 13 cases, 9 rooms; `--quick`: 3 of them) is built once by
+`synth.scannet.build_case` and cached in `bench/.cache/scannet/<case>-s<seed>/`. `--cases tuned`:
+the 9 cases of 7 rooms every rule was set on (`all` before 2026-12-21); `--cases held_out`: the 4
+cases of the two rooms added after (scene0009, scanned three times, and scene0007), on which no
+rule was tuned: a change is judged on them, never fitted to them.
 
 * the map: one scan as a short camera sweep sees it (hidden-point removal from 4 viewpoints at
   1.5 m), one object per visible instance (`clean`) or a detector's segmentation (`realistic`:
@@ -255,11 +258,11 @@ def print_case(name: str, info: dict, res: dict, before: dict, after: dict, seco
 
 
 def main() -> int:
-    from conceptgraphs_refobj.synth.scannet import CASES, QUICK_CASES
+    from conceptgraphs_refobj.synth.scannet import CASES, HELD_OUT_CASES, QUICK_CASES, TUNED_CASES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DATA)
-    ap.add_argument("--cases", default="all", help=f"comma-separated, or 'all' ({', '.join(CASES)})")
+    ap.add_argument("--cases", default="all", help=f"comma-separated, or 'all', 'tuned', 'held_out' ({', '.join(CASES)})")
     ap.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK_CASES)}")
     ap.add_argument("--seeds", default="0", help="comma-separated seeds (the case's draws and the stage's seed=)")
     ap.add_argument("--rot-tol", type=float, default=10.0, help="degrees")
@@ -274,7 +277,8 @@ def main() -> int:
     if not (args.data / "nyu40.json").exists():
         print(f"skipped: {args.data} not found (the shared ScanNet scans are not part of a user's checkout)")
         return 0
-    names = list(QUICK_CASES) if args.quick else (list(CASES) if args.cases == "all" else args.cases.split(","))
+    sets = {"all": list(CASES), "tuned": list(TUNED_CASES), "held_out": list(HELD_OUT_CASES)}
+    names = list(QUICK_CASES) if args.quick else sets.get(args.cases, args.cases.split(","))
     unknown = [n for n in names if n not in CASES]
     if unknown:
         print(f"unknown case(s) {', '.join(unknown)}; known: {', '.join(CASES)}", file=sys.stderr)
@@ -329,7 +333,15 @@ def main() -> int:
             print(f"{'  anchor':11s} {'':4s} {'':9s} {a['n']:4d} {a['right']:5d} {a['wrong']:5d} {a['wrong_same_class']:10d} "
                   f"{a['missed']:6d} {'-':>13s} {'-':>13s} {'-':>13s} {'-':>13s} {'-':>13s} {a['seconds']:5.1f} "
                   f"{a['attempts']:8d}")
-    tot = {k: sum(r[k] for r in results) for k in ("n", "right", "wrong", "wrong_same_class", "missed", "attempts")}
+    keys = ("n", "right", "wrong", "wrong_same_class", "missed", "attempts")
+    groups = {"tuned": [r for r in results if r["case"] not in HELD_OUT_CASES],
+              "held out": [r for r in results if r["case"] in HELD_OUT_CASES]}
+    if all(groups.values()):       # a run over both sets: each on its own line (the held-out rooms tune nothing)
+        for label, rows in groups.items():
+            sub = {k: sum(r[k] for r in rows) for k in keys}
+            print(f"{'  ' + label:11s} {'':4s} {'':9s} {sub['n']:4d} {sub['right']:5d} {sub['wrong']:5d} "
+                  f"{sub['wrong_same_class']:10d} {sub['missed']:6d}   attempts {sub['attempts']}")
+    tot = {k: sum(r[k] for r in results) for k in keys}
     print(f"{'total':11s} {'':4s} {'':9s} {tot['n']:4d} {tot['right']:5d} {tot['wrong']:5d} {tot['wrong_same_class']:10d} "
           f"{tot['missed']:6d}   attempts {tot['attempts']}, refine {sum(r['seconds'] for r in results):.0f} s "
           f"({time.perf_counter() - t_all:.0f} s in all)")

@@ -52,6 +52,22 @@ def _scan_lookup(scan):
     return instances
 
 
+def test_the_held_out_cases_share_no_room_with_the_tuned_ones():
+    """`HELD_OUT_CASES` are rooms no rule was set on: none of their scans is a scan of a room
+    the tuned cases use, and every case names shared scans that exist."""
+    from conceptgraphs_refobj.synth.scannet import CASES, HELD_OUT_CASES, TUNED_CASES
+
+    assert set(HELD_OUT_CASES) | set(TUNED_CASES) == set(CASES) and not set(HELD_OUT_CASES) & set(TUNED_CASES)
+
+    def rooms(cases):
+        return {scan.split("_")[0] for c in cases for scan in CASES[c][:2] if scan}
+
+    assert rooms(HELD_OUT_CASES) and not rooms(HELD_OUT_CASES) & rooms(TUNED_CASES)
+    for name, (scan_map, scan_ref, seg) in CASES.items():
+        assert seg in ("clean", "realistic"), name
+        assert all((DATA / f"{s}.npz").exists() for s in (scan_map, scan_ref) if s), name
+
+
 def test_same_seed_same_case(case, tmp_path):
     """Two builds of one seed write the same case; the second reads the scans' fits the first
     computed (`FITS`), as the bench's builds of one run do, and the truth is the same too."""

@@ -137,7 +137,15 @@ CASES = {
     "0010-real": ("scene0010_00", "scene0010_01", "realistic"),
     "0004-real": ("scene0004_00", None, "realistic"),
     "0008-real": ("scene0008_00", None, "realistic"),
+    # two rooms no rule of the stage was set on: first run on 2026-12-21 (docs/RESULTS.md), to
+    # be kept out of tuning (a change is judged on them, not fitted to them)
+    "0009-clean": ("scene0009_02", "scene0009_01", "clean"),
+    "0009-real": ("scene0009_01", "scene0009_00", "realistic"),
+    "0009-real2": ("scene0009_00", "scene0009_02", "realistic"),
+    "0007-real": ("scene0007_00", None, "realistic"),
 }
+HELD_OUT_CASES = ("0009-clean", "0009-real", "0009-real2", "0007-real")
+TUNED_CASES = tuple(c for c in CASES if c not in HELD_OUT_CASES)
 QUICK_CASES = ("0005-real", "0001-clean", "0004-real")
 
 
