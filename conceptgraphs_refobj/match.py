@@ -39,7 +39,10 @@ another known kind (`chair` for "bed") is not, whatever the embedding says; an o
 name ("object", "furniture", `otherfurniture`, none) is of *unknown* kind, a candidate judged on
 geometry alone (with the stricter rules of `verify.py` for pairs without words); every other object of
 compatible size is held in *reserve*: the stage tries the best `reserve_k` of them (by how
-well their size fits) for a reference no candidate explained. Each candidate carries its
+well their size fits) for a reference no candidate explained. A reference whose own words name
+no kind the vocabulary knows (`Matcher.unnamed`) has nothing to speak against an object, so it
+is matched as in geometry-only mode: objects the embedding does not pick are *unknown*, not in
+reserve. Each candidate carries its
 `prior` ("words", "text", "related", "unknown", "reserve"), and the candidates of a reference
 are ranked by it, then by similarity, then by size.
 
@@ -277,6 +280,20 @@ class Matcher:
             rel = rel_desc if rel_desc != "open" else rel
         return rel
 
+    def unnamed(self, refs, rule: str) -> frozenset[int]:
+        """The references whose label and description name no kind of object the vocabulary
+        knows ("carver", "lounge", "hutch": a regional or trade word it lacks). Their words
+        cannot speak against any object, so they are matched as in geometry-only mode: an object
+        the embedding does not pick is of unknown kind (judged on geometry, by the strict rules,
+        `geometry_k` of them by size, groups of pieces included), not held in reserve as if
+        its name were another kind's."""
+        from .vocab import concepts_of
+
+        if rule == "none" or not self.words:
+            return frozenset()
+        return frozenset(i for i, r in enumerate(refs)
+                         if not concepts_of(r.label) and not concepts_of(str(r.description or "")))
+
     def off_floor(self, points: np.ndarray, floor) -> np.ndarray:
         """A segment without the floor it bled into (`floor`: `context.Floor`, or None): its
         points within the floor band *outside* the footprint of the rest (grown by 5 cm). A real
@@ -313,6 +330,7 @@ class Matcher:
         bled = {j: self.split_max_ratio > 0 and len(objects[j].points) - len(shape[j]) >= self.min_points
                 for j in eligible}
         relations: dict[tuple[int, int], str] = {}
+        unnamed = self.unnamed(refs, rule)
         for i, ref in enumerate(refs):
             other = labels != labels[i]
             top = max((float(sims[i, j]) for j in eligible), default=-1.0)
@@ -347,6 +365,8 @@ class Matcher:
                         prior = "text"
                     elif rel == "related":
                         prior = "related"
+                    elif i in unnamed:
+                        prior = "unknown"                  # words the vocabulary lacks speak against nothing
                     else:
                         prior = "reserve"
                 size_why = self.size_check(shape[j], ref_ext[i])
@@ -365,8 +385,9 @@ class Matcher:
                 passing.append(cand)
             # objects no words name: the `unknown_k` best-sized ones (a map of many "object"s does
             # not register every reference against every object); in geometry-only mode, where
-            # every object is one, the `geometry_k` best-sized
-            k = self.geometry_k if rule == "none" else self.unknown_k
+            # every object is one, the `geometry_k` best-sized, and so for a reference whose own
+            # words name no kind the vocabulary knows (it is in geometry-only mode)
+            k = self.geometry_k if rule == "none" or i in unnamed else self.unknown_k
             unknown = sorted((c for c in passing if c.prior == "unknown"), key=lambda c: (c.size_fit, c.object_index))
             for c in unknown[k:]:
                 result.rejected.append(Rejection(i, c.object_index, c.similarity,
@@ -383,7 +404,7 @@ class Matcher:
             reserve.sort(key=lambda c: (c.oversize, c.size_fit, -c.similarity, c.object_index))
             result.reserve.extend(reserve[: self.reserve_k])
         if self.group_max > 1 and self.groups_per_ref > 0:
-            self._add_groups(result, objects, refs, eligible, obj_ext, ref_ext, relations, shape)
+            self._add_groups(result, objects, refs, eligible, obj_ext, ref_ext, relations, shape, unnamed)
         log.info("candidate matching by %s: %d candidate pair(s), %d in reserve, %d group(s)", rule,
                  len(result.candidates), len(result.reserve), len(result.groups))
         return result
@@ -412,7 +433,7 @@ class Matcher:
         return adj
 
     def _add_groups(self, result: MatchResult, objects, refs, eligible, obj_ext, ref_ext, relations,
-                    shape) -> None:
+                    shape, unnamed: frozenset = frozenset()) -> None:
         adj = self.adjacency(objects, eligible)
         # connected sets of 2..group_max objects, each listed once (sorted members)
         sets: set[tuple[int, ...]] = set()
@@ -434,7 +455,7 @@ class Matcher:
         ext_cache: dict[tuple[int, ...], np.ndarray] = {}
         for i, ref in enumerate(refs):
             for g in sorted(sets):
-                if result.rule != "none" and not all(
+                if result.rule != "none" and i not in unnamed and not all(
                         (i, m) in cand_pairs or relations.get((i, m)) in ("same", "related", "unknown")
                         for m in g):
                     continue
@@ -457,7 +478,7 @@ class Matcher:
                     index[g] = base + len(result.groups)
                     result.groups.append(Group(index[g], g))
                 priors = [prior_of.get((i, m), "unknown") for m in g]
-                prior = min(priors, key=PRIORS.index) if result.rule != "none" else "unknown"
+                prior = min(priors, key=PRIORS.index) if result.rule != "none" and i not in unnamed else "unknown"
                 if prior not in ok_words:
                     prior = "unknown"
                 sim = max(float(result.similarity[i, m]) for m in g)

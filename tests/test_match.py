@@ -167,3 +167,42 @@ def test_clip_rule_matches_on_features_not_names(embedder):
     # `auto` takes the same rule when the embedder shares the map's space, text otherwise
     assert Matcher(feature="auto").match(objs, refs, space).rule == "clip"
     assert Matcher(feature="auto").match(objs, refs, embedder).rule == "text"
+
+
+def _chair_in_two_pieces(name: str) -> list[SceneObject]:
+    """A chair seen whole, cut at seat height into two map objects both named `name`."""
+    pts, _ = sample_mesh(shapes.build("chair"), 3000, seed=7, with_color=False)
+    cut = pts[:, 2] < np.percentile(pts[:, 2], 40)
+    return [SceneObject(0, "id0", name, [], pts[~cut], None, None), SceneObject(1, "id1", name, [], pts[cut], None, None)]
+
+
+@pytest.mark.parametrize("label, closer", [("carver", "knife"), ("bentwood", "bed")])
+def test_a_label_the_vocabulary_lacks_is_matched_on_geometry_not_held_in_reserve(embedder, label, closer):
+    """A label that names no kind the vocabulary knows (regional and trade words for a chair)
+    cannot speak against any object. Here the embedding ranks another object's name above the
+    chair's ("carver"-"knife" 0.45 against "carver"-"chair" 0.27), so it does not pick the
+    chair's pieces; they are of unknown kind, judged on geometry (strict rules), and form a
+    group, as in geometry-only mode. Before, they were held in reserve (at most `reserve_k`,
+    tried only when nothing else explained the reference, never grouped), and on the realistic
+    ScanNet maps with such words the stage lost most chairs (0004-real: 9 right -> 3)."""
+    refs = [_ref("c", label, "chair")]
+    objs = [*_chair_in_two_pieces("chair"), _obj(2, closer, "table")]
+    res = Matcher().match(objs, refs, embedder)
+    assert res.rule == "text" and Matcher().unnamed(refs, res.rule) == {0}
+    assert res.similarity[0, 2] > res.similarity[0, 0] + 0.05        # the embedding prefers the other name
+    assert not {c.object_index for c in res.reserve} & {0, 1}
+    priors = {c.object_index: c.prior for c in res.candidates if not c.members}
+    assert (priors[0], priors[1]) == ("unknown", "unknown")
+    assert [(c.members, c.prior) for c in res.candidates if c.members] == [((0, 1), "unknown")]
+
+
+def test_a_known_word_still_decides_for_the_pieces_of_a_split_object(embedder):
+    """The same pieces for a label the vocabulary knows: `chair` names them (words, grouped);
+    `bed` names another kind, so they stay in reserve and form no group."""
+    objs = _chair_in_two_pieces("chair")
+    res = Matcher().match(objs, [_ref("c", "dining chair", "chair")], embedder)
+    assert not Matcher().unnamed([_ref("c", "dining chair", "chair")], res.rule)
+    assert {c.object_index: c.prior for c in res.candidates if not c.members} == {0: "words", 1: "words"}
+    assert [(c.members, c.prior) for c in res.candidates if c.members] == [((0, 1), "words")]
+    bed = Matcher().match(objs, [_ref("b", "bed", "bed")], embedder)
+    assert not bed.candidates and {c.object_index for c in bed.reserve} == {0, 1}
