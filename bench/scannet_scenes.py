@@ -1,7 +1,8 @@
 """The stage on real ScanNet scans: maps from one scan, references cut from another scan of the room.
 
     python bench/scannet_scenes.py [--cases 0001-real,0005-clean | all | tuned | held_out] [--quick] [--seeds 0,1]
-                                   [--rot-tol 10] [--trans-tol 0.10] [--no-anchor] [--views] [overrides ...]
+                                   [--rot-tol 10] [--trans-tol 0.10] [--no-anchor] [--views]
+                                   [--unknown-words A|B] [overrides ...]
 
 Each case (`synth.scannet.CASES`: 13 cases, 9 rooms; `--quick`: 3 of them) is built once by
 `synth.scannet.build_case` and cached in `bench/.cache/scannet/<case>-s<seed>/`. `--cases tuned`:
@@ -20,6 +21,10 @@ rule was tuned: a change is judged on them, never fitted to them.
   offset, `up: [0, 0, 1]`), labelled as a person types it ("settee", "loo", "bedside table");
 * the views: the sweep's frames (five depth images from each of its camera positions, drawn from
   the scan's points), which a ConceptGraphs run always has beside its map.
+
+With `--unknown-words A` (or `B`) every reference is relabelled, on a copy of the case, with a
+word the word table (`vocab.CONCEPTS`) does not know (`UNKNOWN_WORDS`: regional and trade words,
+"carver" for a chair, "lounge" for a sofa, "lavabo" for a sink), as a user may type them.
 
 With `--views` the refine job gets them too (`dataset=<case>/views`: every pose is checked
 against the space the cameras saw empty); without (the default, as every result in
@@ -66,6 +71,39 @@ CACHE = ROOT / "bench" / ".cache" / "scannet"
 
 
 FITS: dict = {}      # the scans' alignments and instance fits, shared by the builds of one run
+
+
+#: per NYU40 class, a word for it that names no concept of `vocab.CONCEPTS` (two sets): the
+#: labels a user may type that the word table lacks (`--unknown-words`)
+UNKNOWN_WORDS = {
+    "A": {"chair": "carver", "sofa": "lounge", "table": "trestle", "desk": "workbench", "cabinet": "hutch",
+          "bookshelf": "etagere", "shelves": "whatnot", "bed": "mattress", "dresser": "lowboy",
+          "night stand": "bedside locker", "toilet": "potty", "sink": "vanity", "bathtub": "jacuzzi",
+          "refrigerator": "cooler", "television": "goggle box"},
+    "B": {"chair": "bentwood", "sofa": "chaise", "table": "dinette", "desk": "secretary", "cabinet": "pantry",
+          "bookshelf": "whatnot", "shelves": "etagere", "bed": "berth", "dresser": "tansu",
+          "night stand": "bedside unit", "toilet": "dunny", "sink": "lavabo", "bathtub": "soaker",
+          "refrigerator": "chiller", "television": "telescreen"},
+}
+
+
+def relabelled(folder: Path, info: dict, words: dict, tmp: Path) -> tuple[Path, dict]:
+    """A copy of the case whose references carry `words[their NYU40 class]` as their label, and
+    its summary with those labels."""
+    import copy
+    import shutil
+
+    out = tmp / folder.name
+    shutil.copytree(folder, out, ignore=shutil.ignore_patterns("refined*", "views", "refine.log"))
+    manifest = yaml.safe_load((out / "refs" / "refs.yaml").read_text())
+    nyu = {r["id"]: r["nyu40"] for r in info["references"]}
+    for r in manifest["references"]:
+        r["label"] = words[nyu[r["id"]]]
+    (out / "refs" / "refs.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    info = copy.deepcopy(info)
+    for r in info["references"]:
+        r["label"] = words[r["nyu40"]]
+    return out, info
 
 
 def build(case: str, seed: int, data: Path) -> tuple[Path, dict]:
@@ -272,8 +310,12 @@ def main() -> int:
                     help="also run the plain FPFH pipeline (bench/naive_fpfh.py) on every case")
     ap.add_argument("--views", action=argparse.BooleanOptionalAction, default=False,
                     help="hand the refine job the sweep's frames (dataset=<case>/views)")
+    ap.add_argument("--unknown-words", choices=sorted(UNKNOWN_WORDS), default=None,
+                    help="relabel every reference with a word the word table lacks (a copy of each case)")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
+    if args.unknown_words and args.views:
+        ap.error("--unknown-words and --views: the relabelled copy holds no views")
     if not (args.data / "nyu40.json").exists():
         print(f"skipped: {args.data} not found (the shared ScanNet scans are not part of a user's checkout)")
         return 0
@@ -295,6 +337,8 @@ def main() -> int:
             t0 = time.perf_counter()
             folder, info = build(name, seed, args.data)
             build_s = time.perf_counter() - t0
+            if args.unknown_words:
+                folder, info = relabelled(folder, info, UNKNOWN_WORDS[args.unknown_words], Path(tmp) / f"w{len(results)}")
             refined = folder / "refined.pkl.gz"
             with open(folder / "refine.log", "w") as log, contextlib.redirect_stdout(log):
                 views = [f"dataset={folder / 'views'}"] if args.views else []
