@@ -213,8 +213,8 @@ SAME_EVERY_TIME = ("chair_04", "chair_05", "chair_17", "table_10")   # a part of
 
 @pytest.fixture(scope="module")
 def same_every_time(case, tmp_path_factory):
-    """Two refine sessions of the realistic case with `SAME_EVERY_TIME`, one after the other
-    in the test runner's own process: (the job's arguments, their two records, a scratch folder)."""
+    """Three refine sessions of the realistic case with `SAME_EVERY_TIME`, one after the other
+    in the test runner's own process: (the job's arguments, their three records, a scratch folder)."""
     from hydra import compose, initialize_config_module
 
     from conceptgraphs_refobj.refine import run
@@ -224,7 +224,7 @@ def same_every_time(case, tmp_path_factory):
     refs = library_part(out_dir / "refs", tmp / "refs", SAME_EVERY_TIME)
     args = [f"map={out_dir / 'map.pkl.gz'}", f"refs={refs}", "progress=false", "overwrite=true"]
     records = []
-    for k in range(2):
+    for k in range(3):
         with initialize_config_module(config_module="conceptgraphs_refobj.conf", version_base=None):
             cfg = compose(config_name="refine_app", overrides=[*args, f"out={tmp / f'here{k}.pkl.gz'}",
                                                                f"hydra.run.dir={tmp}"])
@@ -233,10 +233,10 @@ def same_every_time(case, tmp_path_factory):
 
 
 def test_a_real_case_refines_the_same_every_time(same_every_time):
-    """Two refine sessions in the test runner's own process (whatever the tests before it
+    """Three refine sessions in the test runner's own process (whatever the tests before it
     left: a trainer's torch thread setting once changed the text similarities in the 7th
-    digit) and a fresh process with a random hash seed give the same placements and the
-    same rejections, to the last digit. A realistic real map (pieces, generic names) and four
+    digit) and two fresh processes, each with a random hash seed, give the same placements and
+    the same rejections, to the last digit. A realistic real map (pieces, generic names) and four
     of its references: three office and dining chairs of similar shape and a desk, each with
     several candidates, copies, groups and look-alikes among them (Open3D's parallel ICP once
     made this differ)."""
@@ -249,11 +249,13 @@ def test_a_real_case_refines_the_same_every_time(same_every_time):
     args, records, tmp_path = same_every_time
     records = list(records)
     env = {**os.environ, "PYTHONHASHSEED": "random"}
-    out = tmp_path / "sub.pkl.gz"
-    subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
-                    f"hydra.run.dir={tmp_path / 'run'}", "hydra.output_subdir=null"],
-                   check=True, env=env, cwd=tmp_path, capture_output=True)
-    records.append(_strip_timing(json.loads(json.dumps(load_map(out).data["refobj"]))))
+    for k in range(2):
+        out = tmp_path / f"sub{k}.pkl.gz"
+        subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
+                        f"hydra.run.dir={tmp_path / 'run'}", "hydra.output_subdir=null"],
+                       check=True, env=env, cwd=tmp_path, capture_output=True)
+        records.append(_strip_timing(json.loads(json.dumps(load_map(out).data["refobj"]))))
+    assert len(records) == 5
     first = records[0]
     assert len({p["ref_id"] for p in first["placements"]}) >= 2, "too few placements: the comparison would prove little"
     per_ref = [sum(r["ref_id"] == ref for r in first["rejected"]) for ref in SAME_EVERY_TIME]
