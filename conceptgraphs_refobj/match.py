@@ -453,9 +453,11 @@ class Matcher:
         per_ref: dict[int, list[tuple[float, tuple[int, ...]]]] = {}
         cand_pairs = {(c.ref_index, c.object_index) for c in result.candidates}
         ext_cache: dict[tuple[int, ...], np.ndarray] = {}
+        # the references whose words decide which pieces may join (else geometry alone: any may)
+        by_words = {i for i in range(len(refs)) if result.rule != "none" and i not in unnamed}
         for i, ref in enumerate(refs):
             for g in sorted(sets):
-                if result.rule != "none" and i not in unnamed and not all(
+                if i in by_words and not all(
                         (i, m) in cand_pairs or relations.get((i, m)) in ("same", "related", "unknown")
                         for m in g):
                     continue
@@ -478,7 +480,7 @@ class Matcher:
                     index[g] = base + len(result.groups)
                     result.groups.append(Group(index[g], g))
                 priors = [prior_of.get((i, m), "unknown") for m in g]
-                prior = min(priors, key=PRIORS.index) if result.rule != "none" and i not in unnamed else "unknown"
+                prior = min(priors, key=PRIORS.index) if i in by_words else "unknown"
                 if prior not in ok_words:
                     prior = "unknown"
                 sim = max(float(result.similarity[i, m]) for m in g)
