@@ -58,6 +58,7 @@ bench:
 	$(PYTHON) bench/real_scan.py
 	$(PYTHON) bench/pose_accuracy.py
 	$(PYTHON) bench/stage_perf.py --mapper
+	$(PYTHON) bench/map_io.py
 	$(PYTHON) bench/scannet_scenes.py
 
 # the paper's grid on both synthetic scenes (cached in experiments/), then its tables and figures

@@ -378,6 +378,9 @@ class _Numpy1Pickler(pickle._Pickler):
         super().save_global(obj, name)
 
 
+GZIP_LEVEL = 6
+
+
 def dumps_compatible(data) -> bytes:
     """`pickle.dumps(data, protocol=4)` with numpy's 1.x module names (see `_Numpy1Pickler`)."""
     import io
@@ -389,11 +392,12 @@ def dumps_compatible(data) -> bytes:
 
 def save_map(mapfile: MapFile, path: str | Path) -> Path:
     """Write the map atomically as gzip pickle, in the layout it was loaded in, loadable under
-    numpy 1.x and 2.x."""
+    numpy 1.x and 2.x. zlib's default level 6, not gzip's 9: on the bench workload's 48 MB map
+    9 takes 3.6 s for a file 0.1 % smaller than 6 gives in 1.05 s (`bench/map_io.py`)."""
     path = Path(path)
     payload = dumps_compatible(mapfile.data)
     with atomic_write(path, "wb") as fh:
-        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0) as gz:
+        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0, compresslevel=GZIP_LEVEL) as gz:
             gz.write(payload)
     return path
 
