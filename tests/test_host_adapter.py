@@ -114,13 +114,13 @@ def test_refine_live_registers_in_the_hosts_process_with_workers_auto(example_di
     from conceptgraphs_refobj.stage import runner, search
 
     sizes = []
-    real_init = search._Pool.__init__
+    real_init = search.Pool.__init__
 
-    def recording_init(self, workers, payload, n_pairs):
+    def recording_init(self, workers):
         sizes.append(workers)
-        real_init(self, workers, payload, n_pairs)
+        real_init(self, workers)
 
-    monkeypatch.setattr(search._Pool, "__init__", recording_init)
+    monkeypatch.setattr(search.Pool, "__init__", recording_init)
     monkeypatch.setattr(runner, "AUTO_MIN_PAIRS", 1)           # two pairs count as a long run
     monkeypatch.setattr(runner, "usable_cores", lambda: 2)     # as on a 2-core machine
     monkeypatch.setattr(runner, "pool_safe", lambda: True)      # as under the package's own job

@@ -8,7 +8,7 @@ Frames: a registrar aligns the *reference* cloud (the model, in its own frame) t
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import Callable, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -139,20 +139,22 @@ class Scorer:
         if key not in self._model_cache:
             from .cache import cached
 
-            def compute():
-                spacing = point_spacing(reference)
-                return {"spacing": np.array(spacing), "normals": estimate_normals(reference, spacing)}
+            spacing = point_spacing(reference)
 
-            arrays = cached(self.store, reference, "scorer", {"normals_radius": "4 spacing", "max_nn": 30}, compute,
-                            required=("spacing", "normals"))
-            spacing, normals = float(arrays["spacing"]), arrays["normals"]
+            def normals() -> np.ndarray:      # only a score needs them (not a pair's tolerances or bound)
+                def compute():
+                    return {"spacing": np.array(spacing), "normals": estimate_normals(reference, spacing)}
+
+                return cached(self.store, reference, "scorer", {"normals_radius": "4 spacing", "max_nn": 30}, compute,
+                              required=("spacing", "normals"))["normals"]
+
             rng = np.random.default_rng(0)
             sub = reference if len(reference) <= self.coverage_points else \
                 reference[np.sort(rng.choice(len(reference), self.coverage_points, replace=False))]
             from ..geometry import pca_extents
 
-            self._model_cache[key] = _Model(spacing, normals, cKDTree(reference), sub,
-                                            float(pca_extents(reference)[0]), cKDTree(sub))
+            self._model_cache[key] = _Model(spacing, cKDTree(reference), sub, float(pca_extents(reference)[0]),
+                                            cKDTree(sub), normals)
         return self._model_cache[key]
 
     def model_tree(self, reference: np.ndarray) -> cKDTree:
@@ -215,11 +217,18 @@ class Scorer:
         return Score(fitness, rmse, coverage, d_fit, quality, median)
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Model:
+    """What the scorer knows of one reference; its normals are estimated on first use."""
     spacing: float
-    normals: np.ndarray
     tree: cKDTree
     coverage_sample: np.ndarray
     extent: float
     sample_tree: cKDTree            # over coverage_sample
+    _normals: "Callable[[], np.ndarray] | np.ndarray"
+
+    @property
+    def normals(self) -> np.ndarray:
+        if callable(self._normals):
+            self._normals = self._normals()
+        return self._normals

@@ -5,7 +5,7 @@ from .assign import copies_against_best, poor_copy
 from .candidates import group_object as _group_object
 from .report import Decision, Pair, RefineReport
 from .runner import RefineStage
-from .search import _worker_init, _worker_pair, coverage_bound
+from .search import coverage_bound
 
 __all__ = ["RefineStage", "Decision", "RefineReport", "Pair", "coverage_bound", "copies_against_best", "poor_copy",
-           "_group_object", "_worker_init", "_worker_pair"]
+           "_group_object"]

@@ -116,8 +116,15 @@ class RefineStage:
     def _run(self, objects, library, map_voxel, views) -> RefineReport:
         t0 = time.perf_counter()
         voxel = float(self.output_voxel_size or map_voxel)
-        run = candidates.prepare(self, objects, list(library), voxel, views)
-        search.search(run)
+        # a number of workers given: their processes start now, importing while the pairs are
+        # prepared (with `auto` the pairs decide whether a pool starts at all)
+        pool = search.Pool(self.workers).start() if self.workers != "auto" and self.workers > 1 else None
+        try:
+            run = candidates.prepare(self, objects, list(library), voxel, views)
+            search.search(run, pool)
+        finally:
+            if pool is not None:
+                pool.__exit__(None, None, None)
         decide.decide(run)
         assign.assign(run)
         repair.split_all(run)

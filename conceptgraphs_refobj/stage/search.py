@@ -18,15 +18,18 @@ from .state import Run
 log = logging.getLogger("conceptgraphs_refobj.stage")
 
 
-def search(run: Run) -> None:
+def search(run: Run, pool: "Pool | None" = None) -> None:
     """`run.outcomes` and `run.full` of the candidates, then of the reserve pairs whose
     reference no candidate explained. With `workers` > 1 one pool of processes serves the
     whole run (first look, full schedule, reserve): each worker receives the run's prepared
-    data once, and keeps its reference features from one pair to the next."""
+    data once, and keeps its reference features from one pair to the next. `pool`: one the
+    runner started before the pairs were known (a number of workers given); else one is
+    started here when the run's size asks for it (`workers: auto`)."""
     stage = run.stage
     payload = {"strategy": stage.strategy, "registrars": stage.registrars, "scorer": stage.scorer,
                "verifier": stage.verifier, "context": run.context, "seed": stage.seed, "jobs": run.jobs}
-    with _Pool(stage.pool_size(len(run.jobs)), payload, len(run.jobs)) as pool:
+    with (pool if pool is not None else Pool(min(stage.pool_size(len(run.jobs)), max(len(run.jobs), 1)))) as pool:
+        pool.load(payload)
         main_keys = sorted((c.ref_index, c.object_index) for c in run.match.candidates)
         outcomes, full = _outcomes(stage, pool, run.jobs, main_keys)
         # the reserve: objects the words name otherwise, for references nothing above explains
@@ -43,31 +46,27 @@ def search(run: Run) -> None:
     run.report.full_pairs = len(full)
 
 
-def _outcomes(stage, pool: "_Pool", jobs: dict, keys: list) -> tuple[dict, set]:
-    """Outcomes of `keys`: a first look at every pair, the full schedule (resumed from the
-    first look) for every pair `_promising` keeps, pair by pair: which pairs get it does not
-    depend on any pose, so no step waits for the whole first look (a pool's workers never
-    idle between the two). (outcomes, keys that got the full schedule)."""
+def _outcomes(stage, pool: "Pool", jobs: dict, keys: list) -> tuple[dict, set]:
+    """Outcomes of `keys`: a first look at every pair, then, in the same task, the full
+    schedule (resumed from the first look) for every pair `promising` keeps: which pairs get it
+    does not depend on any pose, so no step waits for the whole first look, and the measure is
+    computed where the pair is (a pool's workers, not this process before them). (outcomes,
+    keys that got the full schedule)."""
     if stage.strategy.screens and stage.verifier.policy.first_look:
-        full_keys = _promising(stage, keys, jobs)
-        log.info("first look at %d pair(s); the full schedule for %d", len(keys), len(full_keys))
-        return pool.compute(keys, budget=1, desc="registering", progress=stage.progress,
-                            then_full=set(full_keys)), set(full_keys)
-    return pool.compute(keys, budget=None, desc="registering", progress=stage.progress), set(keys)
+        done = pool.compute(keys, budget=1, desc="registering", progress=stage.progress, screen=True)
+        full = {k for k, (_, whole) in done.items() if whole}
+        log.info("first look at %d pair(s); the full schedule for %d", len(keys), len(full))
+        return {k: out for k, (out, _) in done.items()}, full
+    done = pool.compute(keys, budget=None, desc="registering", progress=stage.progress)
+    return {k: out for k, (out, _) in done.items()}, set(keys)
 
 
-def _promising(stage, keys: list, jobs: dict) -> list:
-    """Pairs worth the full schedule after the first look: all but those no pose can make
-    plausible, by a measure independent of any pose: the observation covers at most
-    `coverage_bound` of the model, under half the minimum coverage (a fragment far too small a
-    part of the model). A poor first pose never prunes a pair."""
-    keep = []
-    for key in keys:
-        pair = jobs[key]
-        if coverage_bound(stage.scorer, pair.ref.points, pair.obj.points) < stage.verifier.min_coverage * 0.5:
-            continue
-        keep.append(key)
-    return sorted(keep)
+def promising(scorer, verifier, pair: Pair) -> bool:
+    """Whether a pair is worth the full schedule after the first look: all are but those no
+    pose can make plausible, by a measure independent of any pose: the observation covers at
+    most `coverage_bound` of the model, under half the minimum coverage (a fragment far too
+    small a part of the model). A poor first pose never prunes a pair."""
+    return coverage_bound(scorer, pair.ref.points, pair.obj.points) >= verifier.min_coverage * 0.5
 
 
 def coverage_bound(scorer, reference: np.ndarray, observed: np.ndarray) -> float:
@@ -81,22 +80,24 @@ def coverage_bound(scorer, reference: np.ndarray, observed: np.ndarray) -> float
     return float(min(1.0, 2.0 * n_obs / max(n_ref, 1)))
 
 
-class _Pool:
+class Pool:
     """Where outcomes are computed: in this process, or in `workers` spawned processes started
     once per run (Open3D holds the GIL, so threads would not run in parallel, and fork is
-    unsafe with OpenMP). The run's data (`payload`: settings, context, every pair) is pickled
-    once to a private file that each worker reads at its start (not sent down the start pipe:
-    a worker that dies starting up would leave the parent blocked writing a large payload to
-    it); a task is a pair's key, its budget and whether the whole schedule follows. A pool
+    unsafe with OpenMP). `start` spawns the processes, which import what a registration
+    needs while this process is still preparing the pairs; `load` hands them the run's data
+    (`payload`: settings, context, every pair), pickled once to a private file that each
+    worker reads before its first pair (not sent down the start pipe: a worker that dies
+    starting up would leave the parent blocked writing a large payload to it); a task is the
+    file's name, a pair's key, its budget and whether the whole schedule may follow. A pool
     whose worker dies (a script without the `__main__` guard, a worker killed) is given up,
     with a warning, and its pairs are computed here: outcomes are pure functions of (pair,
     seed), so the map is the same."""
 
-    def __init__(self, workers: int, payload: dict, n_pairs: int):
-        self.payload, self.workers, self.executor = payload, min(int(workers), max(n_pairs, 1)), None
-        self._dir = None
+    def __init__(self, workers: int):
+        self.workers, self.executor, self.payload = int(workers), None, None
+        self._dir = self._path = None
 
-    def __enter__(self) -> "_Pool":
+    def __enter__(self) -> "Pool":
         return self
 
     def __exit__(self, *exc) -> None:
@@ -110,14 +111,42 @@ class _Pool:
             self._dir.cleanup()
             self._dir = None
 
-    def compute(self, keys: list, budget, desc: str, progress: bool, then_full: set | None = None) -> dict:
-        """Outcome per (ref_index, object_index): `budget` registrations (None: the whole
-        schedule), then, for the keys in `then_full`, the whole schedule resumed from that."""
+    def start(self) -> "Pool":
+        """Spawn the worker processes now (a pool of one process spawns nothing)."""
+        import multiprocessing as mp
+        import tempfile
+        from concurrent.futures import ProcessPoolExecutor
+
+        if self.workers > 1 and self.executor is None:
+            self._dir = tempfile.TemporaryDirectory(prefix="refobj-pool-")
+            self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                                initializer=_worker_init)
+            for _ in range(self.workers):            # a process is spawned per task waiting for one
+                self.executor.submit(_worker_ready)
+        return self
+
+    def load(self, payload: dict) -> None:
+        """The run's data, for this process and (once `compute` needs them) the workers."""
+        self.payload, self._path = payload, None
+
+    def _payload_file(self) -> str:
+        import pickle
+        import uuid
+
+        if self._path is None:
+            self._path = f"{self._dir.name}/payload-{uuid.uuid4().hex}.pkl"
+            with open(self._path, "wb") as f:
+                pickle.dump(self.payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+        return self._path
+
+    def compute(self, keys: list, budget, desc: str, progress: bool, screen: bool = False) -> dict:
+        """(outcome, whether it got the whole schedule) per (ref_index, object_index): `budget`
+        registrations (None: the whole schedule), then, with `screen`, the whole schedule
+        resumed from that for each pair `promising` keeps."""
         if not keys:
             return {}
-        then_full = then_full or set()
         if self.workers > 1 and len(keys) > 1:
-            done = self._parallel(keys, budget, then_full)
+            done = self._parallel(keys, budget, screen)
             if done is not None:
                 return done
         iterator = keys
@@ -125,22 +154,9 @@ class _Pool:
             from tqdm import tqdm
 
             iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
-        return {k: _screened(self.payload, k, budget, k in then_full) for k in iterator}
+        return {k: _screened(self.payload, k, budget, screen) for k in iterator}
 
-    def _start(self) -> None:
-        import multiprocessing as mp
-        import pickle
-        import tempfile
-        from concurrent.futures import ProcessPoolExecutor
-
-        self._dir = tempfile.TemporaryDirectory(prefix="refobj-pool-")
-        path = f"{self._dir.name}/payload.pkl"
-        with open(path, "wb") as f:
-            pickle.dump(self.payload, f, protocol=pickle.HIGHEST_PROTOCOL)
-        self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                                            initializer=_worker_init, initargs=(path,))
-
-    def _parallel(self, keys: list, budget, then_full: set) -> dict | None:
+    def _parallel(self, keys: list, budget, screen: bool) -> dict | None:
         """Outcomes from the pool, or None when the pool broke (then one process computes them)."""
         from concurrent.futures.process import BrokenProcessPool
 
@@ -148,10 +164,10 @@ class _Pool:
         # biggest observations first, so the pool does not end on one long pair
         order = sorted(keys, key=lambda k: -len(jobs[k].obj.points))
         try:
-            if self.executor is None:
-                self._start()
-            results = list(self.executor.map(_worker_pair, order, [budget] * len(order),
-                                             [k in then_full for k in order], chunksize=1))
+            self.start()
+            path = self._payload_file()
+            results = list(self.executor.map(_worker_pair, [path] * len(order), order, [budget] * len(order),
+                                             [screen] * len(order), chunksize=1))
         except BrokenProcessPool as exc:
             log.warning(
                 "a registration worker process died (%s); computing in this process instead (same map, "
@@ -164,15 +180,20 @@ class _Pool:
         return dict(zip(order, results))
 
 
-def _screened(w: dict, key: tuple[int, int], budget, full: bool) -> Outcome:
-    """A pair's outcome with `budget` registrations, then (`full`) the whole schedule resumed
-    from it: the same outcome as the two computed apart. One judge serves both (what it
-    builds per pair, such as a split segment's graph, is built once)."""
+def _screened(w: dict, key: tuple[int, int], budget, screen: bool) -> tuple[Outcome, bool]:
+    """A pair's outcome with `budget` registrations, then (`screen`, for a pair `promising`
+    keeps) the whole schedule resumed from it: the same outcome as the two computed apart.
+    (outcome, whether it got the whole schedule). One judge serves both (what it builds per
+    pair, such as a split segment's graph, is built once)."""
     pair = w["jobs"][key]
     with digest_memo():
         judge = _judge(w, pair)
         out = _pair_outcome(w, key, pair, judge, budget)
-        return _pair_outcome(w, key, pair, judge, None, out) if full and budget is not None else out
+        if budget is None:
+            return out, True
+        if screen and promising(w["scorer"], w["verifier"], pair):
+            return _pair_outcome(w, key, pair, judge, None, out), True
+        return out, False
 
 
 def _judge(w: dict, pair: Pair):
@@ -193,17 +214,25 @@ def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, judge, budget, resu
 _WORKER: dict = {}
 
 
-def _worker_init(path: str) -> None:
-    import pickle
-
+def _worker_init() -> None:
+    """A worker's start: what every registration imports, before the run's data exists."""
     import open3d as o3d
 
+    from .. import registration, strategy, verify  # noqa: F401
+
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    with open(path, "rb") as f:
-        payload = pickle.load(f)
-    _WORKER.clear()
-    _WORKER.update(payload)
 
 
-def _worker_pair(key: tuple[int, int], budget, full: bool) -> Outcome:
-    return _screened(_WORKER, key, budget, full)
+def _worker_ready() -> None:
+    """A task that does nothing: submitted at `Pool.start`, so the processes spawn then."""
+
+
+def _worker_pair(path: str, key: tuple[int, int], budget, screen: bool) -> tuple[Outcome, bool]:
+    import pickle
+
+    if _WORKER.get("path") != path:        # the run's data, read once per worker (and per run)
+        with open(path, "rb") as f:
+            payload = pickle.load(f)
+        _WORKER.clear()
+        _WORKER.update(payload, path=path)
+    return _screened(_WORKER, key, budget, screen)
