@@ -130,10 +130,14 @@ def one_torch_thread():
     torch.set_num_threads(previous)
 
 
-# The longest test files first: `make test` runs files whole on each worker (`--dist loadfile`),
-# so a long file collected last keeps one core busy while the other has nothing left to do.
-LONGEST_FIRST = ("test_scannet_cases.py", "test_host_pipeline.py", "test_stage_speedups.py",
-                 "test_experiment.py", "test_real_scan.py", "test_refine_job.py", "test_predator.py")
+# The longest test files first, longest to shortest (measured: `pytest -n auto --dist loadfile
+# --junitxml`, per file, 2026-12-21): `make test` runs files whole on each worker (`--dist
+# loadfile`), so a long file collected last keeps one core busy while the other has nothing left
+# to do. Files not listed (each under 20 s) follow in their usual order.
+LONGEST_FIRST = ("test_scannet_cases.py", "test_stage_speedups.py", "test_host_pipeline.py", "test_experiment.py",
+                 "test_real_scan.py", "test_registration.py", "test_refine_job.py", "test_predator.py",
+                 "test_hostile_input.py", "test_repair.py", "test_synth_pipeline.py", "test_predator_parity.py",
+                 "test_embedder.py", "test_real_maps.py", "test_upstream_real.py")
 
 
 def pytest_collection_modifyitems(config, items):
