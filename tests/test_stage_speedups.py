@@ -156,6 +156,26 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     assert len(load_map(out).data["refobj"]["placements"]) == 4
 
 
+def test_each_pair_task_is_timed_where_it_ran(example_dir, furniture_refs, embedder):
+    """`RefineReport.pair_times` (what `bench/pool_timeline.py` reads): one entry per pair, in
+    the process that computed it (this one with one worker; the pool's two processes, which the
+    runner started before preparing the pairs, with `workers=2`), within the run; the decisions
+    are the same either way, and the saved record carries no timing."""
+    import os
+
+    one = run(example_dir, ["workers=1"], embedder, furniture_refs)
+    two = run(example_dir, ["workers=2"], embedder, furniture_refs)
+    assert signature(one) == signature(two)
+    for report, here in ((one, True), (two, False)):
+        keys = [t[0] for t in report.pair_times]                 # (reference index, object index)
+        assert len(keys) == len(set(keys)) == len(report.decisions) >= 2
+        assert sorted(k[1] for k in keys) == sorted(d.object_index for d in report.decisions)
+        for _, pid, start, end in report.pair_times:
+            assert report.started_at <= start <= end
+            assert (pid == os.getpid()) == here
+    assert "pair_times" not in str(two.refobj_record()) and "started_at" not in str(two.refobj_record())
+
+
 UNGUARDED = """
 from hydra import compose, initialize_config_module
 from conceptgraphs_refobj.refine import run

@@ -112,6 +112,10 @@ class RefineReport:
     skipped_objects: list[tuple[int, str]] = field(default_factory=list)
     full_pairs: int = 0        # pairs that got the full attempt schedule (the rest: the first look only)
     absorbed: list[tuple[int, int]] = field(default_factory=list)   # (object index, placement's object index)
+    # when the pairs were computed, for benchmarks (never in the record): the run's start and, per
+    # pair task, (key, process id, start, end), wall-clock seconds (`time.time()`, shared by processes)
+    started_at: float = 0.0
+    pair_times: list[tuple[tuple[int, int], int, float, float]] = field(default_factory=list)
 
     @property
     def placements(self) -> list[Decision]:

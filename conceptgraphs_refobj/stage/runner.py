@@ -114,7 +114,7 @@ class RefineStage:
             return self._run(objects, library, map_voxel, views)
 
     def _run(self, objects, library, map_voxel, views) -> RefineReport:
-        t0 = time.perf_counter()
+        t0, started_at = time.perf_counter(), time.time()
         voxel = float(self.output_voxel_size or map_voxel)
         # a number of workers given: their processes start now, importing while the pairs are
         # prepared (with `auto` the pairs decide whether a pool starts at all)
@@ -129,6 +129,7 @@ class RefineStage:
         assign.assign(run)
         repair.split_all(run)
         report = run.report
+        report.started_at = started_at
         # the record lists decisions by similarity to 1e-4 (two embedders of one model differ in the 7th
         # digit: the same decisions must be listed in the same order), then by pair
         report.decisions = [run.decisions[k] for k in sorted(run.decisions,

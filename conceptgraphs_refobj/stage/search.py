@@ -44,6 +44,7 @@ def search(run: Run, pool: "Pool | None" = None) -> None:
             full |= more_full
     run.outcomes, run.full = outcomes, full
     run.report.full_pairs = len(full)
+    run.report.pair_times = sorted(pool.pair_times, key=lambda t: t[2])
 
 
 def _outcomes(stage, pool: "Pool", jobs: dict, keys: list) -> tuple[dict, set]:
@@ -96,6 +97,7 @@ class Pool:
     def __init__(self, workers: int):
         self.workers, self.executor, self.payload = int(workers), None, None
         self._dir = self._path = None
+        self.pair_times: list[tuple] = []          # (key, process id, start, end) per task
 
     def __enter__(self) -> "Pool":
         return self
@@ -154,7 +156,12 @@ class Pool:
             from tqdm import tqdm
 
             iterator = tqdm(keys, desc=desc, unit="pair", leave=False)
-        return {k: _screened(self.payload, k, budget, screen) for k in iterator}
+        done = {}
+        for k in iterator:
+            out, whole, times = _timed(self.payload, k, budget, screen)
+            done[k] = (out, whole)
+            self.pair_times.append((k, *times))
+        return done
 
     def _parallel(self, keys: list, budget, screen: bool) -> dict | None:
         """Outcomes from the pool, or None when the pool broke (then one process computes them)."""
@@ -177,7 +184,18 @@ class Pool:
             self._close()
             self.workers = 1
             return None
-        return dict(zip(order, results))
+        self.pair_times += [(k, *r[2]) for k, r in zip(order, results)]
+        return {k: (r[0], r[1]) for k, r in zip(order, results)}
+
+
+def _timed(w: dict, key: tuple[int, int], budget, screen: bool) -> tuple[Outcome, bool, tuple]:
+    """`_screened`, and (process id, start, end) of the task, wall-clock seconds."""
+    import os
+    import time
+
+    start = time.time()
+    out, whole = _screened(w, key, budget, screen)
+    return out, whole, (os.getpid(), start, time.time())
 
 
 def _screened(w: dict, key: tuple[int, int], budget, screen: bool) -> tuple[Outcome, bool]:
@@ -227,7 +245,7 @@ def _worker_ready() -> None:
     """A task that does nothing: submitted at `Pool.start`, so the processes spawn then."""
 
 
-def _worker_pair(path: str, key: tuple[int, int], budget, screen: bool) -> tuple[Outcome, bool]:
+def _worker_pair(path: str, key: tuple[int, int], budget, screen: bool) -> tuple[Outcome, bool, tuple]:
     import pickle
 
     if _WORKER.get("path") != path:        # the run's data, read once per worker (and per run)
@@ -235,4 +253,4 @@ def _worker_pair(path: str, key: tuple[int, int], budget, screen: bool) -> tuple
             payload = pickle.load(f)
         _WORKER.clear()
         _WORKER.update(payload, path=path)
-    return _screened(_WORKER, key, budget, screen)
+    return _timed(_WORKER, key, budget, screen)
