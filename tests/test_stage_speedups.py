@@ -156,15 +156,25 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     assert len(load_map(out).data["refobj"]["placements"]) == 4
 
 
-def test_each_pair_task_is_timed_where_it_ran(example_dir, furniture_refs, embedder):
+def test_each_pair_task_is_timed_where_it_ran(example_dir, furniture_refs, embedder, monkeypatch):
     """`RefineReport.pair_times` (what `bench/pool_timeline.py` reads): one entry per pair, in
     the process that computed it (this one with one worker; the pool's two processes, which the
-    runner started before preparing the pairs, with `workers=2`), within the run; the decisions
+    runner starts before it prepares the pairs, with `workers=2`), within the run; the decisions
     are the same either way, and the saved record carries no timing."""
     import os
 
+    from conceptgraphs_refobj.stage import candidates, search
+
+    events = []
+    real_prepare, real_start = candidates.prepare, search.Pool.start
+    monkeypatch.setattr(candidates, "prepare", lambda *a, **k: events.append("prepare") or real_prepare(*a, **k))
+    monkeypatch.setattr(search.Pool, "start",
+                        lambda self: events.append(f"start {self.workers}") or real_start(self))
     one = run(example_dir, ["workers=1"], embedder, furniture_refs)
+    assert events == ["prepare"]                  # one process: no pool at all
+    events.clear()
     two = run(example_dir, ["workers=2"], embedder, furniture_refs)
+    assert events[:2] == ["start 2", "prepare"]   # the processes start first
     assert signature(one) == signature(two)
     for report, here in ((one, True), (two, False)):
         keys = [t[0] for t in report.pair_times]                 # (reference index, object index)
