@@ -31,16 +31,14 @@ def main() -> None:
         rows = []
         chosen = mapfile.GZIP_LEVEL
         for level in (1, 6, 9):
-            mapfile.GZIP_LEVEL = level
             path = Path(tmp) / f"level{level}.pkl.gz"
             t0 = time.perf_counter()
-            mapfile.save_map(m, path)
+            mapfile.save_map(m, path, compresslevel=level)
             t_save = time.perf_counter() - t0
             t0 = time.perf_counter()
             mapfile.load_map(path)
             t_load = time.perf_counter() - t0
             rows.append((level, t_save, t_load, path.stat().st_size))
-        mapfile.GZIP_LEVEL = chosen
     base = {r[0]: r for r in rows}[chosen]
     print(f"map of {len(m.objects)} objects, {raw / 1e6:.1f} MB pickled")
     print(f"{'level':>5} {'save s':>7} {'x chosen':>8} {'load s':>7} {'MB':>7} {'size x chosen':>13}")

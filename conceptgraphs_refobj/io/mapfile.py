@@ -390,14 +390,15 @@ def dumps_compatible(data) -> bytes:
     return buf.getvalue()
 
 
-def save_map(mapfile: MapFile, path: str | Path) -> Path:
+def save_map(mapfile: MapFile, path: str | Path, compresslevel: int = GZIP_LEVEL) -> Path:
     """Write the map atomically as gzip pickle, in the layout it was loaded in, loadable under
-    numpy 1.x and 2.x. zlib's default level 6, not gzip's 9: on the bench workload's 48 MB map
-    9 takes 3.6 s for a file 0.1 % smaller than 6 gives in 1.05 s (`bench/map_io.py`)."""
+    numpy 1.x and 2.x. `compresslevel`: zlib's default 6 (`GZIP_LEVEL`), not gzip's 9: on the bench
+    workload's 48 MB map 9 takes 3.8 s for a file 0.2 % smaller than 6 gives in 1.2 s
+    (`bench/map_io.py`)."""
     path = Path(path)
     payload = dumps_compatible(mapfile.data)
     with atomic_write(path, "wb") as fh:
-        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0, compresslevel=GZIP_LEVEL) as gz:
+        with gzip.GzipFile(filename="", fileobj=fh, mode="wb", mtime=0, compresslevel=compresslevel) as gz:
             gz.write(payload)
     return path
 

@@ -16,6 +16,7 @@ The stage never mutates its inputs: applying the report to a map is the caller's
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 from ..domain import Reference, ReferenceLibrary, SceneObject
@@ -118,13 +119,10 @@ class RefineStage:
         voxel = float(self.output_voxel_size or map_voxel)
         # a number of workers given: their processes start now, importing while the pairs are
         # prepared (with `auto` the pairs decide whether a pool starts at all)
-        pool = search.Pool(self.workers).start() if self.workers != "auto" and self.workers > 1 else None
-        try:
+        early = self.workers != "auto" and self.workers > 1
+        with (search.Pool(self.workers).start() if early else contextlib.nullcontext()) as pool:
             run = candidates.prepare(self, objects, list(library), voxel, views)
             search.search(run, pool)
-        finally:
-            if pool is not None:
-                pool.__exit__(None, None, None)
         decide.decide(run)
         assign.assign(run)
         repair.split_all(run)

@@ -23,12 +23,16 @@ def search(run: Run, pool: "Pool | None" = None) -> None:
     reference no candidate explained. With `workers` > 1 one pool of processes serves the
     whole run (first look, full schedule, reserve): each worker receives the run's prepared
     data once, and keeps its reference features from one pair to the next. `pool`: one the
-    runner started before the pairs were known (a number of workers given); else one is
-    started here when the run's size asks for it (`workers: auto`)."""
+    runner started before the pairs were known (a number of workers given; the runner closes
+    it); else one is started here when the run's size asks for it (`workers: auto`)."""
+    import contextlib
+
     stage = run.stage
     payload = {"strategy": stage.strategy, "registrars": stage.registrars, "scorer": stage.scorer,
                "verifier": stage.verifier, "context": run.context, "seed": stage.seed, "jobs": run.jobs}
-    with (pool if pool is not None else Pool(min(stage.pool_size(len(run.jobs)), max(len(run.jobs), 1)))) as pool:
+    with contextlib.ExitStack() as own:
+        if pool is None:
+            pool = own.enter_context(Pool(min(stage.pool_size(len(run.jobs)), max(len(run.jobs), 1))))
         pool.load(payload)
         main_keys = sorted((c.ref_index, c.object_index) for c in run.match.candidates)
         outcomes, full = _outcomes(stage, pool, run.jobs, main_keys)
