@@ -190,3 +190,21 @@ def test_the_summary_names_the_nearest_misses_first_and_counts_the_rest(stage, c
     assert "more candidate" not in every["result"]
     print_summary(report, [ref])                               # the default names all three here
     assert "more candidate" not in capsys.readouterr().out
+
+
+def test_an_idle_worker_takes_a_pair_of_a_reference_it_already_prepared():
+    """`search._next_pair`: pending pairs are (reference, object) keys, largest first. A worker
+    takes the largest pair of a reference it owns or nobody owns (a large model's preparation,
+    a second or more, is done once per run, not once per worker), another's only when nothing
+    else is left (it would idle); a worker not known yet (a run's first tasks) takes a
+    reference nobody owns, not one already handed out."""
+    from conceptgraphs_refobj.stage.search import _next_pair
+
+    pending = [(0, 5), (1, 7), (0, 3), (2, 9), (1, 2)]
+    assert _next_pair(pending, {}, None) == (0, 5)                        # nothing owned: the largest
+    assert _next_pair(pending, {0: ("submitted", 1)}, None) == (1, 7)     # a first task: another reference
+    owner = {0: 101, 1: 202}
+    assert _next_pair(pending, owner, 202) == (1, 7)                       # its own reference, though smaller
+    assert _next_pair(pending, owner, 303) == (2, 9)                       # a new worker: the unowned reference
+    assert _next_pair([(0, 5), (1, 7)], owner, 303) == (0, 5)              # only others' left: the largest
+    assert _next_pair([(2, 9), (0, 3)], {0: 101, 2: 202}, 101) == (0, 3)   # its own before an owned other

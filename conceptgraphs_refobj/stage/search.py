@@ -102,6 +102,7 @@ class Pool:
         self.workers, self.executor, self.payload = int(workers), None, None
         self._dir = self._path = None
         self.pair_times: list[tuple] = []          # (key, process id, start, end) per task
+        self._owner: dict = {}                     # reference index -> the worker process that prepared it
 
     def __enter__(self) -> "Pool":
         return self
@@ -133,7 +134,7 @@ class Pool:
 
     def load(self, payload: dict) -> None:
         """The run's data, for this process and (once `compute` needs them) the workers."""
-        self.payload, self._path = payload, None
+        self.payload, self._path, self._owner = payload, None, {}
 
     def _payload_file(self) -> str:
         import pickle
@@ -152,7 +153,7 @@ class Pool:
         if not keys:
             return {}
         if self.workers > 1 and len(keys) > 1:
-            done = self._parallel(keys, budget, screen)
+            done = self._parallel(keys, budget, screen, progress)
             if done is not None:
                 return done
         iterator = keys
@@ -167,18 +168,52 @@ class Pool:
             self.pair_times.append((k, *times))
         return done
 
-    def _parallel(self, keys: list, budget, screen: bool) -> dict | None:
-        """Outcomes from the pool, or None when the pool broke (then one process computes them)."""
+    def _parallel(self, keys: list, budget, screen: bool, progress: bool = False) -> dict | None:
+        """Outcomes from the pool, or None when the pool broke (then one process computes them).
+
+        A worker prepares a reference once (its features per voxel, KD-trees, normals, ICP
+        clouds: a second or more for a large model) and keeps it for the rest of the run, so
+        each pair goes where its reference already is: one task per idle worker at a time, the
+        largest pending pair of a reference that worker owns or nobody owns yet (`_next_pair`),
+        another worker's only when nothing else is left. The order changes nothing but the
+        time: an outcome is a pure function of (pair, seed)."""
+        from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
         jobs = self.payload["jobs"]
-        # biggest observations first, so the pool does not end on one long pair
-        order = sorted(keys, key=lambda k: -len(jobs[k].obj.points))
+        # largest observations first, so the pool does not end on one long pair
+        pending = sorted(keys, key=lambda k: (-len(jobs[k].obj.points), k))
+        running: dict = {}
+        done: dict = {}
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(keys), desc="registering", unit="pair", leave=False)
         try:
             self.start()
             path = self._payload_file()
-            results = list(self.executor.map(_worker_pair, [path] * len(order), order, [budget] * len(order),
-                                             [screen] * len(order), chunksize=1))
+
+            def submit(pid) -> None:
+                k = _next_pair(pending, self._owner, pid)
+                pending.remove(k)
+                self._owner.setdefault(k[0], ("submitted", id(k)) if pid is None else pid)
+                running[self.executor.submit(_worker_pair, path, k, budget, screen)] = k
+
+            for _ in range(min(self.workers, len(pending))):     # the workers are idle: one task each
+                submit(None)
+            while running:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    k = running.pop(f)
+                    r = done[k] = f.result()
+                    pid = r[2][0]
+                    if isinstance(self._owner.get(k[0]), tuple):   # the first task of a reference: its worker owns it
+                        self._owner[k[0]] = pid
+                    if bar is not None:
+                        bar.update(1)
+                    if pending:
+                        submit(pid)                              # the worker that just finished is the idle one
         except BrokenProcessPool as exc:
             log.warning(
                 "a registration worker process died (%s); computing in this process instead (same map, "
@@ -188,8 +223,22 @@ class Pool:
             self._close()
             self.workers = 1
             return None
-        self.pair_times += [(k, *r[2]) for k, r in zip(order, results)]
-        return {k: (r[0], r[1]) for k, r in zip(order, results)}
+        finally:
+            if bar is not None:
+                bar.close()
+        self.pair_times += [(k, *done[k][2]) for k in sorted(done, key=lambda k: done[k][2][1])]
+        return {k: (done[k][0], done[k][1]) for k in keys}
+
+
+def _next_pair(pending: list, owner: dict, pid) -> tuple[int, int]:
+    """The pair an idle worker `pid` computes next (`pending` largest first): the first of a
+    reference it owns or nobody owns; else (it would idle) the first of another's. `pid` None:
+    a worker not known yet (the first tasks of a run), which takes a reference nobody owns."""
+    for k in pending:
+        o = owner.get(k[0])
+        if o is None or (pid is not None and o == pid):
+            return k
+    return pending[0]
 
 
 def _timed(w: dict, key: tuple[int, int], budget, screen: bool) -> tuple[Outcome, bool, tuple]:
