@@ -198,11 +198,11 @@ def test_an_idle_worker_takes_a_pair_of_a_reference_it_already_prepared():
     a second or more, is done once per run, not once per worker), another's only when nothing
     else is left (it would idle); a worker not known yet (a run's first tasks) takes a
     reference nobody owns, not one already handed out."""
-    from conceptgraphs_refobj.stage.search import _next_pair
+    from conceptgraphs_refobj.stage.search import HANDED_OUT, _next_pair
 
     pending = [(0, 5), (1, 7), (0, 3), (2, 9), (1, 2)]
     assert _next_pair(pending, {}, None) == (0, 5)                        # nothing owned: the largest
-    assert _next_pair(pending, {0: ("submitted", 1)}, None) == (1, 7)     # a first task: another reference
+    assert _next_pair(pending, {0: HANDED_OUT}, None) == (1, 7)     # a first task: another reference
     owner = {0: 101, 1: 202}
     assert _next_pair(pending, owner, 202) == (1, 7)                       # its own reference, though smaller
     assert _next_pair(pending, owner, 303) == (2, 9)                       # a new worker: the unowned reference

@@ -197,7 +197,7 @@ class Pool:
             def submit(pid) -> None:
                 k = _next_pair(pending, self._owner, pid)
                 pending.remove(k)
-                self._owner.setdefault(k[0], ("submitted", id(k)) if pid is None else pid)
+                self._owner.setdefault(k[0], HANDED_OUT if pid is None else pid)
                 running[self.executor.submit(_worker_pair, path, k, budget, screen)] = k
 
             for _ in range(min(self.workers, len(pending))):     # the workers are idle: one task each
@@ -208,7 +208,7 @@ class Pool:
                     k = running.pop(f)
                     r = done[k] = f.result()
                     pid = r[2][0]
-                    if isinstance(self._owner.get(k[0]), tuple):   # the first task of a reference: its worker owns it
+                    if self._owner.get(k[0]) == HANDED_OUT:   # a reference's first task: its worker owns it
                         self._owner[k[0]] = pid
                     if bar is not None:
                         bar.update(1)
@@ -228,6 +228,9 @@ class Pool:
                 bar.close()
         self.pair_times += [(k, *done[k][2]) for k in sorted(done, key=lambda k: done[k][2][1])]
         return {k: (done[k][0], done[k][1]) for k in keys}
+
+
+HANDED_OUT = -1       # `Pool._owner`: a reference whose first task went to a worker not known yet (pids are > 0)
 
 
 def _next_pair(pending: list, owner: dict, pid) -> tuple[int, int]:
