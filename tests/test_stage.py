@@ -194,17 +194,19 @@ def test_the_summary_names_the_nearest_misses_first_and_counts_the_rest(stage, c
 
 def test_an_idle_worker_takes_a_pair_of_a_reference_it_already_prepared():
     """`search._next_pair`: pending pairs are (reference, object) keys, largest first. A worker
-    takes the largest pair of a reference it owns or nobody owns (a large model's preparation,
-    a second or more, is done once per run, not once per worker), another's only when nothing
-    else is left (it would idle); a worker not known yet (a run's first tasks) takes a
-    reference nobody owns, not one already handed out."""
-    from conceptgraphs_refobj.stage.search import HANDED_OUT, _next_pair
+    takes the largest pair of a reference it has prepared, or of one no worker has prepared or
+    been sent (a large model's preparation, a second or more, is done once per run where the
+    pool allows, not once per worker), another's only when nothing else is left (it would
+    idle); a worker not known yet (the first tasks of a round) takes a reference nobody holds."""
+    from conceptgraphs_refobj.stage.search import _next_pair
 
     pending = [(0, 5), (1, 7), (0, 3), (2, 9), (1, 2)]
-    assert _next_pair(pending, {}, None) == (0, 5)                        # nothing owned: the largest
-    assert _next_pair(pending, {0: HANDED_OUT}, None) == (1, 7)     # a first task: another reference
-    owner = {0: 101, 1: 202}
-    assert _next_pair(pending, owner, 202) == (1, 7)                       # its own reference, though smaller
-    assert _next_pair(pending, owner, 303) == (2, 9)                       # a new worker: the unowned reference
-    assert _next_pair([(0, 5), (1, 7)], owner, 303) == (0, 5)              # only others' left: the largest
-    assert _next_pair([(2, 9), (0, 3)], {0: 101, 2: 202}, 101) == (0, 3)   # its own before an owned other
+    assert _next_pair(pending, {}, set(), None) == (0, 5)                  # nothing prepared: the largest
+    assert _next_pair(pending, {}, {0}, None) == (1, 7)                    # reference 0 is on its way to a worker
+    prepared = {0: {101}, 1: {202}}
+    assert _next_pair(pending, prepared, set(), 202) == (1, 7)             # its own reference, though smaller
+    assert _next_pair(pending, prepared, set(), 303) == (2, 9)             # a new worker: the free reference
+    assert _next_pair(pending, prepared, {2}, 303) == (0, 5)               # ... unless it is on its way elsewhere
+    assert _next_pair([(0, 5), (1, 7)], prepared, set(), 303) == (0, 5)    # only others' left: the largest
+    assert _next_pair([(2, 9), (0, 3)], {0: {101}, 2: {202}}, set(), 101) == (0, 3)  # its own before another's
+    assert _next_pair([(2, 9), (0, 3)], {0: {101}, 2: {202, 101}}, set(), 101) == (2, 9)  # a reference it stole: its own now

@@ -102,7 +102,7 @@ class Pool:
         self.workers, self.executor, self.payload = int(workers), None, None
         self._dir = self._path = None
         self.pair_times: list[tuple] = []          # (key, process id, start, end) per task
-        self._owner: dict = {}                     # reference index -> the worker process that prepared it
+        self._prepared: dict = {}                  # reference index -> the worker processes that ran one of its pairs
 
     def __enter__(self) -> "Pool":
         return self
@@ -134,7 +134,7 @@ class Pool:
 
     def load(self, payload: dict) -> None:
         """The run's data, for this process and (once `compute` needs them) the workers."""
-        self.payload, self._path, self._owner = payload, None, {}
+        self.payload, self._path, self._prepared = payload, None, {}
 
     def _payload_file(self) -> str:
         import pickle
@@ -153,7 +153,7 @@ class Pool:
         if not keys:
             return {}
         if self.workers > 1 and len(keys) > 1:
-            done = self._parallel(keys, budget, screen, progress)
+            done = self._parallel(keys, budget, screen, progress, desc)
             if done is not None:
                 return done
         iterator = keys
@@ -168,15 +168,20 @@ class Pool:
             self.pair_times.append((k, *times))
         return done
 
-    def _parallel(self, keys: list, budget, screen: bool, progress: bool = False) -> dict | None:
+    def _parallel(self, keys: list, budget, screen: bool, progress: bool = False,
+                  desc: str = "registering") -> dict | None:
         """Outcomes from the pool, or None when the pool broke (then one process computes them).
 
         A worker prepares a reference once (its features per voxel, KD-trees, normals, ICP
         clouds: a second or more for a large model) and keeps it for the rest of the run, so
-        each pair goes where its reference already is: one task per idle worker at a time, the
-        largest pending pair of a reference that worker owns or nobody owns yet (`_next_pair`),
-        another worker's only when nothing else is left. The order changes nothing but the
-        time: an outcome is a pure function of (pair, seed)."""
+        pairs are sent where their reference is already prepared, as far as the pool allows:
+        one task per idle worker at a time, the largest pending pair of a reference that
+        worker has prepared or that no worker has prepared or been sent (`_next_pair`),
+        another's only when nothing else is left. The pool's queue is shared, so a task meant
+        for one worker can reach another (two finish together; a worker still starting): then
+        a reference is prepared twice, and only time is lost. Which worker prepared what is
+        read from the results, never assumed. The order changes nothing else: an outcome is a
+        pure function of (pair, seed)."""
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
@@ -185,19 +190,20 @@ class Pool:
         pending = sorted(keys, key=lambda k: (-len(jobs[k].obj.points), k))
         running: dict = {}
         done: dict = {}
+        times: list = []
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(keys), desc="registering", unit="pair", leave=False)
+            bar = tqdm(total=len(keys), desc=desc, unit="pair", leave=False)
         try:
             self.start()
             path = self._payload_file()
 
             def submit(pid) -> None:
-                k = _next_pair(pending, self._owner, pid)
+                sent = {k[0] for k in running.values()}
+                k = _next_pair(pending, self._prepared, sent, pid)
                 pending.remove(k)
-                self._owner.setdefault(k[0], HANDED_OUT if pid is None else pid)
                 running[self.executor.submit(_worker_pair, path, k, budget, screen)] = k
 
             for _ in range(min(self.workers, len(pending))):     # the workers are idle: one task each
@@ -206,14 +212,14 @@ class Pool:
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
                 for f in finished:
                     k = running.pop(f)
-                    r = done[k] = f.result()
-                    pid = r[2][0]
-                    if self._owner.get(k[0]) == HANDED_OUT:   # a reference's first task: its worker owns it
-                        self._owner[k[0]] = pid
+                    out, whole, t = f.result()
+                    done[k] = (out, whole)
+                    times.append((k, *t))
+                    self._prepared.setdefault(k[0], set()).add(t[0])   # that process now holds the reference
                     if bar is not None:
                         bar.update(1)
                     if pending:
-                        submit(pid)                              # the worker that just finished is the idle one
+                        submit(t[0])                             # usually the idle one: it just finished
         except BrokenProcessPool as exc:
             log.warning(
                 "a registration worker process died (%s); computing in this process instead (same map, "
@@ -226,20 +232,19 @@ class Pool:
         finally:
             if bar is not None:
                 bar.close()
-        self.pair_times += [(k, *done[k][2]) for k in sorted(done, key=lambda k: done[k][2][1])]
-        return {k: (done[k][0], done[k][1]) for k in keys}
+        self.pair_times += sorted(times, key=lambda t: t[2])
+        return {k: done[k] for k in keys}
 
 
-HANDED_OUT = -1       # `Pool._owner`: a reference whose first task went to a worker not known yet (pids are > 0)
-
-
-def _next_pair(pending: list, owner: dict, pid) -> tuple[int, int]:
-    """The pair an idle worker `pid` computes next (`pending` largest first): the first of a
-    reference it owns or nobody owns; else (it would idle) the first of another's. `pid` None:
-    a worker not known yet (the first tasks of a run), which takes a reference nobody owns."""
+def _next_pair(pending: list, prepared: dict, sent: set, pid) -> tuple[int, int]:
+    """The pair an idle worker `pid` computes next, from `pending` (largest first): the first
+    whose reference `pid` has prepared (`prepared`: reference -> the processes that ran one of
+    its pairs) or no process has prepared or been sent (`sent`: the references of the tasks in
+    flight); else (it would idle) the first. `pid` None: a worker not known yet (the first tasks
+    of each `compute` call), which prepares nothing yet."""
     for k in pending:
-        o = owner.get(k[0])
-        if o is None or (pid is not None and o == pid):
+        have = prepared.get(k[0])
+        if (pid is not None and have and pid in have) or (not have and k[0] not in sent):
             return k
     return pending[0]
 
