@@ -9,7 +9,9 @@ Runs the stage in this process on a map and its references (the bench room of
 (per pair task: process, start, end): the stage time, the time until the first pair started
 (preparing the pairs; with N workers also their processes starting), the pair time per process,
 the same pairs' time in the one-process run (how much slower a pair is beside others), the idle
-tail (the last process's end against the first's), and the speed-up. Peak RSS is this process's.
+tail (the last process's end against the first's), how many times references were prepared
+(once per reference in each process that ran one of its pairs), and the speed-up. Peak RSS is
+this process's.
 """
 
 from __future__ import annotations
@@ -47,7 +49,9 @@ def summary(report, alone: dict | None) -> dict:
     out = {"stage_s": report.runtime_s, "processes": len(per),
            "first_pair_s": min(s for _, _, s, _ in times) - report.started_at if times else 0.0,
            "pairs_s": sum(busy.values()), "busiest_s": max(busy.values(), default=0.0),
-           "tail_s": max(ends) - min(ends) if ends else 0.0, "placed": len(report.placements)}
+           "tail_s": max(ends) - min(ends) if ends else 0.0, "placed": len(report.placements),
+           # a reference is prepared (features, trees, normals, ICP clouds) once in each process that runs one of its pairs
+           "preparations": len({(pid, key[0]) for key, pid, _, _ in times})}
     if alone is not None:
         out["same_pairs_alone_s"] = sum(alone[key] for key, _, _, _ in times)
     return out
@@ -71,10 +75,12 @@ def main() -> None:
     a, b = summary(one, None), summary(many, alone)
     print(f"{case}: {len(one.pair_times)} pair tasks; placements {a['placed']} and {b['placed']}")
     rows = [("stage s", "stage_s"), ("until the first pair s", "first_pair_s"), ("pair time, all processes s", "pairs_s"),
-            ("the busiest process s", "busiest_s"), ("idle tail s", "tail_s")]
+            ("the busiest process s", "busiest_s"), ("idle tail s", "tail_s"),
+            ("references prepared", "preparations")]
     print(f"{'':30s} {'1 worker':>10s} {f'{args.workers} workers':>10s}")
     for label, k in rows:
-        print(f"{label:30s} {a[k]:10.2f} {b[k]:10.2f}")
+        fmt = "10d" if isinstance(a[k], int) else "10.2f"
+        print(f"{label:30s} {a[k]:{fmt}} {b[k]:{fmt}}")
     print(f"{'the same pairs alone s':30s} {'':>10s} {b['same_pairs_alone_s']:10.2f}   "
           f"(a pair beside others takes {b['pairs_s'] / max(b['same_pairs_alone_s'], 1e-9):.2f}x)")
     print(f"speed-up: {a['stage_s'] / b['stage_s']:.2f}x   (ideal {args.workers}x; the pairs alone split evenly: "
