@@ -232,7 +232,7 @@ class Pool:
         finally:
             if bar is not None:
                 bar.close()
-        self.pair_times += sorted(times, key=lambda t: t[2])
+        self.pair_times += times                          # (`search` orders the run's by start)
         return {k: done[k] for k in keys}
 
 
