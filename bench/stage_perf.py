@@ -57,6 +57,7 @@ def workload(name: str) -> Path:
     out = CACHE / "workloads" / f"{name}-r{rooms}-o{per_room}"
     if not (out / "map.pkl.gz").exists():
         print(f"building workload {name} ({rooms} room(s) x {per_room} objects) in {out}", flush=True)
+        CACHE.mkdir(parents=True, exist_ok=True)        # a fresh checkout has no bench/.cache yet
         tmp = Path(tempfile.mkdtemp(dir=CACHE))
         build_workload(tmp, rooms=rooms, objects_per_room=per_room, seed=0)
         if out.exists():
