@@ -156,6 +156,24 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
     assert len(load_map(out).data["refobj"]["placements"]) == 4
 
 
+def test_each_worker_runs_open3d_on_its_share_of_the_cores():
+    """Open3D's normals and FPFH run on all the cores whatever OMP_NUM_THREADS says; a worker
+    of a pool of N runs them on its share (the usable cores over N, at least one), so N workers
+    do not run N times the threads the machine has. This process keeps its own setting. (That
+    the thread count changes no bit of the map: the byte-identical worker-count test, where one
+    process runs Open3D on every core and each of two workers on one.)"""
+    import open3d as o3d
+
+    from conceptgraphs_refobj.stage.search import Pool, usable_cores
+
+    here = o3d.utility.get_max_threads()
+    with Pool(2) as pool:
+        pool.start()
+        seen = {pool.executor.submit(o3d.utility.get_max_threads).result() for _ in range(4)}
+    assert seen == {max(1, usable_cores() // 2)}
+    assert o3d.utility.get_max_threads() == here
+
+
 def test_each_pair_task_is_timed_where_it_ran(example_dir, furniture_refs, embedder, monkeypatch):
     """`RefineReport.pair_times` (what `bench/pool_timeline.py` reads): one entry per pair, in
     the process that computed it (this one with one worker; the pool's two processes, which the

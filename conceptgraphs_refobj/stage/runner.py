@@ -27,20 +27,11 @@ from ..strategy import Strategy
 from ..verify import Verifier
 from . import assign, candidates, decide, repair, search
 from .report import RefineReport
+from .search import usable_cores  # noqa: F401  (the count `workers: auto` uses)
 
 
 AUTO_MIN_PAIRS = 24       # `workers: auto` starts a pool only for a run with this many pairs ...
 AUTO_MAX_WORKERS = 8      # ... of at most this many processes
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity; the machine's count elsewhere)."""
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def pool_safe() -> bool:

@@ -85,6 +85,16 @@ def coverage_bound(scorer, reference: np.ndarray, observed: np.ndarray) -> float
     return float(min(1.0, 2.0 * n_obs / max(n_ref, 1)))
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity; the machine's count elsewhere)."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 class Pool:
     """Where outcomes are computed: in this process, or in `workers` spawned processes started
     once per run (Open3D holds the GIL, so threads would not run in parallel, and fork is
@@ -127,7 +137,8 @@ class Pool:
         if self.workers > 1 and self.executor is None:
             self._dir = tempfile.TemporaryDirectory(prefix="refobj-pool-")
             self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                                                initializer=_worker_init)
+                                                initializer=_worker_init,
+                                                initargs=(max(1, usable_cores() // self.workers),))
             for _ in range(self.workers):            # a process is spawned per task waiting for one
                 self.executor.submit(_worker_ready)
         return self
@@ -293,13 +304,17 @@ def _pair_outcome(w: dict, key: tuple[int, int], pair: Pair, judge, budget, resu
 _WORKER: dict = {}
 
 
-def _worker_init() -> None:
-    """A worker's start: what every registration imports, before the run's data exists."""
+def _worker_init(threads: int = 1) -> None:
+    """A worker's start: what every registration imports, before the run's data exists.
+    `threads`: Open3D's own thread count in this worker (its normals and FPFH run in parallel
+    whatever OMP_NUM_THREADS says): the cores shared out among the workers, so that two
+    workers on two cores do not run four threads; the results are the same bit for bit."""
     import open3d as o3d
 
     from .. import registration, strategy, verify  # noqa: F401
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    o3d.utility.set_max_threads(int(threads))
 
 
 def _worker_ready() -> None:
