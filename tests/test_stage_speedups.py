@@ -159,12 +159,14 @@ def test_worker_count_gives_byte_identical_map_files(refined_example, tmp_path):
 def test_each_worker_runs_open3d_on_its_share_of_the_cores():
     """Open3D's normals and FPFH run on all the cores whatever OMP_NUM_THREADS says; a worker
     of a pool of N runs them on its share (the usable cores over N, at least one), so N workers
-    do not run N times the threads the machine has. This process keeps its own setting. (That
-    the thread count changes no bit of the map: the byte-identical worker-count test, where one
-    process runs Open3D on every core and each of two workers on one.)"""
+    do not run N times the threads the machine has. This process keeps its own setting. The
+    thread count changes no bit: one FPFH registration (normals, features, RANSAC, ICP) on one
+    thread and on two gives the same transform."""
     import open3d as o3d
 
+    from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
     from conceptgraphs_refobj.stage.search import Pool, usable_cores
+    from conceptgraphs_refobj.synth.trials import make_trial
 
     here = o3d.utility.get_max_threads()
     with Pool(2) as pool:
@@ -172,6 +174,14 @@ def test_each_worker_runs_open3d_on_its_share_of_the_cores():
         seen = {pool.executor.submit(o3d.utility.get_max_threads).result() for _ in range(4)}
     assert seen == {max(1, usable_cores() // 2)}
     assert o3d.utility.get_max_threads() == here
+    trial, poses = make_trial("chair", 0), []
+    try:
+        for threads in (1, 2):
+            o3d.utility.set_max_threads(threads)
+            poses.append(FPFHRegistrar().register(trial.reference, trial.observed, seed=0).transformation)
+    finally:
+        o3d.utility.set_max_threads(here)
+    assert np.array_equal(poses[0], poses[1])
 
 
 def test_each_pair_task_is_timed_where_it_ran(example_dir, furniture_refs, embedder, monkeypatch):
