@@ -213,5 +213,7 @@ def cli_path(cfg: DictConfig, key: str, usage: str):
     try:
         value = cfg[key]
     except MissingMandatoryValue:
+        value = None
+    if value is None or str(value).strip() == "":     # `???` merged onto a default of null stays null
         raise ConfigError(f"missing required argument {key}=... (usage: {usage})") from None
     return resolve_path(value)

@@ -111,6 +111,9 @@ def check_overrides(config_name: str, words: list[str], config_dir: str | None =
                                            "config_path", "config_dir")):
         return                                   # Hydra's own options: nothing of ours to check
     name = args.config_name or config_name
+    for word in args.overrides:
+        if "=" not in word and not word.startswith("~"):          # `~key` deletes a key: no value
+            raise OverrideError(f"'{word}' is not a key=value override (write {word}=VALUE)")
     try:
         parsed = OverridesParser.create().parse_overrides(args.overrides)
     except OverrideParseException as exc:

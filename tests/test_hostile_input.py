@@ -342,6 +342,24 @@ def _one_error_line(stderr: str, prog: str) -> bool:
         and sum(ln.startswith(f"{prog}: error:") for ln in lines) == 1
 
 
+def test_each_required_path_left_out_is_named(tmp_path, alidev_map_data):
+    """Each of map=, refs= and out= left out is named as a missing argument, with the usage
+    (`refs` once read `/cwd/None: reference library folder does not exist`: the stage's
+    defaults hold refs: null, and Hydra does not let the app's `???` override a null); a text
+    file given as the map is named as not a map file."""
+    m = write_map(tmp_path / "m.pkl.gz", alidev_map_data)
+    given = {"map": f"map={m}", "refs": f"refs={tmp_path}", "out": f"out={tmp_path / 'o.pkl.gz'}"}
+    for key in given:
+        p = _refine_cli(tmp_path, *[w for k, w in given.items() if k != key])
+        assert p.returncode == 2 and _one_error_line(p.stderr, "refine"), p.stderr
+        assert f"missing required argument {key}=... (usage: python -m conceptgraphs_refobj.refine" in p.stderr
+    (tmp_path / "notes.txt").write_text("# my notes\n")
+    p = _refine_cli(tmp_path, f"map={tmp_path / 'notes.txt'}", given["refs"], given["out"])
+    assert p.returncode == 2 and _one_error_line(p.stderr, "refine"), p.stderr
+    assert f"{tmp_path / 'notes.txt'}: not a map file: neither gzip data nor a pickle" in p.stderr
+    assert not (tmp_path / "o.pkl.gz").exists()
+
+
 def test_the_command_exits_2_with_one_line(tmp_path):
     os.mkfifo(tmp_path / "m.fifo")
     p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", f"map={tmp_path / 'm.fifo'}",
@@ -359,6 +377,7 @@ def test_the_command_exits_2_with_one_line(tmp_path):
     ("conceptgraphs_refobj.refine", ["hydra.run.dri=x"], "(did you mean 'hydra.run.dir'?)"),
     ("conceptgraphs_refobj.refine", ["-m", "seed=1,2", "sed=3"], "sed=3: no key 'sed'"),
     ("conceptgraphs_refobj.refine", ["seed=1,2"], "seed=1,2: Ambiguous value for argument"),
+    ("conceptgraphs_refobj.refine", ["seed"], "'seed' is not a key=value override (write seed=VALUE)"),
     ("conceptgraphs_refobj.evaluate", ["voxl_size=0.1"], "(did you mean 'voxel_size'?)"),
     ("conceptgraphs_refobj.experiment", ["metod=ours"], "(did you mean 'method'?)"),
     ("conceptgraphs_refobj.experiment", ["method=ourss"], "(did you mean 'method=ours'?)"),

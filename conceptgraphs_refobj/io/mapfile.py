@@ -325,6 +325,9 @@ def _load_capped(path: Path, max_bytes: int):
         except InputError:
             raise
         except Exception as exc:  # noqa: BLE001 - any unpickling failure is a corrupt file
+            if not gz and magic[:1] != b"\x80":          # pickles of protocol 2 and later start with 0x80
+                raise InputError(path, f"not a map file: neither gzip data nor a pickle (it begins {magic!r}); "
+                                       "a ConceptGraphs map is a gzip-compressed pickle, .pkl.gz") from exc
             raise InputError(path, f"corrupt or truncated pickle ({type(exc).__name__}: {exc})") from exc
         reader.drain()
     return data
