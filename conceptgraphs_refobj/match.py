@@ -233,8 +233,10 @@ class Matcher:
         ext = pca_extents(obj_points)
         limit = ref_extents * (1 + self.size_tolerance) + self.size_abs_tolerance
         if np.any(ext > limit):
-            return (f"larger than the reference: extents {np.round(ext, 2).tolist()} m > "
-                    f"{np.round(limit, 2).tolist()} m allowed")
+            i = int(np.argmax(ext - limit))                 # the principal extent most over its limit
+            return (f"larger than the reference: its {('largest', 'middle', 'smallest')[i]} extent "
+                    f"{ext[i]:.3f} m > {limit[i]:.3f} m allowed (extents {np.round(ext, 2).tolist()} m, "
+                    f"allowed {np.round(limit, 2).tolist()} m)")
         if ext[0] < self.min_extent_ratio * ref_extents[0]:
             return (f"too small a part: largest extent {ext[0]:.2f} m < {self.min_extent_ratio:.2f} x "
                     f"{ref_extents[0]:.2f} m")

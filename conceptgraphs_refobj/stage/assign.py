@@ -52,7 +52,7 @@ def assign(run: Run) -> None:
             outbid.add(key)
             d.reason = (f"object {held[0].object_index if not held[0].members else held[0].members} holds "
                         f"reference '{held[0].ref.id}', the better explanation in the assignment "
-                        f"(quality {held[0].quality:.2f} vs {d.quality:.2f})")
+                        f"(quality {_versus(held[0].quality, d.quality)})")
             return
         if copy:
             why = piece_of(stage.matcher.group_gap, obj, ref, accepted, observed)
@@ -99,7 +99,7 @@ def assign(run: Run) -> None:
         h = holder.get(key[1])
         if h is not None:
             d.reason = (f"object holds reference '{h.ref.id}', the better explanation in the assignment "
-                        f"(quality {h.quality:.2f} vs {d.quality:.2f})")
+                        f"(quality {_versus(h.quality, d.quality)})")
         elif key[0] in placed_refs:
             d.reason = "the reference explains another object better and this one not as a copy"
         else:
@@ -361,3 +361,12 @@ def transfer_colors(points, obj: SceneObject) -> np.ndarray:
         return np.full((len(points), 3), 0.5)
     _, idx = cKDTree(obj.points).query(points, k=1)
     return obj.colors[idx]
+
+
+def _versus(a: float, b: float) -> str:
+    """'0.93 vs 0.91': two qualities with the digits that tell them apart (at most four), so a
+    reason never reads '0.99 vs 0.99'."""
+    for digits in (2, 3, 4):
+        if f"{a:.{digits}f}" != f"{b:.{digits}f}":
+            break
+    return f"{a:.{digits}f} vs {b:.{digits}f}"
