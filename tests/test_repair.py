@@ -210,15 +210,23 @@ def test_a_chair_segment_with_a_floor_patch_is_placed_on_the_chair_and_the_rest_
     assert [(e["obj1_index"], e["obj2_index"]) for e in out.data["edges"]] == [(1, 0)]
 
 
-def test_split_off_refuses_the_oversize_segment(tmp_path):
+@pytest.mark.parametrize("label", ["chair", "table"])
+def test_split_off_refuses_the_oversize_segment(tmp_path, label):
+    """`split=false` keeps the size gate: the chair's segment with a floor patch and a blob is
+    no candidate, named as the chair or (the chair reference's `reserve`, tried when nothing
+    else explains it) as a table; the reserve pair was once split all the same."""
     t, patch, blob = chair_with_floor_and_blob()
     write_chair_refs(tmp_path, t.reference)
     rng = np.random.default_rng(4)
-    objs = [make_object(np.concatenate([t.observed, patch, blob]), "chair", rng),
+    objs = [make_object(np.concatenate([t.observed, patch, blob]), label, rng, captions=[f"a wooden {label}"]),
             make_object(floor_grid(rng), "floor", rng, is_background=True)]
-    data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair"], "class_colors": {},
+    data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": [label], "class_colors": {},
             "edges": None}
-    rec, out = _run(tmp_path, data, "split=false")
+    words = ["matcher.feature=auto"] if label == "table" else []    # the words make the table a reserve pair
+    if label == "table":        # with the split, the reserve reaches it: the case is the reserve's
+        rec, _ = _run(tmp_path, data, *words)
+        assert [(p["object_index"], p["prior"]) for p in rec["placements"]] == [(0, "reserve")] and rec["splits"]
+    rec, out = _run(tmp_path, data, "split=false", *words)
     assert rec["placements"] == [] and "splits" not in rec and len(out.objects) == 2
 
 

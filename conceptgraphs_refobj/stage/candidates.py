@@ -53,16 +53,22 @@ def pairs(match: MatchResult, objects: list[SceneObject], refs: list) -> dict:
 def drop_oversize(match: MatchResult, matcher, objects, refs) -> None:
     """Without split (or with the paper's threshold acceptance), a segment larger than the
     reference is refused by the size gate, as before; one taken for oversize only because it
-    bled into the floor, whose whole extent still fits the reference, stays a plain candidate."""
+    bled into the floor, whose whole extent still fits the reference, stays a plain candidate.
+    The reserve likewise (its oversize pairs were once judged, and split, under `split=false`);
+    a reserve pair is dropped without a rejection, as it is no candidate."""
+    def gate(c) -> str:
+        return matcher.size_check(objects[c.object_index].points, pca_extents(refs[c.ref_index].points)) \
+            if c.oversize else ""
+
     keep = []
     for c in match.candidates:
-        why = matcher.size_check(objects[c.object_index].points, pca_extents(refs[c.ref_index].points)) \
-            if c.oversize else ""
+        why = gate(c)
         if why:
             match.rejected.append(Rejection(c.ref_index, c.object_index, c.similarity, why))
         else:
             keep.append(replace(c, oversize=False) if c.oversize else c)
     match.candidates = keep
+    match.reserve = [replace(c, oversize=False) if c.oversize else c for c in match.reserve if not gate(c)]
 
 
 def group_object(group, objects: list[SceneObject]) -> SceneObject:
