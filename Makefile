@@ -61,7 +61,6 @@ bench:
 	$(PYTHON) bench/map_io.py
 	$(PYTHON) bench/scannet_scenes.py
 
-# the paper's grid on both synthetic scenes (cached in experiments/), then its tables and figures
 # PREDATOR on real cross-scan object pairs (issue: gravity-aware registration): the pairs of the
 # training rooms and of the held-out rooms (validation), then about 100 minutes of training on
 # one CPU core, fine-tuning the shipped model, yaw-only poses; then the real-pairs benchmark
@@ -78,6 +77,8 @@ train-predator-real:
 		log_every=100 threads=1 minutes=105 seed=0
 	$(PYTHON) bench/predator_vs_fpfh.py --real-only --new-weights $(TRAIN_DIR)/best.pt
 
+# the paper's grid on both synthetic scenes (cached in experiments/), then its tables and figures
+# (METHODS= chooses the methods: make experiments METHODS=baseline,ours)
 experiments:
 	$(PYTHON) -m conceptgraphs_refobj.experiment -m scene=room0_like,room2_like stride=1,4,8 method=$(METHODS) work_dir=experiments
 	$(PYTHON) -m conceptgraphs_refobj.aggregate work_dir=experiments

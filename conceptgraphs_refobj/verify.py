@@ -152,7 +152,9 @@ class Adaptive(AcceptancePolicy):
 
 class PaperThreshold(AcceptancePolicy):
     """The paper's rule (`acceptance=threshold`): fitness >= `fitness_threshold` and coverage
-    >= `min_coverage`, with the collision check; nothing else."""
+    >= `min_coverage`, with the collision check; none of the other rules. (The stage's size gate
+    and assignment, one reference per object and pieces of a placed object not taken for
+    copies, apply under either rule set.)"""
 
     name = "threshold"
     fitness_gate = rank_by_fitness = True
