@@ -47,6 +47,7 @@ class Attempt:
     passed: bool
     reason: str = ""
     evidence: Evidence | None = None
+    step: int = -1             # its registrar's place in the schedule (an alternate: the best's)
 
 
 def _rank_quality(a: Attempt):
@@ -128,7 +129,11 @@ class Strategy:
         if self.voxel_sizes is None:
             plan = [(r, r.voxel_size) for r in registrars]
         else:
-            families = list({r.name: r for r in reversed(registrars)}.values())[::-1]  # first of each kind
+            families, kinds = [], set()               # the first of each kind, in order (settings apart
+            for r in registrars:                      # from the voxel: two kinds may share a name)
+                if _settings(r) not in kinds:
+                    kinds.add(_settings(r))
+                    families.append(r)
             plan = [(r, v) for r in families for v in self.voxel_sizes]
         if self.voxel_mode == "relative":
             if extent is None:
@@ -144,14 +149,14 @@ class Strategy:
         return out
 
     @staticmethod
-    def _attempt(reg, retry, seed, res, judge) -> tuple[Attempt, bool]:
+    def _attempt(reg, retry, seed, res, judge, step: int = -1) -> tuple[Attempt, bool]:
         impossible = not res.converged and bool(res.info.get("reason"))
         if impossible:
             verdict = Verdict(Evidence(Score(0.0, float("inf"), 0.0, 0.0)), False, res.info["reason"])
         else:
             verdict = judge(res.transformation)
         return Attempt(reg.name, reg.voxel_size, retry, seed, res, verdict.evidence.score, verdict.passed,
-                       verdict.reason, verdict.evidence), impossible
+                       verdict.reason, verdict.evidence, step), impossible
 
     def run(self, registrars: list, reference: np.ndarray, observed: np.ndarray, judge,
             base_seed: int, pair_key: tuple[int, int], extent: float | None = None,
@@ -167,8 +172,8 @@ class Strategy:
         if extent is None and self.voxel_mode == "relative":
             extent = float(judge.extent)
         schedule = self.schedule(registrars, extent)
-        previous = {} if resume is None else {(a.registrar, a.voxel_size, a.retry): a
-                                              for a in resume.attempts if a.retry >= 0}
+        # by place in the schedule: two registrar families of one name may share a voxel size
+        previous = {} if resume is None else {(a.step, a.retry): a for a in resume.attempts if a.retry >= 0}
         alternates = [] if resume is None else [a for a in resume.attempts if a.retry < 0]
         done, steps = False, 0
         for k, reg in enumerate(schedule):
@@ -178,10 +183,10 @@ class Strategy:
                     break
                 steps += 1
                 seed = attempt_seed(base_seed, *pair_key, k, retry)
-                att = previous.get((reg.name, reg.voxel_size, retry))
+                att = previous.get((k, retry))
                 if att is None:
                     att, impossible = self._attempt(reg, retry, seed, reg.register(
-                        reference, observed, seed=seed, up_map=judge.up, up_ref=judge.ref_up), judge)
+                        reference, observed, seed=seed, up_map=judge.up, up_ref=judge.ref_up), judge, k)
                 else:
                     impossible = not att.result.converged and bool(att.result.info.get("reason"))
                 out.attempts.append(att)
@@ -234,8 +239,8 @@ class Strategy:
     def _add_alternates(self, out: Outcome, best: Attempt | None, schedule, reference, observed, judge) -> None:
         if best is None or best.evidence is None or best.score.threshold == 0.0:
             return
-        reg = next((r for r in schedule if r.name == best.registrar and r.voxel_size == best.voxel_size), None)
-        if reg is None:
+        reg = schedule[best.step] if 0 <= best.step < len(schedule) else None     # the one that found it
+        if reg is None or (reg.name, reg.voxel_size) != (best.registrar, best.voxel_size):
             return
         T = best.result.transformation
         starts = [judge.recentre(T_alt) for T_alt in judge.alternates(T)]
@@ -243,6 +248,6 @@ class Strategy:
             starts += judge.slides(T, self.slides)
         for T0 in starts:
             res = reg.register(reference, observed, init=T0, seed=best.seed, up_map=judge.up, up_ref=judge.ref_up)
-            att, _ = self._attempt(reg, -1, best.seed, res, judge)
+            att, _ = self._attempt(reg, -1, best.seed, res, judge, best.step)
             out.attempts.append(att)
         out.alternates_of = (best.seed, best.result.transformation)

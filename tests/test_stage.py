@@ -210,3 +210,47 @@ def test_an_idle_worker_takes_a_pair_of_a_reference_it_already_prepared():
     assert _next_pair([(0, 5), (1, 7)], prepared, set(), 303) == (0, 5)    # only others' left: the largest
     assert _next_pair([(2, 9), (0, 3)], {0: {101}, 2: {202}}, set(), 101) == (0, 3)  # its own before another's
     assert _next_pair([(2, 9), (0, 3)], {0: {101}, 2: {202, 101}}, set(), 101) == (2, 9)  # a reference it stole: its own now
+
+
+# -- the schedule with two registrar families of one name (a user's `registrar.members`) ------------
+def _two_fpfh_families():
+    """Two FPFH registrars at one voxel size, apart in one setting (so both stay in the schedule)."""
+    from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
+
+    return [FPFHRegistrar(voxel_size=0.04), FPFHRegistrar(voxel_size=0.04, feature_radius_factor=4.0)]
+
+
+def test_a_first_look_resumed_equals_the_whole_schedule_with_two_families_of_one_name():
+    """The first look's attempt is kept by its place in the schedule: the second family, of the
+    same name at the same voxel, once picked up the first family's attempt when the schedule
+    resumed (that copy then agreed with itself, and the consensus stop ended the pair early)."""
+    from conceptgraphs_refobj.registration.base import Scorer
+    from conceptgraphs_refobj.strategy import Strategy
+    from conceptgraphs_refobj.verify import Verifier
+
+    trial, regs = make_trial("chair", 0), _two_fpfh_families()
+    strategy = Strategy(mode="best_of", retries=1, alternates=True)
+    assert len(strategy.schedule(regs)) == 2
+
+    def run(**kw):
+        judge = Verifier().judge(Scorer(), trial.reference, trial.observed)
+        return strategy.run(regs, trial.reference, trial.observed, judge, 0, (0, 0), **kw)
+
+    def steps(out):
+        return [(a.step, a.retry, a.registrar, a.result.transformation.tobytes()) for a in out.attempts]
+
+    whole = run()
+    resumed = run(resume=run(budget=1))
+    assert steps(resumed) == steps(whole)
+    assert sum(a.retry >= 0 and a.step == 1 for a in whole.attempts) >= 1     # the second family ran
+
+
+def test_fixed_voxel_sizes_keep_each_registrar_family_in_its_order():
+    """`voxel_sizes` tries each registrar family at every listed size: the first registrar of
+    each kind, in the order given; two kinds of one name both stay (the second was dropped)."""
+    from conceptgraphs_refobj.strategy import Strategy
+
+    a, b = _two_fpfh_families()
+    plan = Strategy(voxel_sizes=[0.05, 0.1]).schedule([b, a, b.with_voxel_size(0.2)])
+    assert [(r.feature_radius_factor, r.voxel_size) for r in plan] == [(4.0, 0.05), (4.0, 0.1), (5.0, 0.05),
+                                                                       (5.0, 0.1)]
