@@ -234,3 +234,24 @@ def test_obj_json_on_a_map_with_oriented_boxes(example_copy, table_refs):
     graph = json.loads((example_copy / "obj.json").read_text())
     assert [e["id"] for e in graph.values()] == [o["curr_obj_num"] for o in mf.objects]
     assert all(len(e["bbox_extent"]) == 3 for e in graph.values())
+
+
+def test_a_placed_object_gains_no_key(example_dir, table_refs, tmp_path):
+    """A placement rewrites the object's points, and its colours and box where it has them, but
+    adds no key (upstream's merge refuses unknown keys): a table saved without `pcd_color_np`
+    and `bbox_np` is placed and still has neither."""
+    import gzip
+    import pickle
+
+    with gzip.open(example_dir / "map.pkl.gz", "rb") as fh:
+        data = pickle.load(fh)
+    for key in ("pcd_color_np", "bbox_np"):
+        del data["objects"][3][key]
+    ex = tmp_path / "ex"
+    ex.mkdir()
+    write_map(ex / "map.pkl.gz", data)
+    record, out = refine_job(ex, refs=table_refs)
+    assert [p["object_index"] for p in record["placements"]] == [3]
+    placed = load_map(out).objects[3]
+    assert list(placed) == list(data["objects"][3])
+    assert len(placed["pcd_np"]) != len(data["objects"][3]["pcd_np"])            # the model's points

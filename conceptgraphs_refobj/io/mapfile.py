@@ -465,10 +465,12 @@ class _FileEditor:
     def place(obj: dict, points, colors) -> None:
         pts_dtype = np.asarray(obj["pcd_np"]).dtype if np.asarray(obj["pcd_np"]).dtype.kind == "f" else np.float64
         obj["pcd_np"] = np.asarray(points, dtype=pts_dtype)
-        old_cols = obj.get("pcd_color_np")
-        col_dtype = np.asarray(old_cols).dtype if old_cols is not None and np.asarray(old_cols).dtype.kind == "f" else np.float64
-        obj["pcd_color_np"] = np.clip(np.asarray(colors, dtype=col_dtype), 0.0, 1.0)
-        _refit(obj, points)
+        if "pcd_color_np" in obj:                     # no key is added (upstream's merge refuses them)
+            old_cols = obj["pcd_color_np"]
+            col_dtype = np.asarray(old_cols).dtype if old_cols is not None and np.asarray(old_cols).dtype.kind == "f" \
+                else np.float64
+            obj["pcd_color_np"] = np.clip(np.asarray(colors, dtype=col_dtype), 0.0, 1.0)
+        _refit(obj, points, add_box=False)
 
     @staticmethod
     def cut(src: dict, index: np.ndarray) -> dict:
