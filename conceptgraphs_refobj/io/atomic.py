@@ -30,8 +30,8 @@ def atomic_write(path: str | Path, mode: str = "wb"):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.chmod(tmp, _final_mode(path))
-        with os.fdopen(fd, mode) as fh:
+        with os.fdopen(fd, mode) as fh:           # the descriptor is closed whatever fails below
+            os.chmod(tmp, _final_mode(path))
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
