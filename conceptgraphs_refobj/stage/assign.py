@@ -297,7 +297,7 @@ def scale_twins(refs: list[Reference], tol: float, min_ratio: float = 1.05) -> d
     own frames, each scaled to a unit box, their surfaces lie within `tol` of each other (mean
     nearest distance, both ways), and their boxes differ by more than `min_ratio` on some axis
     (one mesh at two sizes, as Scan2CAD aligns one CAD model to two chairs). Deterministic: an
-    even stride of at most 2,000 points per reference."""
+    even stride, len // 2000 (2,000 to 4,000 points of a larger reference, all of a smaller one)."""
     if tol <= 0 or len(refs) < 2:
         return {}
     unit, size = [], []
