@@ -292,6 +292,22 @@ def test_a_group_is_not_refused_for_its_own_piece(case, same_every_time):
     assert rotation_angle_deg(T[:3, :3], T_true[:3, :3]) < 5.0 and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.05
 
 
+def test_reasons_name_map_objects_and_a_group_by_its_pieces(case, same_every_time):
+    """Every object a refusal's reason names is a map object; a group candidate is named by its
+    pieces (`object 10+11 holds reference 'chair_04'`), never by its virtual index (which no
+    map object has: `explains object 57` named nothing a user could find)."""
+    import re
+
+    from conceptgraphs_refobj.io.mapfile import load_map
+
+    out_dir, _ = case
+    n = len(load_map(out_dir / "map.pkl.gz").objects)
+    reasons = [r["reason"] for r in same_every_time[1][0]["rejected"]]
+    named = [int(x) for r in reasons for m in re.findall(r"\bobjects? (\d+(?:\+\d+)*)", r) for x in m.split("+")]
+    assert named and max(named) < n, sorted(set(named))
+    assert any(re.search(r"object \d+\+\d+ holds reference", r) for r in reasons), reasons
+
+
 def test_text_embeddings_do_not_depend_on_the_thread_setting(case):
     """With the sentence-transformers backend: the real case's labels and class names, embedded
     in one padded batch with torch set to 1 and to 2 threads, give the same bits (they differed

@@ -89,7 +89,7 @@ def _within_best(run: Run, plausible: list) -> list:
                 bq, bo, empty = run.outcomes[k].chosen.score.quality, k[1], not run.outcomes[k].accepted
         if v.policy.beyond_best and v.beyond_best(q, bq, strict=run.jobs[key].strict):
             run.decisions[key].reason = (f"a different object: leaves {1 - q:.0%} of it unexplained, where this "
-                                         f"reference explains object {bo} up to {1 - bq:.0%}"
+                                         f"reference explains object {run.jobs[(key[0], bo)].name} up to {1 - bq:.0%}"
                                          + (" (refused there: the cameras saw that space empty)" if empty else ""))
             continue
         ranked.append(key)
@@ -157,7 +157,7 @@ def _colour_best(run: Run, ranked: list) -> list:
                 if v.colour_beyond_best(d, db):
                     run.decisions[key].reason = (
                         f"colours unlike the reference's: they differ by {d:.2f} here, by {db:.2f} on object "
-                        f"{run.jobs[kb].obj.index} (> {v.colour_ratio:g}x): that object is the likelier one")
+                        f"{run.jobs[kb].name} (> {v.colour_ratio:g}x): that object is the likelier one")
                     continue
         kept.append(key)
     return kept

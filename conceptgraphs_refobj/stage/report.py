@@ -32,6 +32,12 @@ class Pair:
         """The map objects this pair's observation is made of."""
         return self.members or (self.obj.index,)
 
+    @property
+    def name(self) -> str:
+        """How a reason names the observation: `17`, or a group's pieces `17+21` (as the summary
+        does; a group's index is a virtual one no map object has)."""
+        return "+".join(str(m) for m in self.own)
+
 
 @dataclass
 class Decision:
