@@ -131,8 +131,9 @@ class Strategy:
         else:
             families, kinds = [], set()               # the first of each kind, in order (settings apart
             for r in registrars:                      # from the voxel: two kinds may share a name)
-                if _settings(r) not in kinds:
-                    kinds.add(_settings(r))
+                kind = _settings(r)
+                if kind not in kinds:
+                    kinds.add(kind)
                     families.append(r)
             plan = [(r, v) for r in families for v in self.voxel_sizes]
         if self.voxel_mode == "relative":

@@ -19,9 +19,9 @@ o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 # cores, as the stage's own worker processes do (`stage.search._worker_init`): N workers would
 # otherwise each start a thread per core. Results do not depend on it (bit for bit).
 if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
-    from conceptgraphs_refobj.stage.search import usable_cores
+    from conceptgraphs_refobj.stage.search import threads_per_worker
 
-    o3d.utility.set_max_threads(max(1, usable_cores() // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    o3d.utility.set_max_threads(threads_per_worker(int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
 # the folder the session checks stays unchanged (../shared; a test of the check points it elsewhere)
 READ_ONLY = Path(os.environ.get("REFOBJ_TEST_READ_ONLY_DIR", str(SHARED)))

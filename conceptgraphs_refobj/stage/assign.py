@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from ..domain import Reference, SceneObject
 from ..geometry import transform_points, voxel_downsample
 from ..strategy import Outcome
-from .report import Decision, Pair
+from .report import Decision, Pair, observation_name
 from .state import Run
 
 
@@ -50,7 +50,7 @@ def assign(run: Run) -> None:
         held = [holder[m] for m in pair.own if m in holder]
         if held:
             outbid.add(key)
-            d.reason = (f"object {_named(held[0])} holds "
+            d.reason = (f"object {held[0].name} holds "
                         f"reference '{held[0].ref.id}', the better explanation in the assignment "
                         f"(quality {_versus(held[0].quality, d.quality)})")
             return
@@ -98,7 +98,7 @@ def assign(run: Run) -> None:
             continue
         h = next((holder[m] for m in jobs[key].own if m in holder), None)     # (a group: any of its pieces)
         if h is not None:
-            d.reason = (f"object {_named(h)} holds reference '{h.ref.id}', the better explanation in the assignment "
+            d.reason = (f"object {h.name} holds reference '{h.ref.id}', the better explanation in the assignment "
                         f"(quality {_versus(h.quality, d.quality)})")
         elif key[0] in placed_refs:
             d.reason = "the reference explains another object better and this one not as a copy"
@@ -140,9 +140,9 @@ def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbi
         k = max(rivals, key=lambda k: (jobs[k].ref.id not in best, outcomes[k].chosen.score.quality, weight[k], -k[0]))
         better = decisions[k]
         copy = better.ref.id in best
-        where = (f"a copy of its placement on object {_named(best[better.ref.id])}" if copy
+        where = (f"a copy of its placement on object {best[better.ref.id].name}" if copy
                  else "placed nowhere else")
-        d.withdraw(f"object {'+'.join(str(m) for m in sorted(own))} is explained clearly better by "
+        d.withdraw(f"object {observation_name(sorted(own))} is explained clearly better by "
                    f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), {where}")
         accepted[:] = [a for a in accepted if a is not d]
         for m in [m for m, h in holder.items() if h is d]:
@@ -214,11 +214,11 @@ def poor_copy(v, d: Decision, placed: Decision) -> str:
     is explained about as well as the placement (`verify.poor_copy`), with at least half its
     coverage: a neighbour of the same kind but another shape is not a copy."""
     if (placed.quality or 0.0) < v.copy_min_quality:
-        return (f"not a copy: the placement of '{d.ref.id}' on object {_named(placed)} explains it only "
+        return (f"not a copy: the placement of '{d.ref.id}' on object {placed.name} explains it only "
                 f"{placed.quality:.0%} (< {v.copy_min_quality:.0%}): a look-alike, so no copies")
     if v.poor_copy(d.quality, placed.quality):
         return (f"not a copy: leaves {1 - d.quality:.0%} unexplained, the placement of '{d.ref.id}' on object "
-                f"{_named(placed)} {1 - placed.quality:.0%}")
+                f"{placed.name} {1 - placed.quality:.0%}")
     need = max(v.strict_min_coverage, v.copy_coverage * (placed.coverage or 0.0))
     if (d.coverage or 0.0) < need:
         return (f"not a copy: model coverage {d.coverage:.2f} < {need:.2f} ({v.copy_coverage:g}x the placement's "
@@ -235,7 +235,7 @@ def piece_of(gap: float, obj: SceneObject, ref: Reference, accepted: list, obser
             continue
         d, _ = cKDTree(observed[id(other)]).query(obj.points, k=1, distance_upper_bound=gap)
         if np.isfinite(d).any():
-            return (f"a piece next to the placement of '{ref.id}' on object {_named(other)} (within "
+            return (f"a piece next to the placement of '{ref.id}' on object {other.name} (within "
                     f"{gap:g} m): one object, not a copy")
     return ""
 
@@ -249,7 +249,7 @@ def duplicate(placed: np.ndarray, accepted: list[Decision], extent: float, voxel
         d, _ = other.tree().query(placed, k=1, distance_upper_bound=thr)
         frac = float(np.isfinite(d).mean())
         if frac > duplicate_max:
-            return (f"duplicates the placement of '{other.ref.id}' on object {_named(other)} "
+            return (f"duplicates the placement of '{other.ref.id}' on object {other.name} "
                     f"({frac:.0%} overlap): the same physical object, explained better there")
     return ""
 
@@ -370,8 +370,3 @@ def _versus(a: float, b: float) -> str:
         if f"{a:.{digits}f}" != f"{b:.{digits}f}":
             break
     return f"{a:.{digits}f} vs {b:.{digits}f}"
-
-
-def _named(d) -> str:
-    """A placement's observation as a reason names it: `17`, or a group's pieces `17+21`."""
-    return "+".join(str(m) for m in d.members) if d.members else str(d.object_index)

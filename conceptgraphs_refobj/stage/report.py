@@ -34,9 +34,14 @@ class Pair:
 
     @property
     def name(self) -> str:
-        """How a reason names the observation: `17`, or a group's pieces `17+21` (as the summary
-        does; a group's index is a virtual one no map object has)."""
-        return "+".join(str(m) for m in self.own)
+        """Its observation as a reason names it (`observation_name`)."""
+        return observation_name(self.own)
+
+
+def observation_name(own) -> str:
+    """How a reason names an observation: `17`, or a group's pieces `17+21` (as the summary
+    does; a group's index is a virtual one no map object has)."""
+    return "+".join(str(m) for m in own)
 
 
 @dataclass
@@ -72,6 +77,11 @@ class Decision:
         if self._tree is None:
             self._tree = cKDTree(self.points)
         return self._tree
+
+    @property
+    def name(self) -> str:
+        """Its observation as a reason names it (`observation_name`)."""
+        return observation_name(self.members or (self.object_index,))
 
     def withdraw(self, reason: str) -> None:
         """An accepted placement taken back: its object stays as it was."""

@@ -95,6 +95,11 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def threads_per_worker(workers: int) -> int:
+    """Open3D's thread count for one of `workers` processes sharing this machine's cores."""
+    return max(1, usable_cores() // max(1, int(workers)))
+
+
 class Pool:
     """Where outcomes are computed: in this process, or in `workers` spawned processes started
     once per run (Open3D holds the GIL, so threads would not run in parallel, and fork is
@@ -138,7 +143,7 @@ class Pool:
             self._dir = tempfile.TemporaryDirectory(prefix="refobj-pool-")
             self.executor = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
                                                 initializer=_worker_init,
-                                                initargs=(max(1, usable_cores() // self.workers),))
+                                                initargs=(threads_per_worker(self.workers),))
             for _ in range(self.workers):            # a process is spawned per task waiting for one
                 self.executor.submit(_worker_ready)
         return self
