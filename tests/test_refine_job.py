@@ -255,3 +255,28 @@ def test_a_placed_object_gains_no_key(example_dir, table_refs, tmp_path):
     placed = load_map(out).objects[3]
     assert list(placed) == list(data["objects"][3])
     assert len(placed["pcd_np"]) != len(data["objects"][3]["pcd_np"])            # the model's points
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_a_placement_writes_colours_in_the_objects_own_convention(example_dir, table_refs, tmp_path, dtype):
+    """A map saved with colours on a 0-255 scale (uint8, or floats above 1) keeps that scale
+    and dtype in a placed object: the stage reads them as [0, 1] and writes them back, so the
+    placed table is not saturated to white nor a float among uint8 objects."""
+    import gzip
+    import pickle
+
+    with gzip.open(example_dir / "map.pkl.gz", "rb") as fh:
+        data = pickle.load(fh)
+    unit = [np.asarray(o["pcd_color_np"], dtype=np.float64) for o in data["objects"]]
+    for o, c in zip(data["objects"], unit):
+        o["pcd_color_np"] = (np.rint(c * 255) if dtype == np.uint8 else c * 255).astype(dtype)
+    ex = tmp_path / "ex"
+    ex.mkdir()
+    write_map(ex / "map.pkl.gz", data)
+    record, out = refine_job(ex, refs=table_refs)
+    assert [p["object_index"] for p in record["placements"]] == [3]
+    placed = load_map(out).objects[3]["pcd_color_np"]
+    assert placed.dtype == dtype
+    # the reference's wood, on the map's scale: well inside (1, 255), not clipped to [0, 1]
+    assert 60 < float(np.mean(placed)) < 200, np.mean(placed, axis=0)
+    assert float(np.max(placed)) <= 255

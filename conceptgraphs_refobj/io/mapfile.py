@@ -144,6 +144,15 @@ def _label(index: int, obj) -> str:
     return f"object_{index}"
 
 
+def colour_scale(colors) -> float:
+    """255 for colours saved as 0-255 (an integer array, or floats above 1), else 1: the stage
+    works on colours in [0, 1] and writes a placement's back in the object's own convention."""
+    arr = np.asarray(colors)
+    if arr.dtype.kind in "uib":
+        return 1.0 if arr.dtype.kind == "b" else 255.0
+    return 255.0 if arr.size and float(np.nanmax(arr)) > 1.0 else 1.0
+
+
 def scene_object(index: int, obj: dict, path: Path | None, fault: str | None = None) -> SceneObject:
     """The stage's view of one object dict (serialised keys). A malformed object (`fault`, or
     `object_fault(obj)` when not given) is an unusable view with no points: the stage skips it
@@ -162,7 +171,7 @@ def scene_object(index: int, obj: dict, path: Path | None, fault: str | None = N
     clip = None if clip is None else np.asarray(clip, dtype=np.float32).reshape(-1)
     pts = np.asarray(obj["pcd_np"], dtype=np.float64).reshape(-1, 3)
     cols = obj.get("pcd_color_np")
-    cols = None if cols is None else np.asarray(cols, dtype=np.float64)
+    cols = None if cols is None else np.asarray(cols, dtype=np.float64) / colour_scale(cols)
     if cols is not None and cols.shape != pts.shape:
         cols = None
     usable, reason = True, ""
@@ -458,6 +467,19 @@ def _refit(obj: dict, points, add_box: bool = True) -> None:
         obj["n_points"] = n_points_value(obj["n_points"], len(points))
 
 
+def _colours_like(old, colors) -> np.ndarray:
+    """`colors` (in [0, 1]) in the convention of the object's `old` colours: their dtype (float64
+    where there were none) and their scale (0-255 for integer arrays or floats above 1)."""
+    unit = np.clip(np.asarray(colors, dtype=np.float64), 0.0, 1.0)
+    if old is None:
+        return unit
+    old = np.asarray(old)
+    scale = colour_scale(old)
+    if old.dtype.kind in "ui":
+        return np.rint(unit * scale).astype(old.dtype)
+    return (unit * scale).astype(old.dtype if old.dtype.kind == "f" else np.float64)
+
+
 class _FileEditor:
     """How a serialised object's geometry is written (`edits.Editor`)."""
 
@@ -466,10 +488,7 @@ class _FileEditor:
         pts_dtype = np.asarray(obj["pcd_np"]).dtype if np.asarray(obj["pcd_np"]).dtype.kind == "f" else np.float64
         obj["pcd_np"] = np.asarray(points, dtype=pts_dtype)
         if "pcd_color_np" in obj:                     # no key is added (upstream's merge refuses them)
-            old_cols = obj["pcd_color_np"]
-            col_dtype = np.asarray(old_cols).dtype if old_cols is not None and np.asarray(old_cols).dtype.kind == "f" \
-                else np.float64
-            obj["pcd_color_np"] = np.clip(np.asarray(colors, dtype=col_dtype), 0.0, 1.0)
+            obj["pcd_color_np"] = _colours_like(obj["pcd_color_np"], colors)
         _refit(obj, points, add_box=False)
 
     @staticmethod
