@@ -280,3 +280,20 @@ def test_a_placement_writes_colours_in_the_objects_own_convention(example_dir, t
     # the reference's wood, on the map's scale: well inside (1, 255), not clipped to [0, 1]
     assert 60 < float(np.mean(placed)) < 200, np.mean(placed, axis=0)
     assert float(np.max(placed)) <= 255
+
+
+def test_the_refined_map_shares_no_array_with_the_report(example_dir, table_refs, tmp_path):
+    """`RefineSession.refine_map` gives a map and a report that do not share arrays: moving the
+    refined map's placed object in place leaves the report's placement where it was."""
+    from conceptgraphs_refobj.session import RefineSession
+    from support import compose_app
+
+    cfg = compose_app([f"map={example_dir / 'map.pkl.gz'}", f"refs={table_refs}",
+                       f"out={tmp_path / 'out.pkl.gz'}", "progress=false"])
+    session = RefineSession.from_config(cfg, cfg.refs)
+    out, report = session.refine_map(load_map(example_dir / "map.pkl.gz"))
+    placed = [d for d in report.decisions if d.accepted]
+    assert [d.object_index for d in placed] == [3]
+    before = placed[0].points.copy()
+    out.data["objects"][3]["pcd_np"] += 1.0
+    np.testing.assert_array_equal(placed[0].points, before)

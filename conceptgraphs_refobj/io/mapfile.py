@@ -486,7 +486,7 @@ class _FileEditor:
     @staticmethod
     def place(obj: dict, points, colors) -> None:
         pts_dtype = np.asarray(obj["pcd_np"]).dtype if np.asarray(obj["pcd_np"]).dtype.kind == "f" else np.float64
-        obj["pcd_np"] = np.asarray(points, dtype=pts_dtype)
+        obj["pcd_np"] = np.array(points, dtype=pts_dtype)     # a copy: the report keeps its own
         if "pcd_color_np" in obj:                     # no key is added (upstream's merge refuses them)
             obj["pcd_color_np"] = _colours_like(obj["pcd_color_np"], colors)
         _refit(obj, points, add_box=False)
