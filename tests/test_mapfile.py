@@ -131,6 +131,34 @@ def test_save_is_atomic_and_leaves_no_temp_on_failure(tmp_path, alidev_map_data)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.pkl.gz", "out.pkl.gz"]
 
 
+def test_an_atomic_write_gets_the_permissions_open_gives_and_leaves_the_umask(tmp_path, monkeypatch):
+    """A new file gets 0666 less the umask, as open() gives; an existing one keeps its mode; the
+    process's umask is never set (setting and restoring it would hand another thread's files a
+    cleared umask in between)."""
+    import stat
+
+    from conceptgraphs_refobj.io.atomic import atomic_write
+
+    old = os.umask(0o027)
+    try:
+        calls = []
+        monkeypatch.setattr(os, "umask", lambda m: calls.append(m) or 0)
+        with atomic_write(tmp_path / "new.bin") as fh:
+            fh.write(b"x")
+        existing = tmp_path / "old.bin"
+        existing.write_bytes(b"y")
+        existing.chmod(0o604)
+        with atomic_write(existing) as fh:
+            fh.write(b"z")
+        monkeypatch.undo()
+    finally:
+        os.umask(old)
+    assert calls == []
+    assert stat.S_IMODE((tmp_path / "new.bin").stat().st_mode) == 0o640
+    assert stat.S_IMODE(existing.stat().st_mode) == 0o604 and existing.read_bytes() == b"z"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new.bin", "old.bin"]
+
+
 def test_saved_maps_load_under_numpy_1_module_names(tmp_path, alidev_map_data, main_map_data):
     """Upstream pins numpy 1.24, which has no `numpy._core`: a map written here must name only
     modules numpy 1.x has. Unpickled with `numpy._core` missing, as numpy 1.24 would."""

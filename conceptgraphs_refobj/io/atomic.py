@@ -4,20 +4,37 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import tempfile
 from pathlib import Path
 
 from ..errors import InputError
 
 
-def _final_mode(path: Path) -> int:
-    """Keep an existing file's permissions; otherwise 0666 less the umask (like open())."""
+def _open_temp(path: Path) -> tuple[int, str]:
+    """A new file beside `path` (a hidden random name), opened for writing. It takes an existing
+    `path`'s permissions; otherwise open()'s 0666 less the umask, which the kernel applies (the
+    umask is never changed, so another thread's files are not created under a cleared one)."""
     try:
-        return path.stat().st_mode & 0o777
+        keep = path.stat().st_mode & 0o777
     except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
+        keep = None
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            fd = os.open(tmp, flags, 0o666)
+        except FileExistsError:
+            continue
+        if keep is not None:
+            try:
+                os.chmod(fd, keep)
+            except BaseException:
+                os.close(fd)
+                os.unlink(tmp)
+                raise
+        return fd, str(tmp)
+    raise FileExistsError(f"{path}: no free temporary name beside it")
 
 
 @contextlib.contextmanager
@@ -28,10 +45,9 @@ def atomic_write(path: str | Path, mode: str = "wb"):
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _open_temp(path)
     try:
         with os.fdopen(fd, mode) as fh:           # the descriptor is closed whatever fails below
-            os.chmod(tmp, _final_mode(path))
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
