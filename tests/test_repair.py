@@ -39,7 +39,9 @@ def split_map(tmp_path):
     edges = [{"obj1_index": 2, "obj2_index": 0, "rel_type": "next to", "num_detections": 2},
              {"obj1_index": 1, "obj2_index": 0, "rel_type": "next to", "num_detections": 3},
              {"obj1_index": 3, "obj2_index": 0, "rel_type": "next to", "num_detections": 1},
-             {"obj1_index": 1, "obj2_index": 2, "rel_type": "on", "num_detections": 1}]
+             {"obj1_index": 1, "obj2_index": 2, "rel_type": "on", "num_detections": 1},
+             {"obj1_index": 0, "obj2_index": 1, "rel_type": "near", "num_detections": 2},
+             {"obj1_index": 0, "obj2_index": 2, "rel_type": "beside", "num_detections": 1}]
     data = {"objects": objs, "cfg": {"downsample_voxel_size": 0.01}, "class_names": ["chair", "lamp"],
             "class_colors": {}, "edges": edges}
     return t, data
@@ -64,16 +66,18 @@ def test_a_chair_split_in_two_becomes_one_complete_object(tmp_path, split_map):
     d, _ = cKDTree(out.objects[1]["pcd_np"]).query(data["objects"][2]["pcd_np"])
     assert np.mean(d < 0.03) > 0.9
     # edges: the legs' edge to the lamp now joins the chair (and adds its detections), the
-    # chair-legs edge became a loop and is gone, the last lamp's edge follows its new index
+    # chair-legs edge became a loop and is gone, the last lamp's edge follows its new index; the
+    # lamp's edges to the chair and to its legs meet in one (the first's relation, as upstream's
+    # MapEdgeMapping keeps one edge per ordered pair)
     got = sorted((e["obj1_index"], e["obj2_index"], e["rel_type"], e["num_detections"]) for e in out.data["edges"])
-    assert got == [(1, 0, "next to", 5), (2, 0, "next to", 1)]
+    assert got == [(0, 1, "near", 3), (1, 0, "next to", 5), (2, 0, "next to", 1)]
 
 
 def test_absorb_off_keeps_every_object(tmp_path, split_map):
     _, data = split_map
     rec, out = _run(tmp_path, data, "absorb=false")
     assert "absorbed" not in rec and "index_map" not in rec
-    assert len(out.objects) == 5 and len(out.data["edges"]) == 4
+    assert len(out.objects) == 5 and len(out.data["edges"]) == 6
 
 
 def test_a_duplicated_table_is_one_object(tmp_path):

@@ -556,8 +556,9 @@ def _edges_layout(edges) -> str:
 
 def _remap_edges(edges: list[dict], index_map: list, absorbed: dict[int, int]) -> list[dict]:
     """Edges in new indices: an edge of an absorbed object now joins the object it went into;
-    loops are dropped; two edges that become one add their detections (as upstream's
-    `MapEdgeMapping.update_indices` does)."""
+    loops are dropped; two edges that come to join the same ordered pair become one, the first's
+    relation with both detections (upstream's `MapEdgeMapping` keys its edges by that pair alone:
+    its `update_indices` merges them so, and its loader would keep only the last of two)."""
     out: dict[tuple, dict] = {}
     for e in edges:
         a, b = int(e["obj1_index"]), int(e["obj2_index"])
@@ -567,7 +568,7 @@ def _remap_edges(edges: list[dict], index_map: list, absorbed: dict[int, int]) -
         na, nb = index_map[a], index_map[b]
         if na is None or nb is None or na == nb:
             continue
-        key = (na, nb, e.get("rel_type"))
+        key = (na, nb)
         if key in out:
             if "num_detections" in out[key] and "num_detections" in e:
                 out[key]["num_detections"] += e["num_detections"]
