@@ -552,6 +552,58 @@ def test_a_look_alike_does_not_keep_a_copy_the_placed_reference_explains_better(
     assert sorted((d.ref.id, d.object_index) for d in near.accepted) == [("alike", 1), ("own", 0)]
 
 
+def test_a_withdrawn_placement_stands_when_the_better_explanation_cannot_be_placed(embedder):
+    """Rule 12 takes a look-alike's chair back for the chair's own reference only if the own
+    reference can be placed there: where its copy would duplicate another placement, the
+    look-alike's placement stands (the object is not left with neither)."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.registration.base import RegistrationResult, Score
+    from conceptgraphs_refobj.stage.assign import assign
+    from conceptgraphs_refobj.stage.report import Decision, Pair, RefineReport
+    from conceptgraphs_refobj.stage.state import Run
+    from conceptgraphs_refobj.strategy import Attempt, Outcome
+    from support import split_chair
+
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    t, _, _ = split_chair(0)
+    own = Reference("own", "chair", None, t.reference)
+    alike = Reference("alike", "armchair", None, t.reference * np.array([1.05, 1.05, 1.0]))
+    twin = Reference("twin", "chair", None, t.reference.copy())
+    refs = [own, alike, twin]
+    shift = np.array([3.0, 0.0, 0.0])
+
+    def run_with(twin_at):
+        objs = [SceneObject(0, "a", "chair", [], t.observed, None, None),
+                SceneObject(1, "b", "chair", [], t.observed + shift, None, None),
+                SceneObject(2, "c", "chair", [], t.observed + np.array([0.0, 9.0, 0.0]), None, None)]
+        # (reference, object) -> (quality, where its model goes): the look-alike's pose on
+        # object 1 is a metre to the side of the own reference's copy; the twin's placement
+        # (a pose given, not registered) lies at `twin_at`
+        plan = {(0, 0): (0.92, 0.0), (0, 1): (0.90, shift), (1, 1): (0.65, shift + np.array([0.0, 1.0, 0.0])),
+                (2, 2): (0.70, twin_at)}
+        run = Run(stage, objs, refs, 0.01, None, None, RefineReport("text"))
+        for (ri, oi), (q, at) in plan.items():
+            T = t.T_map_ref.copy()
+            T[:3, 3] += at
+            score = Score(q, 0.005, 0.6, 0.01, q, 0.004)
+            chosen = Attempt("fpfh", 0.03, 0, 0, RegistrationResult(T, q, 0.005, True, 0.0), score, True)
+            run.jobs[(ri, oi)] = Pair(refs[ri], objs[oi], set())
+            run.outcomes[(ri, oi)] = Outcome([chosen], chosen)
+            run.decisions[(ri, oi)] = Decision(oi, objs[oi].object_id, refs[ri], 0.9, False, quality=q,
+                                               coverage=0.6, T_map_ref=T)
+        run.ranked = sorted(plan)
+        assign(run)
+        return run
+
+    free = run_with(np.array([0.0, 9.0, 0.0]))       # the twin where its object is: the copy goes in
+    assert sorted((d.ref.id, d.object_index) for d in free.accepted) == [("own", 0), ("own", 1), ("twin", 2)]
+    blocked = run_with(shift)                        # the twin's placement where the copy would go
+    assert sorted((d.ref.id, d.object_index) for d in blocked.accepted) == [("alike", 1), ("own", 0), ("twin", 2)]
+    look_alike = blocked.decisions[(1, 1)]
+    assert look_alike.accepted and look_alike.points is not None and not look_alike.reason
+    assert "duplicates" in blocked.decisions[(0, 1)].reason, blocked.decisions[(0, 1)].reason
+
+
 def test_without_split_a_bled_segment_that_fits_stays_a_plain_candidate():
     """`split=false`: a segment taken for oversize only because it bled into the floor, whose
     whole extent still fits the reference, is registered as it is; one larger than the

@@ -71,6 +71,8 @@ def test_each_object_receives_at_most_one_reference(stage):
     report = stage.run([_obj(0, "chair", seen)], refs, map_voxel=0.01)
     assert [d.ref.id for d in report.placements] == ["a"]
     assert "holds reference 'a'" in report.rejected[0].reason
+    # one model twice: the assignment's weights tie, and the reason says so
+    assert "a tie, the earlier reference wins" in report.rejected[0].reason, report.rejected[0].reason
 
 
 def test_stage_does_not_mutate_its_inputs(stage):

@@ -39,7 +39,13 @@ def assign(run: Run) -> None:
     weight = {k: round(outcomes[k].chosen.score.quality * height_fit(stage.scorer, outcomes[k], jobs[k], run.context),
                        3) * explained_points(outcomes[k], jobs[k].obj) for k in ranked}
     first = _one_to_one(ranked, weight)
+    key_of = {id(decisions[k]): k for k in ranked}
     holder: dict[int, Decision] = {}          # map object -> the placement on it
+
+    def held_by(h: Decision, key) -> str:
+        """Why the pair `key` lost its object to the placement `h`: the assignment's weights."""
+        return (f"object {h.name} holds reference '{h.ref.id}', the better explanation in the assignment "
+                f"({_weights(weight.get(key_of.get(id(h))), weight[key], h.quality, decisions[key].quality)})")
     accepted: list[Decision] = []
     observed: dict[int, np.ndarray] = {}     # id(decision) -> the observation it was placed on
     outbid: set = set()                       # pairs refused because a placement held their object
@@ -50,9 +56,7 @@ def assign(run: Run) -> None:
         held = [holder[m] for m in pair.own if m in holder]
         if held:
             outbid.add(key)
-            d.reason = (f"object {held[0].name} holds "
-                        f"reference '{held[0].ref.id}', the better explanation in the assignment "
-                        f"(quality {_versus(held[0].quality, d.quality)})")
+            d.reason = held_by(held[0], key)
             return
         if copy:
             why = piece_of(stage.matcher.group_gap, obj, ref, accepted, observed)
@@ -98,8 +102,7 @@ def assign(run: Run) -> None:
             continue
         h = next((holder[m] for m in jobs[key].own if m in holder), None)     # (a group: any of its pieces)
         if h is not None:
-            d.reason = (f"object {h.name} holds reference '{h.ref.id}', the better explanation in the assignment "
-                        f"(quality {_versus(h.quality, d.quality)})")
+            d.reason = held_by(h, key)
         elif key[0] in placed_refs:
             d.reason = "the reference explains another object better and this one not as a copy"
         else:
@@ -142,14 +145,24 @@ def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbi
         copy = better.ref.id in best
         where = (f"a copy of its placement on object {best[better.ref.id].name}" if copy
                  else "placed nowhere else")
+        kept = (d.copy, d.points, d.colors, d.split, d.rest_index, d.reason)
+        at, held_objects = accepted.index(d), [m for m, h in holder.items() if h is d]
         d.withdraw(f"object {observation_name(sorted(own))} is explained clearly better by "
                    f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), {where}")
         accepted[:] = [a for a in accepted if a is not d]
-        for m in [m for m, h in holder.items() if h is d]:
+        for m in held_objects:
             del holder[m]
         better.reason = ""
         outbid.discard(k)
         place(k, copy=copy)
+        if not better.accepted:
+            # the better explanation cannot be placed there after all (it duplicates another
+            # placement): the withdrawn one stands, and the object is not left with nothing
+            d.accepted = True
+            d.copy, d.points, d.colors, d.split, d.rest_index, d.reason = kept
+            accepted.insert(at, d)
+            for m in held_objects:
+                holder[m] = d
 
 
 def _best_placements(accepted: list, margin: float) -> dict:
@@ -363,10 +376,24 @@ def transfer_colors(points, obj: SceneObject) -> np.ndarray:
     return obj.colors[idx]
 
 
-def _versus(a: float, b: float) -> str:
-    """'0.93 vs 0.91': two qualities with the digits that tell them apart (at most four), so a
-    reason never reads '0.99 vs 0.99'."""
-    for digits in (2, 3, 4):
+def _versus(a: float, b: float, places=(2, 3, 4)) -> str:
+    """'0.93 vs 0.91': two numbers with the digits that tell them apart (at most the last of
+    `places`), so a reason never reads '0.99 vs 0.99'."""
+    for digits in places:
         if f"{a:.{digits}f}" != f"{b:.{digits}f}":
             break
     return f"{a:.{digits}f} vs {b:.{digits}f}"
+
+
+def _weights(held: float | None, own: float, held_quality, own_quality) -> str:
+    """The assignment's measure of a holder against a pair it outbid: the weight (quality x
+    height fit x the points it explains), which decides, and the quality, which alone may
+    favour the pair."""
+    quality = _versus(held_quality or 0.0, own_quality or 0.0)
+    if held is None:
+        return f"quality {quality}"
+    weights = _versus(held, own, (0, 1, 2))
+    a, b = weights.split(" vs ")
+    if a == b:
+        return f"weight {a} each = quality x height fit x explained points: a tie, the earlier reference wins"
+    return f"weight {weights} = quality x height fit x explained points; quality {quality}"
