@@ -185,6 +185,11 @@ def build_stage(node: DictConfig, embedder=None):
         raise ConfigError(f"invalid stage config: {cause}") from exc
 
 
+# a model sampled to more points than this is refused before any is drawn: 20 M points are 480 MB
+# of float64 coordinates, and the registration thins a model to its voxel (a few thousand) anyway
+MAX_REFERENCE_POINTS = 20_000_000
+
+
 def load_stage_library(node: DictConfig, refs_dir):
     """The reference library, sampled as the stage config says."""
     from .io.references import Sampling, load_library
@@ -198,6 +203,11 @@ def load_stage_library(node: DictConfig, refs_dir):
         raise ConfigError(f"invalid stage config: {exc}") from None
     if n_points is not None and n_points < 10:
         raise ConfigError(f"reference_points must be >= 10 (or null), got {n_points}")
+    if max_points > MAX_REFERENCE_POINTS or (n_points or 0) > MAX_REFERENCE_POINTS:
+        key, value = ("reference_points", n_points) if (n_points or 0) > MAX_REFERENCE_POINTS \
+            else ("reference_max_points", max_points)
+        raise ConfigError(f"{key} must be at most {MAX_REFERENCE_POINTS:,} points per model, got {value:,} "
+                          f"(the stage thins a model to its registration voxel anyway)")
     if seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed}")
     if not density > 0 or max_points < 10:

@@ -317,6 +317,8 @@ def test_evaluate_out_an_existing_directory_exits_2(tmp_path, alidev_map_data):
 
 @pytest.mark.parametrize("override,match", [("seed=abc", "invalid stage config"),
                                             ("reference_points=-1", "reference_points must be"),
+                                            ("reference_points=4532329834", "reference_points must be at most"),
+                                            ("reference_max_points=10000000000", "reference_max_points must be at most"),
                                             ("summary_refusals=abc", "summary_refusals must be"),
                                             ("summary_refusals=-2", "summary_refusals must be")])
 def test_bad_numbers_on_the_command_line(tmp_path, example_dir, override, match):
