@@ -95,6 +95,27 @@ def test_too_coarse_voxel_is_reported_not_crashed(default_parts):
     assert not res.converged and "fewer than" in res.info["reason"]
 
 
+@pytest.mark.parametrize("fine", [0, -0.01])
+def test_a_fine_icp_voxel_that_is_not_positive_is_a_config_error(fine):
+    """A zero or negative `icp_fine_voxel` is refused when the stage is built (its ICP schedule,
+    halving the voxel down to it, would never end)."""
+    from conceptgraphs_refobj.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="icp_fine_voxel must be > 0"):
+        build_stage(compose_app([f"registrar.icp_fine_voxel={fine}", "progress=false"]))
+
+
+def test_a_registrar_moved_to_another_voxel_is_the_one_built_there():
+    """`with_voxel_size` gives the registrar one built at that voxel would be: the fine ICP voxel
+    comes from the configured one, not from the first voxel's clipped copy."""
+    from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
+
+    direct = FPFHRegistrar(voxel_size=0.04, icp_fine_voxel=0.015)
+    moved = FPFHRegistrar(voxel_size=0.01, icp_fine_voxel=0.015).with_voxel_size(0.04)
+    assert moved.icp_fine_voxel == direct.icp_fine_voxel == 0.015
+    assert FPFHRegistrar(voxel_size=0.04, icp_fine_voxel=0.015).with_voxel_size(0.01).icp_fine_voxel == 0.01
+
+
 def test_distractor_of_the_same_class_is_rejected(embedder):
     """A different chair (armrests, low back, higher and wider seat) is not the reference chair
     when the reference is exact: it explains its own instance at noise level, not the look-alike."""

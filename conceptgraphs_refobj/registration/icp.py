@@ -24,6 +24,8 @@ def make_cloud(points: np.ndarray, voxel: float, normals_radius: float | None = 
 
 def icp_schedule(voxel_size: float, fine_voxel: float) -> list[tuple[float, float]]:
     """(downsample voxel, max correspondence distance) per stage, coarse to fine."""
+    if not fine_voxel > 0 or not voxel_size > 0:
+        raise ValueError(f"ICP voxels must be > 0, got {voxel_size} and a fine voxel of {fine_voxel}")
     stages = [(voxel_size, 2.0 * voxel_size)]
     v = voxel_size / 2.0
     while v > fine_voxel * 1.01:

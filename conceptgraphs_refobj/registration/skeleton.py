@@ -76,6 +76,8 @@ class CorrespondenceRegistrar:
             raise TypeError(f"{type(self).__name__} takes one voxel_size; build one registrar per voxel size")
         if voxel_size <= 0:
             raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+        if not float(icp_fine_voxel) > 0:
+            raise ValueError(f"icp_fine_voxel must be > 0, got {icp_fine_voxel}")
         if not 0 < ransac_confidence < 1:
             raise ValueError("ransac_confidence must be in (0, 1): 1.0 disables RANSAC's early stop")
         self.voxel_size = float(voxel_size)
@@ -83,7 +85,8 @@ class CorrespondenceRegistrar:
         self.ransac_max_iteration = int(ransac_max_iteration)
         self.ransac_confidence = float(ransac_confidence)
         self.edge_length_threshold = float(edge_length_threshold)
-        self.icp_fine_voxel = min(float(icp_fine_voxel), self.voxel_size)
+        self._icp_fine_configured = float(icp_fine_voxel)
+        self.icp_fine_voxel = min(self._icp_fine_configured, self.voxel_size)
         self.icp_max_iteration = int(icp_max_iteration)
         self.min_points = int(min_points)
         self.store = store
@@ -98,7 +101,7 @@ class CorrespondenceRegistrar:
         clone = object.__new__(type(self))
         clone.__dict__.update(self.__dict__)
         clone.voxel_size = float(voxel_size)
-        clone.icp_fine_voxel = min(self.icp_fine_voxel, float(voxel_size))
+        clone.icp_fine_voxel = min(self._icp_fine_configured, float(voxel_size))   # as if built at it
         return clone
 
     def __getstate__(self):
