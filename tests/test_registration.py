@@ -116,6 +116,23 @@ def test_a_registrar_moved_to_another_voxel_is_the_one_built_there():
     assert FPFHRegistrar(voxel_size=0.04, icp_fine_voxel=0.015).with_voxel_size(0.01).icp_fine_voxel == 0.01
 
 
+@pytest.mark.parametrize("gravity", ["off", "auto"])
+@pytest.mark.parametrize("n", [0, 2])
+def test_an_observation_too_small_to_align_is_a_failure_with_its_reason(n, gravity):
+    """An empty or two-point observation gives a failed registration that says why, with or
+    without an initial pose (it raised from Open3D, or returned a NaN pose, before)."""
+    from conceptgraphs_refobj.registration.fpfh import FPFHRegistrar
+
+    rng = np.random.default_rng(0)
+    ref, obs = rng.uniform(0, 1, (3000, 3)), rng.uniform(0, 1, (n, 3))
+    up = np.array([0.0, 0.0, 1.0])
+    reg = FPFHRegistrar(voxel_size=0.04, gravity=gravity)
+    for init in (None, rigid(np.eye(3), [1.0, 2.0, 0.0])):
+        res = reg.register(ref, obs, init=init, up_map=up, up_ref=up)
+        assert not res.converged and np.isfinite(res.transformation).all()
+        assert "fewer than 20 points" in res.info["reason"]
+
+
 def test_distractor_of_the_same_class_is_rejected(embedder):
     """A different chair (armrests, low back, higher and wider seat) is not the reference chair
     when the reference is exact: it explains its own instance at noise level, not the look-alike."""

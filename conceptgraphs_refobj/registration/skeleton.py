@@ -153,6 +153,8 @@ class CorrespondenceRegistrar:
         (a T_map_ref guess) only the ICP tail runs. `up_map` / `up_ref`: the map's and the
         reference's up axes, when known (4-DoF with `gravity` auto or on; see the module)."""
         t0 = time.perf_counter()
+        if len(observed) < max(self.min_points, 3) or len(reference) < max(self.min_points, 3):
+            return self.failure(self.too_few_points(), t0)      # nothing to align (with or without init)
         axes = self.axes(up_map, up_ref)
         if init is None:
             found = self._correspondences(reference, observed, seed)
