@@ -85,3 +85,70 @@ def test_bad_libraries(tmp_path):
     (tmp_path / "refs.yaml").write_text("references: [unclosed")
     with pytest.raises(InputError, match="not valid YAML"):
         load_library(tmp_path)
+
+
+def test_ids_labels_and_files_are_the_text_as_written(tmp_path):
+    """YAML 1.1 reads `010` as 8 and `on` / `off` / `yes` as booleans; a manifest's ids, labels
+    and files are taken as typed, so two ids never collapse into one and none goes missing."""
+    import trimesh
+
+    trimesh.creation.box(extents=[1, 1, 1]).export(tmp_path / "m.ply")
+    (tmp_path / "refs.yaml").write_text("references:\n" + "".join(
+        f"  - {{id: {i}, label: {lab}, file: m.ply}}\n" for i, lab in
+        (("010", "box"), ("on", "no"), ("yes", "box"), ("off", "box"), ("0", "box"))))
+    lib = load_library(tmp_path, n_points=500)
+    assert [r.id for r in lib] == ["010", "on", "yes", "off", "0"]
+    assert lib.references[1].label == "no"
+
+
+def test_a_scaled_mesh_is_sampled_at_the_density_of_its_size(tmp_path):
+    """The sample count comes from the model's area after `scale`: one metre box authored in
+    metres, millimetres or hectometres gets the same number of points."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+    box.export(tmp_path / "m.ply")
+    box.copy().apply_scale(1000.0).export(tmp_path / "mm.ply")
+    box.copy().apply_scale(0.01).export(tmp_path / "hm.ply")
+    (tmp_path / "refs.yaml").write_text("references:\n  - {id: m, label: box, file: m.ply}\n"
+                                        "  - {id: mm, label: box, file: mm.ply, scale: 0.001}\n"
+                                        "  - {id: hm, label: box, file: hm.ply, scale: 100}\n")
+    n = {r.id: len(r.points) for r in load_library(tmp_path)}
+    assert abs(n["mm"] - n["m"]) <= 1 and abs(n["hm"] - n["m"]) <= 1, n      # 1: the area's last bit
+    assert 50000 < n["m"] < 70000                                            # 10,000 per m2 of 6 m2
+
+
+def test_a_scene_of_point_clouds_keeps_every_cloud_where_its_node_puts_it(tmp_path):
+    """A .glb of two point clouds, one moved by its node: both are read, each in place."""
+    import trimesh
+
+    rng = np.random.default_rng(0)
+    scene = trimesh.Scene()
+    moved = np.eye(4)
+    moved[:3, 3] = [2.0, 0.0, 0.0]
+    scene.add_geometry(trimesh.PointCloud(rng.uniform(0, 0.5, (500, 3))), node_name="a", geom_name="a",
+                       transform=moved)
+    scene.add_geometry(trimesh.PointCloud(rng.uniform(0, 0.5, (700, 3))), node_name="b", geom_name="b")
+    scene.export(tmp_path / "cloud.glb")
+    (tmp_path / "refs.yaml").write_text("references:\n  - {id: c, label: chair, file: cloud.glb}\n")
+    pts = load_library(tmp_path).references[0].points
+    assert len(pts) == 1200
+    assert (pts[:, 0] > 1.9).sum() == 500 and (pts[:, 0] < 0.6).sum() == 700
+
+
+def test_a_model_whose_parts_are_not_all_coloured_has_no_colours(tmp_path):
+    """Two meshes, one coloured red, one without colour: the model has no colours (trimesh would
+    paint the second its default grey, which the colour rule would then compare)."""
+    import trimesh
+
+    red = trimesh.creation.box(extents=[1, 1, 1])
+    red.visual.vertex_colors = np.tile([255, 0, 0, 255], (len(red.vertices), 1))
+    plain = trimesh.creation.box(extents=[1, 1, 1])
+    plain.apply_translation([3, 0, 0])
+    trimesh.Scene([red, plain]).export(tmp_path / "m.glb")
+    red.export(tmp_path / "red.glb")
+    (tmp_path / "refs.yaml").write_text("references:\n  - {id: c, label: chair, file: m.glb}\n"
+                                        "  - {id: r, label: chair, file: red.glb}\n")
+    mixed, all_red = load_library(tmp_path, n_points=4000).references
+    assert mixed.colors is None
+    assert all_red.colors is not None and np.allclose(all_red.colors, [1.0, 0.0, 0.0])

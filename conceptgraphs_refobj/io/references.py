@@ -65,6 +65,19 @@ class _NoAliasLoader(yaml.SafeLoader):
                                               event.start_mark)
         return super().compose_node(parent, index)
 
+    def construct_mapping(self, node, deep=False):
+        """An entry's id, label, file and description are the text as written: YAML 1.1 would
+        read `id: 010` as 8, `id: on` as True and `label: no` as False."""
+        mapping = super().construct_mapping(node, deep=deep)
+        for key_node, value_node in node.value:
+            if (isinstance(key_node, yaml.ScalarNode) and key_node.value in _TEXT_KEYS
+                    and isinstance(value_node, yaml.ScalarNode) and value_node.tag != "tag:yaml.org,2002:null"):
+                mapping[key_node.value] = value_node.value
+        return mapping
+
+
+_TEXT_KEYS = ("id", "label", "file", "description")
+
 
 @dataclass(frozen=True)
 class Sampling:
@@ -81,8 +94,10 @@ class Sampling:
         return int(np.clip(area * self.density, self.min_points, self.max_points))
 
 
-def _read_geometry(path: Path, sampling: Sampling, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """Points (and colours in [0,1] when the file has them) of a model file."""
+def _read_geometry(path: Path, sampling: Sampling, seed: int, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points (and colours in [0,1] when the file has them) of a model file, in the file's
+    units; a mesh gets as many samples as its area *after* `scale` asks for (the same density
+    whatever unit the file is in)."""
     ext = path.suffix.lower()
     if ext not in SUPPORTED:
         raise InputError(path, f"unsupported model format '{ext}' (supported: {' '.join(SUPPORTED)})")
@@ -102,15 +117,23 @@ def _read_geometry(path: Path, sampling: Sampling, seed: int) -> tuple[np.ndarra
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types on bad files
         raise InputError(path, f"cannot read model file ({type(exc).__name__}: {exc})") from exc
     if isinstance(geom, trimesh.Scene):
-        meshes = [g for g in geom.dump() if isinstance(g, trimesh.Trimesh)] if geom.geometry else []
-        if not meshes:
-            clouds = [g for g in geom.geometry.values() if isinstance(g, trimesh.PointCloud)]
-            if clouds:
-                geom = clouds[0]
-            else:
-                raise InputError(path, "model file holds no mesh or point geometry")
-        else:
+        parts = geom.dump() if geom.geometry else []           # every node, its transform applied
+        meshes = [g for g in parts if isinstance(g, trimesh.Trimesh)]
+        clouds = [g for g in parts if isinstance(g, trimesh.PointCloud)]
+        if meshes and clouds:
+            raise InputError(path, f"model file mixes {len(meshes)} mesh(es) and {len(clouds)} point cloud(s): "
+                                   "give one kind")
+        if clouds:
+            colored = all(getattr(c, "colors", None) is not None and len(c.colors) == len(c.vertices) for c in clouds)
+            geom = trimesh.PointCloud(np.vstack([c.vertices for c in clouds]),
+                                      colors=np.vstack([c.colors for c in clouds]) if colored else None)
+        elif meshes:
+            coloured_parts = {m.visual.kind in ("vertex", "face") for m in meshes}
             geom = trimesh.util.concatenate(meshes)
+            if coloured_parts != {True}:
+                geom.visual = trimesh.visual.ColorVisuals(geom)     # some parts have no colour: none has
+        else:
+            raise InputError(path, "model file holds no mesh or point geometry")
     if isinstance(geom, trimesh.PointCloud):
         pts = np.asarray(geom.vertices, dtype=np.float64)
         cols = None
@@ -134,7 +157,7 @@ def _read_geometry(path: Path, sampling: Sampling, seed: int) -> tuple[np.ndarra
     if not np.isfinite(geom.area) or geom.area <= 0:
         raise InputError(path, "mesh has zero surface area")
     has_color = geom.visual.kind in ("vertex", "face")
-    n_points = sampling.count(float(geom.area))
+    n_points = sampling.count(float(geom.area) * float(scale) ** 2)
     if has_color:
         pts, _, cols = trimesh.sample.sample_surface(geom, n_points, sample_color=True, seed=seed)
         cols = np.asarray(cols, dtype=np.float64)[:, :3] / 255.0
@@ -216,7 +239,7 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
                 raise InputError(manifest, f"{where}: {exc}") from None
         elif file.suffix.lower() in (".glb", ".gltf"):
             up = np.array([0.0, 1.0, 0.0])
-        pts, cols = _read_geometry(file, sampling, seed)
+        pts, cols = _read_geometry(file, sampling, seed, float(scale))
         if not np.isfinite(pts).all():
             raise InputError(file, "model holds NaN/inf coordinates")
         if len(pts) < 10:
