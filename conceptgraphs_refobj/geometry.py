@@ -73,13 +73,25 @@ def voxel_downsample(points: np.ndarray, voxel: float, colors: np.ndarray | None
 
 
 def point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
-    """Median nearest-neighbour distance (metres), on a deterministic subsample."""
+    """Median nearest-neighbour distance (metres), on a deterministic subsample. A point saved
+    twice (or more) is measured to its nearest *other* position: duplicates would give a
+    spacing of 0, and with it no tolerance and no normals."""
     if len(points) < 2:
         return 0.0
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(points), size=min(sample, len(points)), replace=False)
-    d, _ = cKDTree(points).query(points[idx], k=2)
-    return float(np.median(d[:, 1]))
+    tree = cKDTree(points)
+    d, _ = tree.query(points[idx], k=2)
+    nn = d[:, 1]
+    twins = nn <= 0.0
+    if twins.any():                      # only inputs holding duplicates take this path
+        dz, _ = tree.query(points[idx[twins]], k=min(len(points), 32))
+        nn = nn.copy()
+        nn[twins] = np.where(dz > 0.0, dz, np.inf).min(axis=1)
+        nn = nn[np.isfinite(nn)]
+        if len(nn) == 0:
+            return 0.0
+    return float(np.median(nn))
 
 
 def pca_extents(points: np.ndarray) -> np.ndarray:
