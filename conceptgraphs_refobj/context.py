@@ -93,14 +93,22 @@ def fit_floor(floor_points: np.ndarray, other_points: np.ndarray | None) -> Floo
 
 
 def horizontal_mask(points: np.ndarray, up: np.ndarray, radius: float) -> np.ndarray:
-    """Points whose local surface normal is within 30 degrees of `up` (Open3D normals)."""
+    """Points whose local surface normal is within 30 degrees of `up` (Open3D normals). A point
+    with fewer than 3 neighbours within `radius` (itself included) has no surface to tell: it
+    is not horizontal (Open3D gives it the normal +z, which a z-up map would count as support)."""
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
     if len(points) < 3:
         return np.zeros(len(points), bool)
     pcd = o3d.geometry.PointCloud(points=o3d.utility.Vector3dVector(points))
     pcd.estimate_normals(search_param=o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
-    return np.abs(np.asarray(pcd.normals) @ up) >= HORIZONTAL_COS
+    flat = np.abs(np.asarray(pcd.normals) @ up) >= HORIZONTAL_COS
+    if flat.any():
+        pts = np.asarray(points, dtype=np.float64)
+        count = cKDTree(pts).query_ball_point(pts[flat], r=radius, return_length=True)
+        flat[np.flatnonzero(flat)[count < 3]] = False
+    return flat
 
 
 def min_pool(depth: np.ndarray, f: int) -> np.ndarray:

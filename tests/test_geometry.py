@@ -61,3 +61,30 @@ def test_the_icp_cross_product_is_numpys_bit_for_bit():
     for n in (1, 5, 2000):
         a, b = rng.normal(size=(n, 3)) * 10.0, rng.normal(size=(n, 3))
         assert np.array_equal(_cross(a, b, np.empty_like(a)), np.cross(a, b))
+
+
+def test_point_spacing_sees_through_duplicated_points():
+    """A cloud saved with every point twice has the spacing of the cloud once, not 0 (which
+    would leave the scorer no tolerance and no normals)."""
+    from conceptgraphs_refobj.geometry import point_spacing
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 1, (3000, 3))
+    once = point_spacing(pts)
+    twice = point_spacing(np.vstack([pts, pts]))
+    assert once > 0 and abs(twice - once) < 0.1 * once, (once, twice)
+    assert point_spacing(np.zeros((50, 3))) == 0.0
+
+
+def test_a_sparse_wall_is_no_horizontal_support():
+    """A vertical wall sampled more sparsely than the normal radius: its points have no
+    neighbours to fit a plane to, so none is horizontal (Open3D's default normal is +z, which
+    counted them as support in a z-up map); a dense floor patch still is."""
+    from conceptgraphs_refobj.context import horizontal_mask
+
+    g = np.arange(0.0, 1.0, 0.05)
+    wall = np.array([[0.0, y, z] for y in g for z in g])               # x = 0, 5 cm apart
+    floor = np.array([[x, y, 0.0] for x in np.arange(0, 0.5, 0.01) for y in np.arange(0, 0.5, 0.01)])
+    up = np.array([0.0, 0.0, 1.0])
+    assert not horizontal_mask(wall, up, 0.03).any()
+    assert horizontal_mask(floor, up, 0.03).mean() > 0.95
