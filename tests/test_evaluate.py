@@ -92,3 +92,48 @@ def test_evaluate_cli_writes_json(example_copy, tmp_path):
                           f"gt={tmp_path / 'nope.npz'}", f"hydra.run.dir={tmp_path / 'run2'}"],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "nope.npz" in bad.stderr
+
+
+def _sampled(mesh, seed=0):
+    import trimesh
+
+    from conceptgraphs_refobj.io.references import Sampling
+
+    pts, _ = trimesh.sample.sample_surface(mesh, Sampling().count(mesh.area), seed=seed)
+    return np.asarray(pts)
+
+
+def test_symmetric_copies_are_found_at_the_librarys_sampling_and_judged_right():
+    """A box sampled as the library samples meshes has its three half turns; a four-legged table
+    its half turn about the vertical, and the table turned so about its centroid is judged right
+    (rotation and centre error on the same symmetric copy); an asymmetric chair has none."""
+    import trimesh
+
+    from conceptgraphs_refobj.eval.poses import axis_rotation, placement_error, shape_symmetries
+    from conceptgraphs_refobj.geometry import rigid, rotation_angle_deg
+    from conceptgraphs_refobj.synth.trials import make_trial
+
+    box = _sampled(trimesh.creation.box(extents=(0.5, 0.4, 0.45)))
+    assert sorted(round(rotation_angle_deg(np.eye(3), s)) for s in shape_symmetries(box)) == [0, 180, 180, 180]
+    top = trimesh.creation.box(extents=(1.6, 0.9, 0.04))
+    top.apply_translation((0, 0, 0.73))
+    legs = [trimesh.creation.box(extents=(0.05, 0.05, 0.71)).apply_translation((x, y, 0.355))
+            for x, y in ((0.7, 0.4), (-0.7, 0.4), (0.7, -0.4), (-0.7, -0.4))]
+    table = _sampled(trimesh.util.concatenate([top, *legs]))
+    syms = shape_symmetries(table)
+    assert len(syms) == 2
+    c, R = table.mean(axis=0), axis_rotation((0, 0, 1), np.pi)
+    err = placement_error(rigid(R, c - R @ c), np.eye(4), table, syms)
+    assert not err["wrong"] and err["rot_deg"] < 1.0 and err["trans_m"] < 0.01, err
+    assert placement_error(rigid(R, c - R @ c), np.eye(4), table, [np.eye(3)])["wrong"]      # without it
+    chair = make_trial("chair", 0).reference
+    assert len(shape_symmetries(chair)) == 1
+
+
+def test_a_pose_with_nan_is_wrong():
+    from conceptgraphs_refobj.eval.poses import placement_error
+
+    T = np.eye(4)
+    T[0, 3] = np.nan
+    pts = np.random.default_rng(0).uniform(0, 1, (500, 3))
+    assert placement_error(T, np.eye(4), pts, [np.eye(3)])["wrong"]

@@ -5,10 +5,9 @@
   and the error is the smallest angle over the symmetric copies of the true rotation.
 * `shape_symmetries`: for models without a declaration (our synthetic ones), the discrete
   rotations about the model's principal axes that map its surface onto itself.
-* `centre_error`: the distance between the model's bounding-box centre placed both ways
-  (the same for every symmetric copy).
-* `placement_error`: all of the above for one placement, and whether it is **wrong**
-  (beyond `rot_tol` degrees or `trans_tol` metres).
+* `centre_error`: the distance between the model's bounding-box centre placed both ways.
+* `placement_error`: both errors for one placement, on the symmetric copy of the true pose
+  closest to it, and whether it is **wrong** (beyond `rot_tol` degrees or `trans_tol` metres).
 """
 
 from __future__ import annotations
@@ -40,26 +39,52 @@ def sym_rotation_error(R_true: np.ndarray, R_est: np.ndarray, symmetries: list[n
     return min(rotation_angle_deg(R_true @ S, R_est) for S in symmetries)
 
 
+# a turn smaller than this is the model's own pose, not a symmetric copy (a shelf turned 5 deg
+# lies within the tolerance of its own surface; a true discrete symmetry turns by 2pi/n)
+MIN_SYMMETRY_DEG = 30.0
+
+
 def shape_symmetries(points: np.ndarray, tol_fraction: float = 0.01, sample: int = 3000) -> list[np.ndarray]:
     """Rotations about the centroid (90/180/270 degrees about each principal axis) that map the
-    model onto itself to within `tol_fraction` of its largest extent (mean nearest distance),
-    as model-frame rotations about the origin-centred model; the identity always."""
-    pts = np.asarray(points, float)
-    if len(pts) > sample:
-        pts = pts[np.linspace(0, len(pts) - 1, sample).astype(int)]
-    c = pts.mean(axis=0)
-    centred = pts - c
-    _, _, vt = np.linalg.svd(centred, full_matrices=False)
-    ext = float(np.ptp(centred @ vt.T, axis=0).max())
-    tree = cKDTree(centred)
+    model onto itself to within `tol_fraction` of its largest extent (mean nearest distance of
+    `sample` turned points to the whole model: a subsample measured against itself would sit
+    half its own, coarser spacing away, and no symmetry would pass), as rotations of the
+    centred model (`placement_error` applies them about the centroid); the identity always."""
+    from ..geometry import point_spacing
+
+    full = np.asarray(points, float)
+    pts = full[np.linspace(0, len(full) - 1, sample).astype(int)] if len(full) > sample else full
+    c = full.mean(axis=0)
+    centred, whole = pts - c, full - c
+    _, _, vt = np.linalg.svd(whole, full_matrices=False)
+    ext = float(np.ptp(whole @ vt.T, axis=0).max())
+    # a turned copy of a symmetric surface lies about one sample spacing from the nearest sample
+    tol = max(tol_fraction * ext, 2.0 * point_spacing(full))
+    tree = cKDTree(whole)
     found = [np.eye(3)]
     for axis in vt:
         for k in (1, 2, 3):
-            R = axis_rotation(axis, k * np.pi / 2)
+            R = _settle(axis_rotation(axis, k * np.pi / 2), centred, whole, tree, tol)
+            if rotation_angle_deg(np.eye(3), R) < MIN_SYMMETRY_DEG:
+                continue                  # settled back onto the model itself: no symmetry
             d, _ = tree.query(centred @ R.T, k=1)
-            if d.mean() <= tol_fraction * ext:
+            if d.mean() <= tol:
                 found.append(R)
     return found
+
+
+def _settle(R: np.ndarray, centred: np.ndarray, whole: np.ndarray, tree, tol: float, steps: int = 10) -> np.ndarray:
+    """`R` refined by a few rotation-only ICP steps about the centroid (nearest points, then
+    the best rotation by SVD): principal axes of a sampled model are a few degrees off, and a
+    box's true half turn would otherwise miss its own surface."""
+    for _ in range(steps):
+        d, idx = tree.query(centred @ R.T, k=1)
+        if d.mean() <= 0.5 * tol:
+            break
+        U, _, Vt = np.linalg.svd(centred.T @ whole[idx])
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        R = Vt.T @ D @ U.T
+    return R
 
 
 def centre_error(T_true: np.ndarray, T_est: np.ndarray, points: np.ndarray) -> float:
@@ -71,12 +96,25 @@ def centre_error(T_true: np.ndarray, T_est: np.ndarray, points: np.ndarray) -> f
 
 def placement_error(T_est, T_true, points, symmetries: list[np.ndarray] | None = None,
                     rot_tol: float = 5.0, trans_tol: float = 0.05) -> dict:
-    """{rot_deg, trans_m, wrong}; `symmetries` as model-frame rotations (None: detected from the
-    shape). Symmetries found about the centroid are conjugated so they act about the origin."""
+    """{rot_deg, trans_m, wrong} against the closest symmetric copy of the true pose;
+    `symmetries` as rotations about the model's centroid (`shape_symmetries`; None: detected
+    from the shape): each copy is T_true turned by S about the centroid, so its rotation error
+    and its centre error are measured on the same copy. A pose with NaN or inf is wrong."""
     T_est, T_true = np.asarray(T_est, float), np.asarray(T_true, float)
     pts = np.asarray(points, float)
     if symmetries is None:
         symmetries = shape_symmetries(pts)
-    rot = sym_rotation_error(T_true[:3, :3], T_est[:3, :3], symmetries)
-    trans = centre_error(T_true, T_est, pts)
-    return {"rot_deg": rot, "trans_m": trans, "wrong": bool(rot > rot_tol or trans > trans_tol)}
+    if not (np.isfinite(T_est).all() and np.isfinite(T_true).all()):
+        return {"rot_deg": float("nan"), "trans_m": float("nan"), "wrong": True}
+    c = pts.mean(axis=0)
+    best = None
+    for S in symmetries:
+        about = np.eye(4)
+        about[:3, :3], about[:3, 3] = S, c - S @ c
+        copy = T_true @ about
+        err = (rotation_angle_deg(copy[:3, :3], T_est[:3, :3]), centre_error(copy, T_est, pts))
+        key = (not (err[0] <= rot_tol and err[1] <= trans_tol), err[0] + 100.0 * err[1])
+        if best is None or key < best[0]:
+            best = (key, err)
+    rot, trans = best[1]
+    return {"rot_deg": rot, "trans_m": trans, "wrong": not (rot <= rot_tol and trans <= trans_tol)}
