@@ -12,6 +12,7 @@ object (`registration.cache.DiskCache`).
 
 from __future__ import annotations
 
+import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from .errors import ConfigError
@@ -173,11 +174,11 @@ def build_stage(node: DictConfig, embedder=None):
             verifier=build_verifier(node),
             seed=int(node.get("seed", 0)),
             duplicate_max=float(node.get("duplicate_max", 0.5)),
-            absorb=bool(node.get("absorb", True)),
+            absorb=as_flag(node, "absorb", True),
             absorb_min=float(node.get("absorb_min", 0.8)),
-            split=bool(node.get("split", True)),
+            split=as_flag(node, "split", True),
             output_voxel_size=node.get("output_voxel_size"),
-            progress=bool(node.get("progress", True)),
+            progress=as_flag(node, "progress", True),
             workers=node.get("workers", 1),
         )
     except (TypeError, ValueError, InstantiationException) as exc:
@@ -188,6 +189,17 @@ def build_stage(node: DictConfig, embedder=None):
 # a model sampled to more points than this is refused before any is drawn: 20 M points are 480 MB
 # of float64 coordinates, and the registration thins a model to its voxel (a few thousand) anyway
 MAX_REFERENCE_POINTS = 20_000_000
+
+
+def as_flag(node, key: str, default: bool) -> bool:
+    """`node[key]` as a boolean (`default` when absent or null). A word is refused: Hydra reads
+    `overwrite=no` or `absorb=off` as the text 'no' / 'off', which `bool()` takes for true."""
+    value = node.get(key, default) if hasattr(node, "get") else default
+    if value is None:
+        return default
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ConfigError(f"{key} must be true or false, got {value!r}")
 
 
 def load_stage_library(node: DictConfig, refs_dir):

@@ -97,8 +97,10 @@ def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs
     from .io.mapfile import load_map, save_map
     from .session import RefineSession
 
+    from .config import as_flag
+
     node = cfg.refine
-    if not node.get("enabled", True):
+    if not as_flag(node, "enabled", True):
         return map_path, map_key, {"placed": 0, "attempts": 0, "refine_s": 0.0, "pairs": 0}
     settings = {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if k not in NOT_PART_OF_KEY}
     settings["refs"] = str(refs)

@@ -53,10 +53,15 @@ def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_toke
     `refine_cfg.refs`. With `clip_model`/`clip_tokenizer` (the host's open_clip
     objects) reference labels are embedded in the map's CLIP space.
     """
-    from .config import build_stage
+    from .config import as_flag, build_stage
     from .session import RefineSession
 
-    if not refine_cfg.get("enabled", True):
+    if not hasattr(refine_cfg, "get"):
+        from .errors import ConfigError
+
+        raise ConfigError(f"refine is {refine_cfg!r}, not a stage config: is the plugin installed "
+                          "(pip install conceptgraphs_refobj) and +refine=on given?")
+    if not as_flag(refine_cfg, "enabled", True):
         return None
     embedder = host_embedder(refine_cfg, clip_model, clip_tokenizer)
     if library is not None:

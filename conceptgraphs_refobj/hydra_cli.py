@@ -74,20 +74,47 @@ def nearest(word: str, choices: list[str]) -> str | None:
     return by_leaf[close[0]] if close else None
 
 
-def _first_values(overrides) -> dict[str, str]:
-    """The overrides as one run would see them, each sweep at its first value (a sweep that cannot
-    be enumerated, such as an interval, is left to Hydra): {override line: as it was typed}."""
-    out = {}
+def _sweep_runs(overrides) -> list[dict[str, str]]:
+    """The overrides as the runs of a sweep see them: every sweep at its first value, then each
+    other value of each sweep in turn (the rest at their first), so that every value is checked
+    once; a sweep that cannot be enumerated, such as an interval, is left to Hydra. Each run is
+    {override line: as it was typed}."""
+    values = []
     for o in overrides:
         if not o.is_sweep_override():
-            out[o.input_line] = o.input_line
+            values.append((o.input_line, [o.input_line]))
             continue
         try:
-            first = next(iter(o.sweep_string_iterator()))
+            lines = [f"{o.get_key_element()}={v}" for v in o.sweep_string_iterator()]
         except Exception:  # noqa: BLE001 - glob / interval sweeps: Hydra expands them itself
             continue
-        out[f"{o.get_key_element()}={first}"] = o.input_line
-    return out
+        if lines:
+            values.append((o.input_line, lines))
+    first = {lines[0]: typed for typed, lines in values}
+    runs = [first]
+    for i, (typed, lines) in enumerate(values):
+        for line in lines[1:]:
+            run = {}
+            for j, (typed_j, lines_j) in enumerate(values):
+                run[line if j == i else lines_j[0]] = typed_j
+            runs.append(run)
+    return runs
+
+
+def _flag_errors(cfg, defaults, overrides, typed: dict[str, str]) -> None:
+    """A value override of a key whose default is true or false must be a boolean: Hydra reads
+    `absorb=off` or `overwrite=no` as the text 'off' / 'no', which Python takes for true."""
+    from omegaconf import OmegaConf
+
+    for o in overrides:
+        if o.is_sweep_override() or o.is_delete() or o.is_add() or o.is_force_add():
+            continue
+        key = o.key_or_group
+        default = OmegaConf.select(defaults, key, default=None, throw_on_missing=False)
+        value = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
+        if isinstance(default, bool) and not isinstance(value, bool):
+            raise OverrideError(f"{typed.get(o.input_line, o.input_line)}: {key} is true or false, "
+                                f"not {value!r}")
 
 
 def _culprit(message: str, overrides) -> object | None:
@@ -120,15 +147,26 @@ def check_overrides(config_name: str, words: list[str], config_dir: str | None =
         raise OverrideError(f"cannot read the override: {one_line(exc)}") from None
     multirun = args.multirun or any(o.key_or_group == "hydra.mode" and not o.is_sweep_override()
                                     and str(o.value()).upper() == "MULTIRUN" for o in parsed)
-    typed = _first_values(parsed) if multirun else {o.input_line: o.input_line for o in parsed}
-    lines = list(typed)
-    if multirun:
-        parsed = OverridesParser.create().parse_overrides(lines)
-    from hydra import compose
+    runs = _sweep_runs(parsed) if multirun else [{o.input_line: o.input_line for o in parsed}]
+    for typed in runs:
+        _check_run(name, typed, config_dir)
 
+
+def _check_run(name: str, typed: dict[str, str], config_dir: str | None) -> None:
+    """Compose `name` with one run's overrides ({line: as typed}); OverrideError naming the
+    override when that fails or when a flag is given a word."""
+    from hydra import compose
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import MissingConfigException
+
+    lines = list(typed)
+    parsed = OverridesParser.create().parse_overrides(lines)
     try:
         with _initialize(config_dir):
-            compose(config_name=name, overrides=lines, return_hydra_config=True)
+            cfg = compose(config_name=name, overrides=lines, return_hydra_config=True)
+            groups = set((cfg.hydra.runtime.choices or {}).keys())
+            chosen = [o.input_line for o in parsed if o.key_or_group.lstrip("+~") in groups]
+            defaults = compose(config_name=name, overrides=chosen, return_hydra_config=True)
     except MissingConfigException as exc:
         options = list(getattr(exc, "options", None) or [])
         missing = str(getattr(exc, "missing_cfg_file", "") or "")
@@ -153,6 +191,7 @@ def check_overrides(config_name: str, words: list[str], config_dir: str | None =
             hint = f" (did you mean '{best}'?)" if best else ""
             raise OverrideError(f"{shown}: no key '{key}' in the configuration{hint}") from None
         raise OverrideError(f"{shown}: {text}") from None
+    _flag_errors(cfg, defaults, parsed, typed)
 
 
 def run_app(prog: str, main, config_name: str, words: list[str] | None = None, config_dir: str | None = None) -> None:

@@ -103,7 +103,7 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     """Map the sequence, refine (when configured), consolidate captions, save; see the module doc."""
     import open3d as o3d
 
-    from .config import stage_node
+    from .config import as_flag, stage_node
     from .io.mapfile import MapFile, save_map
     from .io.objjson import write_obj_json
     from .io.replica import load_replica_sequence
@@ -142,7 +142,7 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     run.events.append("frames")
     mapfile = MapFile(data, "ali-dev")
 
-    if node is not None and node.get("enabled", True):
+    if node is not None and as_flag(node, "enabled", True):
         t1 = time.perf_counter()
         shared = embedder if embedder is not None and str(node.embedder.get("_target_", "")).endswith(
             "SentenceEmbedder") else None                     # one text model in memory, not two

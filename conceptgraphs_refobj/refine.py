@@ -63,24 +63,31 @@ def run(cfg: DictConfig) -> dict:
     """The whole job; returns the `refobj` record written into the output map."""
     import open3d as o3d
 
-    from .config import load_stage_library
+    from .config import as_flag, load_stage_library
     from .io.mapfile import load_map, save_map
     from .report import print_summary, summary_refusals
     from .session import RefineSession
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     map_path, refs_path, out_path = _path(cfg, "map"), _path(cfg, "refs"), _path(cfg, "out")
-    if out_path.resolve() == map_path.resolve() and not cfg.get("overwrite", False):
+    if out_path.resolve() == map_path.resolve() and not as_flag(cfg, "overwrite", False):
         raise InputError(out_path, "out is the input map; refusing to replace it (pass overwrite=true)")
-    for key in ("out", "obj_json", "render"):
-        if cfg.get(key):
-            _check_writable(_path(cfg, key), key)      # before the stage runs, not after
+    outputs = {"out": out_path, **{key: _path(cfg, key) for key in ("obj_json", "render") if cfg.get(key)}}
+    seen: dict[Path, str] = {}
+    for key, path in outputs.items():
+        if key != "out" and path.resolve() == map_path.resolve():
+            raise InputError(path, f"{key} is the input map; refusing to replace it")
+        if path.resolve() in seen:
+            raise InputError(path, f"{seen[path.resolve()]} and {key} name the same file; give each its own")
+        seen[path.resolve()] = key
+    for key, path in outputs.items():
+        _check_writable(path, key)                     # before the stage runs, not after
     refusals = summary_refusals(cfg)
     mapfile = load_map(map_path, max_bytes=max_map_bytes(cfg))
     library = load_stage_library(cfg, refs_path)
     log.info("map %s: %d objects (%s layout); %d references", map_path, len(mapfile.objects),
              mapfile.layout, len(library))
-    if not cfg.get("enabled", True):
+    if not as_flag(cfg, "enabled", True):
         log.info("refine.enabled=false: writing the map unchanged")
         _write(out_path, "out", lambda: save_map(mapfile, out_path))
         return {}

@@ -52,7 +52,7 @@ class StageHook:
             self._reset()
 
     def run_once(self, objects, cfg, clip_model=None, clip_tokenizer=None, trigger: str = "") -> None:
-        from .config import stage_node
+        from .config import as_flag, stage_node
         from .host import refine_objects
 
         self.begin(cfg)
@@ -60,7 +60,7 @@ class StageHook:
             return
         self.ran = True
         node = stage_node(cfg)
-        if node is None or not node.get("enabled", True):
+        if node is None or not as_flag(node, "enabled", True):
             return
         self.calls += 1
         self.trigger = trigger
@@ -97,12 +97,12 @@ class StageHook:
 
 def refine_off(cfg) -> bool:
     """The host config has a `refine` node that disables the stage (`+refine=off`)."""
-    from .config import stage_node
+    from .config import as_flag, stage_node
 
     if cfg is None or not hasattr(cfg, "get") or cfg.get("refine") is None:
         return False
     node = stage_node(cfg)
-    return node is None or not node.get("enabled", True)
+    return node is None or not as_flag(node, "enabled", True)
 
 
 def without_refine(cfg):

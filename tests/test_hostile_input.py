@@ -598,3 +598,46 @@ def test_a_run_that_writes_into_the_read_only_folder_fails(tmp_path, workers):
                        cwd=tmp_path, env=env)
     assert p.returncode != 0, p.stdout
     assert "which must stay read-only: added latest_pcd_save" in p.stdout, p.stdout[-3000:]
+
+
+def test_a_flag_given_a_word_is_refused_and_the_input_map_survives(tmp_path, alidev_map_data):
+    """`overwrite=no` once replaced the input map: Hydra reads `no` / `off` as text, which
+    Python takes for true. On the command line each such flag is one error line naming it
+    (every value of a sweep is checked, not only the first), and the map is untouched; a host
+    that hands the stage a node with such a value gets a ConfigError naming the key."""
+    import hashlib
+
+    from conceptgraphs_refobj.config import build_stage
+
+    m = write_map(tmp_path / "m.pkl.gz", alidev_map_data)
+    before = hashlib.sha256(m.read_bytes()).hexdigest()
+    base = [f"map={m}", f"refs={tmp_path}", f"out={m}"]
+    for words, expect in ((["overwrite=no"], "overwrite=no: overwrite is true or false, not 'no'"),
+                          (["absorb=off"], "absorb=off: absorb is true or false, not 'off'"),
+                          (["verify.support=off"], "verify.support is true or false, not 'off'"),
+                          (["-m", "split=true,no"], "split=true,no: split is true or false, not 'no'"),
+                          (["-m", "strategy=paper,defualt"], "no option 'defualt' in group 'strategy'")):
+        p = _refine_cli(tmp_path, *words, *base)
+        assert p.returncode == 2 and _one_error_line(p.stderr, "refine"), p.stderr
+        assert expect in p.stderr, p.stderr
+    assert hashlib.sha256(m.read_bytes()).hexdigest() == before
+    node = compose_app(["progress=false"])
+    node.absorb = "off"
+    with pytest.raises(ConfigError, match="absorb must be true or false, got 'off'"):
+        build_stage(node)
+
+
+@pytest.mark.parametrize("key", ["obj_json", "render"])
+def test_no_output_may_name_the_input_map_or_another_output(tmp_path, example_dir, key):
+    """`obj_json=` or `render=` naming the input map once replaced it with JSON or a PNG, and one
+    naming `out` replaced the refined map: each is refused before the stage runs."""
+    import hashlib
+
+    m = tmp_path / "in.pkl.gz"
+    shutil.copy(example_dir / "map.pkl.gz", m)
+    before = hashlib.sha256(m.read_bytes()).hexdigest()
+    with pytest.raises(InputError, match=f"{key} is the input map"):
+        _job(tmp_path, m, example_dir / "refs", tmp_path / "o.pkl.gz", f"{key}={m}")
+    with pytest.raises(InputError, match=f"out and {key} name the same file"):
+        _job(tmp_path, m, example_dir / "refs", tmp_path / "o.pkl.gz", f"{key}={tmp_path / 'o.pkl.gz'}")
+    assert hashlib.sha256(m.read_bytes()).hexdigest() == before and not (tmp_path / "o.pkl.gz").exists()
