@@ -37,6 +37,29 @@ def stage_node(cfg: DictConfig) -> DictConfig | None:
     return node
 
 
+def number(node, key: str, default, *, positive: bool = False, minimum: float | None = None,
+           nullable: bool = False, integer: bool = False, name: str | None = None):
+    """`node[key]` as a number (`default` when absent), or a ConfigError naming `name` (the key
+    as the user writes it) and the value: `positive` (> 0), `minimum` (>=), `nullable` (null
+    allowed), `integer` (a whole number)."""
+    name = name or key
+    value = node.get(key, default) if hasattr(node, "get") else default
+    if value is None:
+        if nullable:
+            return None
+        raise ConfigError(f"{name} must be a number, got null")
+    what = "a whole number" if integer else "a number"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"{name} must be {what}{' or null' if nullable else ''}, got {value!r}")
+    if integer and float(value) != int(value):
+        raise ConfigError(f"{name} must be a whole number, got {value!r}")
+    value = int(value) if integer else float(value)
+    if not np.isfinite(value) or (positive and not value > 0) or (minimum is not None and value < minimum):
+        bound = "> 0" if positive else f">= {minimum:g}" if minimum is not None else "finite"
+        raise ConfigError(f"{name} must be {bound}, got {value!r}")
+    return value
+
+
 def _required(node: DictConfig, key: str):
     if key not in node or node[key] is None:
         raise ConfigError(f"stage config lacks '{key}' (compose it from conf/refine/on.yaml)")
@@ -103,10 +126,11 @@ def _build_family(reg_cfg: DictConfig, cache_dir) -> list:
     extra = {"store": store} if store is not None else {}
     voxels = reg_cfg.get("voxel_size")
     if isinstance(voxels, (ListConfig, list, tuple)):
-        values = [float(v) for v in voxels]
+        values = [number({"v": v}, "v", None, positive=True, name="registrar.voxel_size") for v in voxels]
         if not values:
             raise ConfigError("registrar.voxel_size is an empty list")
         return [instantiate(reg_cfg, voxel_size=v, **extra) for v in values]
+    number(reg_cfg, "voxel_size", None, positive=True, name="registrar.voxel_size")
     return [instantiate(reg_cfg, **extra)]
 
 
@@ -117,6 +141,10 @@ def build_strategy(node: DictConfig):
     from hydra.utils import instantiate
 
     strategy = _required(node, "strategy")
+    sizes = strategy.get("voxel_sizes")
+    if sizes is not None and (not isinstance(sizes, (ListConfig, list, tuple)) or len(sizes) == 0):
+        raise ConfigError(f"strategy.voxel_sizes must be a non-empty list of sizes, or null (the registrar's), "
+                          f"got {sizes!r}")
     moved = [k for k in MOVED_TO_ACCEPTANCE if k in strategy]
     if moved:
         raise ConfigError(f"strategy.{moved[0]} is no strategy setting: the acceptance rule set is the "
@@ -163,6 +191,7 @@ def build_stage(node: DictConfig, embedder=None):
 
     from .stage import RefineStage
 
+    number(node, "fallback_voxel_size", 0.01, positive=True)
     try:
         strategy = build_strategy(node)
         return RefineStage(
@@ -172,12 +201,12 @@ def build_stage(node: DictConfig, embedder=None):
             strategy=strategy,
             scorer=build_scorer(node),
             verifier=build_verifier(node),
-            seed=int(node.get("seed", 0)),
-            duplicate_max=float(node.get("duplicate_max", 0.5)),
+            seed=number(node, "seed", 0, minimum=0, integer=True),
+            duplicate_max=number(node, "duplicate_max", 0.5),
             absorb=as_flag(node, "absorb", True),
-            absorb_min=float(node.get("absorb_min", 0.8)),
+            absorb_min=number(node, "absorb_min", 0.8),
             split=as_flag(node, "split", True),
-            output_voxel_size=node.get("output_voxel_size"),
+            output_voxel_size=number(node, "output_voxel_size", None, positive=True, nullable=True),
             progress=as_flag(node, "progress", True),
             workers=node.get("workers", 1),
         )
@@ -206,13 +235,10 @@ def load_stage_library(node: DictConfig, refs_dir):
     """The reference library, sampled as the stage config says."""
     from .io.references import Sampling, load_library
 
-    try:
-        n_points = node.get("reference_points")
-        n_points = None if n_points is None else int(n_points)
-        density, max_points = float(node.get("reference_density", 10000.0)), int(node.get("reference_max_points", 200000))
-        seed = int(node.get("seed", 0))
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"invalid stage config: {exc}") from None
+    n_points = number(node, "reference_points", None, nullable=True, integer=True)
+    density = number(node, "reference_density", 10000.0)
+    max_points = number(node, "reference_max_points", 200000, integer=True)
+    seed = number(node, "seed", 0, integer=True)
     if n_points is not None and n_points < 10:
         raise ConfigError(f"reference_points must be >= 10 (or null), got {n_points}")
     if max_points > MAX_REFERENCE_POINTS or (n_points or 0) > MAX_REFERENCE_POINTS:

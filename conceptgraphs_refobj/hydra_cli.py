@@ -101,7 +101,7 @@ def _sweep_runs(overrides) -> list[dict[str, str]]:
     return runs
 
 
-def _flag_errors(cfg, defaults, overrides, typed: dict[str, str]) -> None:
+def _flag_errors(defaults, overrides, typed: dict[str, str]) -> None:
     """A value override of a key whose default is true or false must be a boolean: Hydra reads
     `absorb=off` or `overwrite=no` as the text 'off' / 'no', which Python takes for true."""
     from omegaconf import OmegaConf
@@ -110,8 +110,11 @@ def _flag_errors(cfg, defaults, overrides, typed: dict[str, str]) -> None:
         if o.is_sweep_override() or o.is_delete() or o.is_add() or o.is_force_add():
             continue
         key = o.key_or_group
-        default = OmegaConf.select(defaults, key, default=None, throw_on_missing=False)
-        value = OmegaConf.select(cfg, key, default=None, throw_on_missing=False)
+        default = OmegaConf.select(defaults, key, default=None, throw_on_missing=False,
+                                   throw_on_resolution_failure=False)
+        value = o.value()
+        if value is None or (isinstance(value, str) and value.startswith("${")):
+            continue                              # null (the default) or an interpolation the run resolves
         if isinstance(default, bool) and not isinstance(value, bool):
             raise OverrideError(f"{typed.get(o.input_line, o.input_line)}: {key} is true or false, "
                                 f"not {value!r}")
@@ -191,7 +194,7 @@ def _check_run(name: str, typed: dict[str, str], config_dir: str | None) -> None
             hint = f" (did you mean '{best}'?)" if best else ""
             raise OverrideError(f"{shown}: no key '{key}' in the configuration{hint}") from None
         raise OverrideError(f"{shown}: {text}") from None
-    _flag_errors(cfg, defaults, parsed, typed)
+    _flag_errors(defaults, parsed, typed)
 
 
 def run_app(prog: str, main, config_name: str, words: list[str] | None = None, config_dir: str | None = None) -> None:

@@ -315,7 +315,12 @@ def test_evaluate_out_an_existing_directory_exits_2(tmp_path, alidev_map_data):
     assert list((tmp_path / "metrics").iterdir()) == []
 
 
-@pytest.mark.parametrize("override,match", [("seed=abc", "invalid stage config"),
+@pytest.mark.parametrize("override,match", [("seed=abc", "seed must be a whole number, got 'abc'"),
+                                            ("output_voxel_size=abc", "output_voxel_size must be a number or null"),
+                                            ("output_voxel_size=-1", "output_voxel_size must be > 0"),
+                                            ("fallback_voxel_size=abc", "fallback_voxel_size must be a number"),
+                                            ("strategy.voxel_sizes=[]", "strategy.voxel_sizes must be a non-empty list"),
+                                            ("registrar.voxel_size=abc", "registrar.voxel_size must be a number"),
                                             ("reference_points=-1", "reference_points must be"),
                                             ("reference_points=4532329834", "reference_points must be at most"),
                                             ("reference_max_points=10000000000", "reference_max_points must be at most"),
