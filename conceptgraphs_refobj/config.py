@@ -67,9 +67,17 @@ def _required(node: DictConfig, key: str):
 
 
 def build_embedder(node: DictConfig):
+    """The text/CLIP embedder; its local model paths (`model_path`, `checkpoint`) are relative
+    to where the command was run, like every other path (not to Hydra's run folder)."""
     from hydra.utils import instantiate
+    from omegaconf import open_dict
 
-    return instantiate(_required(node, "embedder"))
+    emb = _required(node, "embedder").copy()
+    with open_dict(emb):
+        for key in ("model_path", "checkpoint"):
+            if isinstance(emb.get(key), str) and emb[key].strip():
+                emb[key] = str(resolve_path(emb[key]))
+    return instantiate(emb)
 
 
 def resolve_path(value) -> "Path":
@@ -264,4 +272,6 @@ def cli_path(cfg: DictConfig, key: str, usage: str):
         value = None
     if value is None or str(value).strip() == "":     # `???` merged onto a default of null stays null
         raise ConfigError(f"missing required argument {key}=... (usage: {usage})") from None
+    if not isinstance(value, str):                   # `out=[x.pkl.gz]`, `render=true`: no file name
+        raise ConfigError(f"{key} must be a file name, got {value!r} (a {type(value).__name__})")
     return resolve_path(value)
