@@ -128,11 +128,19 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     mcfg = MapperConfig(**{**extra, "stride": int(cfg.stride), "voxel_size": float(cfg.downsample_voxel_size),
                            "seed": int(cfg.get("seed", 0))})
     seq = load_replica_sequence(root)
+    refining = node is not None and as_flag(node, "enabled", True)
     embedder = None
     if cfg.get("features", "sentence") == "sentence":
         from .embed.sentence import SentenceEmbedder
 
-        embedder = SentenceEmbedder()
+        # one text model in memory, not two: the stage's own (refine.embedder.* overrides hold)
+        # when it is a sentence model, else the default one for the mapper alone
+        if refining and str(node.embedder.get("_target_", "")).endswith("SentenceEmbedder"):
+            from .config import build_embedder
+
+            embedder = build_embedder(node)
+        else:
+            embedder = SentenceEmbedder()
     t0 = time.perf_counter()
     mapper = Mapper(seq, mcfg, segmenter=SimulatedDetector(seq, mcfg), embedder=embedder)
     mapper.run(progress=progress)
@@ -142,10 +150,10 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
     run.events.append("frames")
     mapfile = MapFile(data, "ali-dev")
 
-    if node is not None and as_flag(node, "enabled", True):
+    if refining:
         t1 = time.perf_counter()
         shared = embedder if embedder is not None and str(node.embedder.get("_target_", "")).endswith(
-            "SentenceEmbedder") else None                     # one text model in memory, not two
+            "SentenceEmbedder") else None
         session = RefineSession.from_config(node, _refs_dir(node, root), embedder=shared)
         before = mapfile
         # the frames just mapped tell which space is empty (adaptive rules)

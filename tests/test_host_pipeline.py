@@ -110,6 +110,16 @@ def test_a_bad_summary_setting_stops_the_host_run_before_any_work(tmp_path):
         run_pipeline(embedded_cfg(tmp_path, ["scene_id=office7", "+refine=on", "refine.summary_refusals=many"]))
 
 
+def test_the_stages_embedder_overrides_hold_in_the_embedded_pipeline(scene_root, tmp_path):
+    """`refine.embedder.*` configures the one text model the pipeline shares between mapping
+    and the stage (the pipeline used to build its own default model and drop the override)."""
+    from conceptgraphs_refobj.errors import RefobjError
+
+    with pytest.raises(RefobjError, match="does not exist"):
+        run_pipeline(embedded_cfg(scene_root, ["+refine=on", "refine.progress=false", "exp_suffix=emb",
+                                               f"refine.embedder.model_path={tmp_path / 'no_model'}"]))
+
+
 def test_missing_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(InputError, match="no sequence here"):
         run_pipeline(embedded_cfg(tmp_path, ["scene_id=office7"]))
