@@ -195,15 +195,34 @@ def checks_stage(work: Path, pred: Path, pred_key: str, map_path: Path, refs: Pa
     return wrong
 
 
-def run_job(cfg: DictConfig) -> dict:
-    from .config import resolve_path
+def _check_job(cfg: DictConfig) -> None:
+    """What the experiment reads from the command line, checked before any work: the method,
+    the numbers, and the stage's own paths (the experiment sets them itself)."""
+    from .config import number
 
     if not cfg.get("method_name"):
         raise ConfigError("method_name is not set: choose a method (method=baseline|fpfh_0.02|fpfh_0.10|ours|...)")
+    number(cfg, "stride", 4, integer=True, minimum=1)
+    number(cfg, "frames", 400, integer=True, minimum=1)
+    for key in ("scale", "voxel_size", "eval_voxel"):
+        number(cfg, key, None, positive=True)
+    node = cfg.get("refine")
+    if node is not None and node.get("dataset"):
+        raise ConfigError("refine.dataset is not read by the experiment: the scene's own frames are the "
+                          "stage's views (choose the scene with scene=)")
+    if node is not None and node.get("refs") and cfg.get("refs") and str(node.refs) != str(cfg.refs):
+        raise ConfigError(f"refs={cfg.refs} and refine.refs={node.refs} disagree: give the library once, as refs=")
+
+
+def run_job(cfg: DictConfig) -> dict:
+    from .config import resolve_path
+
+    _check_job(cfg)
     work = resolve_path(cfg.work_dir)
     t0 = time.perf_counter()
     scene, scene_key = scene_dir(cfg, work)
-    refs = resolve_path(cfg.refs) if cfg.get("refs") else scene / "refs"
+    given = cfg.get("refs") or cfg.refine.get("refs")           # refs= (or the stage's own refine.refs=)
+    refs = resolve_path(given) if given else scene / "refs"
     gt = resolve_path(cfg.gt) if cfg.get("gt") else scene
     map_path, map_key, map_info = map_stage(cfg, work, scene, scene_key)
     pred, pred_key, ref_info = refine_stage(cfg, work, map_path, map_key, refs, scene)

@@ -53,6 +53,23 @@ def test_every_method_composes_into_a_stage(method):
             assert stage.verifier.fitness_threshold == 0.7
 
 
+@pytest.mark.parametrize("overrides,match", [
+    (["stride=0"], "stride must be >= 1, got 0"),
+    (["eval_voxel=-1"], "eval_voxel must be > 0"),
+    (["refine.dataset=/elsewhere"], "refine.dataset is not read by the experiment"),
+    (["refs=/a", "refine.refs=/b"], "disagree: give the library once"),
+])
+def test_what_the_experiment_would_ignore_or_trip_on_is_refused_first(tmp_path, overrides, match):
+    """`stride=0` was a traceback; `refine.dataset=` and a second library in `refine.refs=` were
+    silently ignored (the grid's cells then measured something other than asked)."""
+    from conceptgraphs_refobj.errors import ConfigError
+    from conceptgraphs_refobj.experiment import run_job
+
+    with pytest.raises(ConfigError, match=match):
+        run_job(compose_exp([*SMALL, f"work_dir={tmp_path}", *overrides]))
+    assert not any(tmp_path.iterdir())                     # refused before any work
+
+
 @pytest.mark.parametrize("launcher", sorted(LAUNCHERS))
 def test_the_sweep_composes_with_every_launcher(launcher):
     plugin = LAUNCHERS[launcher]
