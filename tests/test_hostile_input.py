@@ -670,3 +670,17 @@ def test_a_path_that_is_not_text_is_refused(tmp_path, example_dir, table_refs):
         with pytest.raises(ConfigError, match=f"{key} must be a file name"):
             run(compose_app(words))
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_sweep_does_not_write_every_run_into_one_file(tmp_path, example_dir, table_refs):
+    """`-m seed=0,1 out=same.pkl.gz`: each run would replace the last run's map; refused with the
+    run-folder form, which works."""
+    words = [f"map={example_dir / 'map.pkl.gz'}", f"refs={table_refs}", "progress=false",
+             f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    p = _refine_cli(tmp_path, "-m", *words, "seed=0,1", f"out={tmp_path / 'same.pkl.gz'}", run_dir=False)
+    assert p.returncode == 2 and "in a sweep every run would write this one file" in p.stderr, p.stderr
+    assert not (tmp_path / "same.pkl.gz").exists()
+    p = _refine_cli(tmp_path, "-m", *words, "seed=0,1", "out=${hydra:runtime.output_dir}/refined.pkl.gz",
+                    run_dir=False)
+    assert p.returncode == 0, p.stderr
+    assert len(list((tmp_path / "sweep").glob("*/refined.pkl.gz"))) == 2
