@@ -62,6 +62,10 @@ def ensure_dataset(cfg: DictConfig) -> Path:
     if synthetic and complete and any(root.iterdir()):
         raise InputError(root, "looks like an interrupted render (no refs/refs.yaml): delete the folder "
                                "and run again to render it afresh")
+    if synthetic and root.is_dir() and any(root.iterdir()):
+        raise InputError(root, f"holds files but no sequence (no traj.txt): the scene '{cfg.scene_id}' is rendered "
+                               "only into a missing or empty folder (an interrupted render leaves such a folder: delete "
+                               "it; other files: move them away or set dataset_root=)")
     if synthetic:
         from .synth.replica import render_scene
 

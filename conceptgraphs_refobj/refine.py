@@ -110,7 +110,10 @@ def run(cfg: DictConfig) -> dict:
         _write(out_path, "out", lambda: save_map(mapfile, out_path))
         return {}
     session = RefineSession.from_config(cfg, library=library)
-    views = session.views(_path(cfg, "dataset") if cfg.get("dataset") else None)
+    dataset = _path(cfg, "dataset") if cfg.get("dataset") else None
+    if dataset is not None and not dataset.is_dir():      # named even when the rules do not read it
+        raise InputError(dataset, "dataset folder does not exist (a posed RGB-D sequence for the free-space check)")
+    views = session.views(dataset)
     refined, report = session.refine_map(mapfile, views=views)
     _write(out_path, "out", lambda: save_map(refined, out_path))
     print_summary(report, library, refusals=refusals)

@@ -225,3 +225,14 @@ def test_card_command_picks_upstream_and_sweeps_refine_parameters(example_dir, f
     assert p.returncode == 0, p.stderr[-3000:]
     placed = [len(_load(tmp_path / "sweep" / str(k) / "pcd_r_mapping.pkl.gz")["refobj"]["placements"]) for k in (0, 1)]
     assert placed == [2, 1]         # the table's 6,909 points are too few a candidate at min_points=7000
+
+
+def test_a_folder_holding_other_files_is_not_rendered_into(tmp_path):
+    """The embedded scene is rendered into a missing or empty folder only: one holding other
+    files (no traj.txt) is named, and left as it was (rendering into it ended in a raw OSError)."""
+    folder = tmp_path / "room0_like"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine\n")
+    with pytest.raises(InputError, match="holds files but no sequence"):
+        run_pipeline(embedded_cfg(tmp_path, ["scene_id=room0_like"]))
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]

@@ -684,3 +684,12 @@ def test_a_sweep_does_not_write_every_run_into_one_file(tmp_path, example_dir, t
                     run_dir=False)
     assert p.returncode == 0, p.stderr
     assert len(list((tmp_path / "sweep").glob("*/refined.pkl.gz"))) == 2
+
+
+def test_a_dataset_that_does_not_exist_is_named_under_either_rule_set(tmp_path, example_dir, table_refs):
+    """`dataset=/missing` is refused also when the rules do not read frames (the paper's rule
+    set): a mistyped path is not silently dropped."""
+    for rules in ("acceptance=threshold", "acceptance=adaptive"):
+        with pytest.raises(InputError, match="dataset folder does not exist"):
+            _job(tmp_path, example_dir / "map.pkl.gz", table_refs, None, f"dataset={tmp_path / 'missing'}", rules)
+    assert not (tmp_path / "out.pkl.gz").exists()
