@@ -178,7 +178,8 @@ def _check_run(name: str, typed: dict[str, str], config_dir: str | None) -> None
         where = f"{typed.get(culprit.input_line, culprit.input_line)}: " if culprit is not None else ""
         if options and choice:
             best = nearest(choice, options)
-            hint = f" (did you mean '{group}={best}'?)" if best else ""
+            as_typed = culprit.get_key_element().lstrip("~+") if culprit is not None else group
+            hint = f" (did you mean '{as_typed}={best}'?)" if best else ""
             raise OverrideError(f"{where}no option '{choice}' in group '{group}'{hint}; "
                                 f"options: {', '.join(sorted(options))}") from None
         raise OverrideError(f"{where}{one_line(exc)}") from None

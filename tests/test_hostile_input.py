@@ -381,6 +381,8 @@ def test_the_command_exits_2_with_one_line(tmp_path):
     ("conceptgraphs_refobj.refine", ["registrar=fphh"], "no option 'fphh' in group 'registrar' (did you mean "
                                                         "'registrar=fpfh'?)"),
     ("conceptgraphs_refobj.refine", ["registrar.voxl_size=0.1"], "(did you mean 'registrar.voxel_size'?)"),
+    ("conceptgraphs_refobj.experiment", ["registrar@refine.registrar=predatr"],
+     "(did you mean 'registrar@refine.registrar=predator'?)"),
     ("conceptgraphs_refobj.refine", ["hydra.run.dri=x"], "(did you mean 'hydra.run.dir'?)"),
     ("conceptgraphs_refobj.refine", ["-m", "seed=1,2", "sed=3"], "sed=3: no key 'sed'"),
     ("conceptgraphs_refobj.refine", ["seed=1,2"], "seed=1,2: Ambiguous value for argument"),
