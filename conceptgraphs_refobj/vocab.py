@@ -20,10 +20,22 @@ BACKGROUND_CLASSES: frozenset[str] = frozenset(
 FLOOR_CLASSES: frozenset[str] = frozenset({"floor", "ground", "rug", "carpet", "mat", "floor mat"})
 
 
+#: a hyphenated compound whose last word is one of these is structure too ("sliding-door",
+#: "kitchen-wall", "floor-vent"); one whose *first* word is ("wall-cabinet", "floor-lamp",
+#: "window-seat") is the furniture it names, and stays
+STRUCTURAL_HEADS: frozenset[str] = frozenset(
+    {"wall", "floor", "ceiling", "door", "window", "vent", "beam", "pillar", "stair", "stairs"})
+
+
 def is_structural(label: str, classes=STRUCTURAL_CLASSES) -> bool:
-    """`label` is one of `classes`, or a hyphenated compound of one ("wall-plug", "floor-mat")."""
+    """`label` is one of `classes`, or a hyphenated compound whose last word is one of them and
+    a structural word (`STRUCTURAL_HEADS`): "sliding-door" is structure, "wall-cabinet",
+    "floor-lamp" and "picture-frame" are not."""
     name = str(label).strip().lower().replace("_", "-")
-    return any(name == c or name.startswith(c + "-") or name.endswith("-" + c) for c in classes)
+    if name in classes:
+        return True
+    head = name.rsplit("-", 1)[-1]
+    return "-" in name and head in classes and head in STRUCTURAL_HEADS
 
 #: a detector's "I don't know": an object named so is of *unknown* kind, never a mismatch
 #: (ScanNet's catch-all classes included: `otherfurniture` holds trash cans, stools, racks)

@@ -58,6 +58,11 @@ def test_hungarian_is_one_to_one():
 def test_structural_classes():
     assert is_structural("wall") and is_structural("floor") and is_structural("wall-plug")
     assert not is_structural("chair") and not is_structural("sofa")
+    # a compound is structure when its last word is ("sliding-door", "floor-vent"); furniture
+    # named after where it stands is not ("wall-cabinet", "floor-lamp", "picture-frame")
+    assert is_structural("sliding-door") and is_structural("floor_vent")
+    assert not any(is_structural(n) for n in ("wall-cabinet", "floor-lamp", "ceiling-lamp", "picture-frame",
+                                              "bed-frame", "window-seat", "base-cabinet"))
 
 
 def test_one_class_vocabulary_for_the_evaluate_command_the_grid_and_the_stage():
