@@ -144,7 +144,7 @@ def _overlap_colours(pred_path: Path, gt_path: Path, voxel: float):
     from .io.mapfile import load_map
 
     mapfile = load_map(pred_path)
-    gt = load_gt(gt_path, voxel_size=voxel)
+    gt = load_gt(gt_path, voxel_size=voxel, exclude=STRUCTURAL_CLASSES)
     gt_groups, _, _ = gt.groups(STRUCTURAL_CLASSES)
     preds = [o for o in mapfile.scene_objects() if o.usable and not o.is_background
              and not is_structural(o.class_name, STRUCTURAL_CLASSES)]

@@ -58,8 +58,11 @@ def test_replica_layout_gt(tmp_path, binary):
     groups, ids, names = gt.groups(exclude=("floor", "wall"))
     assert ids == [1] and names == ["chair"]
     pts = groups[0]
-    assert np.allclose(pts[:, 2], 1.0) and pts[:, :2].min() >= 1.0 and pts[:, :2].max() <= 2.0
-    assert len(pts) == pytest.approx(4.0 / 0.05 ** 2, rel=0.05)   # one square metre at the sampling density
+    # the voxels the unit square at z = 1 passes through, one centre each: 20 x 20 of them, and
+    # the row beyond an edge that falls on a voxel boundary (1 / 0.05 is 19.999...)
+    assert np.all(np.abs(pts[:, 2] - 1.0) <= 0.025 + 1e-9)
+    assert pts[:, :2].min() >= 1.0 - 0.025 - 1e-9 and pts[:, :2].max() <= 2.0 + 0.025 + 1e-9
+    assert 400 <= len(pts) <= 441 and len(np.unique(np.floor(pts / 0.05), axis=0)) == len(pts)
 
 
 def test_bad_and_mismatched_inputs(example_copy, tmp_path):
@@ -137,3 +140,26 @@ def test_a_pose_with_nan_is_wrong():
     T[0, 3] = np.nan
     pts = np.random.default_rng(0).uniform(0, 1, (500, 3))
     assert placement_error(T, np.eye(4), pts, [np.eye(3)])["wrong"]
+
+
+def test_a_replica_mesh_gt_holds_every_voxel_its_surface_crosses(tmp_path):
+    """A turned box as a Replica semantic mesh: its GT voxels and the voxels of its exact surface
+    (sampled densely) agree to IoU >= 0.95 at 2 cm (random samples at 4 per voxel face, before,
+    gave 0.88: one surface voxel in eight had no sample, and every prediction paid for it)."""
+    import trimesh
+
+    from conceptgraphs_refobj.eval.metrics import evaluate_segments
+    from conceptgraphs_refobj.synth.scene import write_semantic_ply
+
+    hab = tmp_path / "habitat"
+    hab.mkdir()
+    box = trimesh.creation.box(extents=(1.0, 0.6, 0.8))
+    box.apply_transform(trimesh.transformations.rotation_matrix(0.5, [0, 0, 1]))
+    box.apply_translation((0.3, 0.2, 0.4))
+    write_semantic_ply(hab / "mesh_semantic.ply", np.asarray(box.vertices), np.asarray(box.faces),
+                       np.full(len(box.faces), 1), np.full((len(box.vertices), 3), 128, np.uint8))
+    (hab / "info_semantic.json").write_text(json.dumps({"classes": [{"id": 0, "name": "cabinet"}],
+                                                        "objects": [{"id": 1, "class_id": 0}]}))
+    groups, _, _ = load_gt(tmp_path, voxel_size=0.02).groups(())
+    dense, _ = trimesh.sample.sample_surface(box, 1_000_000, seed=1)
+    assert evaluate_segments(groups, [np.asarray(dense)], 0.02).miou >= 0.95

@@ -20,7 +20,7 @@ def evaluate_map(pred_path: Path, gt_path: Path, voxel_size: float = 0.02, exclu
 
     exclude = tuple(exclude_classes) if exclude_classes is not None else STRUCTURAL_CLASSES
     mapfile = load_map(pred_path)
-    gt = load_gt(gt_path, voxel_size=voxel_size, seed=seed)
+    gt = load_gt(gt_path, voxel_size=voxel_size, seed=seed, exclude=exclude)
     gt_groups, gt_ids, gt_names = gt.groups(exclude)
     if not gt_groups:
         raise InputError(gt_path, "no GT objects are left after removing structural classes")

@@ -198,7 +198,14 @@ def _read_fixed_lists(body: bytes, pos: int, count: int, props: list):
     return rows, dt.itemsize * count
 
 
-def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:
+def _load_replica(folder: Path, voxel: float, seed: int, chunk: int = 2_000_000, exclude=None) -> GroundTruth:
+    """The semantic mesh as the voxels its surface passes through: one point (the voxel's centre,
+    on the evaluation's grid) per voxel and object. Each triangle is sampled on a regular lattice
+    of its own shape whose cells are at most a third of a voxel across (`_lattice`), so every
+    voxel the surface crosses by more than a sliver holds a sample (random samples at 4 per voxel
+    face, before, missed one surface voxel in eight: the exact surface scored IoU 0.88 against
+    the GT). No randomness: `seed` is kept for the callers. `exclude`: structural classes whose
+    triangles are not sampled at all (the walls and floor are most of a room's area)."""
     hab = folder / "habitat" if (folder / "habitat").is_dir() else folder
     mesh_path, info_path = hab / "mesh_semantic.ply", hab / "info_semantic.json"
     for p in (mesh_path, info_path):
@@ -212,20 +219,70 @@ def _load_replica(folder: Path, density: float, seed: int) -> GroundTruth:
     for f, oid in zip(faces, ids):
         for k in range(1, len(f) - 1):  # fan triangulation of polygons (Replica uses quads)
             tri_a.append(f[0]); tri_b.append(f[k]); tri_c.append(f[k + 1]); tri_id.append(oid)
-    a, b, c = verts[np.array(tri_a)], verts[np.array(tri_b)], verts[np.array(tri_c)]
+    if not tri_a:
+        raise InputError(mesh_path, "semantic mesh has no faces to sample")
+    tri_id = np.asarray(tri_id, dtype=np.int64)
+    keep = np.ones(len(tri_id), bool)
+    if exclude is not None:
+        from ..vocab import is_structural
+
+        dropped = [i for i in np.unique(tri_id) if is_structural(names.get(int(i), ""), exclude)]
+        keep = ~np.isin(tri_id, dropped)
+        if not keep.any():
+            raise InputError(mesh_path, "no GT objects are left after removing structural classes")
+    sel = np.flatnonzero(keep)
+    a, b, c = verts[np.array(tri_a)[sel]], verts[np.array(tri_b)[sel]], verts[np.array(tri_c)[sel]]
+    tri_id = tri_id[sel]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    rng = np.random.default_rng(seed)
-    n = np.floor(area * density + rng.uniform(size=len(area))).astype(int)
-    face_of = np.repeat(np.arange(len(area)), n)
-    u, v = rng.uniform(size=(2, len(face_of)))
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    pts = a[face_of] + u[:, None] * (b - a)[face_of] + v[:, None] * (c - a)[face_of]
-    inst = np.asarray(tri_id)[face_of]
-    labels = np.array([names.get(int(i), "") for i in inst])
-    if len(pts) == 0:
+    if not area.sum() > 0:
         raise InputError(mesh_path, "semantic mesh has no area to sample")
+    cells = np.unique(np.concatenate(list(_lattice(a, b, c, tri_id, voxel, chunk))), axis=0)
+    pts = (cells[:, :3] + 0.5) * voxel
+    inst = cells[:, 3]
+    labels = np.array([names.get(int(i), "") for i in inst])
     return GroundTruth(pts, inst, labels, folder)
+
+
+#: lattice cells per voxel along a triangle's longest edge (`_lattice`)
+LATTICE_PER_VOXEL = 4.0
+
+
+def _lattice(a, b, c, tri_id, voxel: float, chunk: int):
+    """Per group of triangles: the (i, j, k, object id) voxels of their lattice points, one row
+    per voxel and object. A triangle's edges are cut into m equal parts (m: its longest edge over
+    a third of a voxel) and its points are a + (i b' + j c') / m for i + j <= m."""
+    h = voxel / LATTICE_PER_VOXEL
+    edge = np.max([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - a, axis=1), np.linalg.norm(c - b, axis=1)],
+                  axis=0)
+    m = np.maximum(1, np.ceil(edge / h)).astype(np.int64)
+    for mv in np.unique(m):
+        rows = mv + 1 - np.arange(mv + 1)                       # lattice row i holds j = 0 .. mv - i
+        i = np.repeat(np.arange(mv + 1), rows)
+        j = np.arange(len(i)) - np.repeat(np.cumsum(rows) - rows, rows)
+        i, j = i / mv, j / mv
+        tris = np.flatnonzero(m == mv)
+        per = max(1, chunk // len(i))
+        for s in range(0, len(tris), per):
+            t = tris[s:s + per]
+            pts = (a[t][:, None, :] + i[None, :, None] * (b - a)[t][:, None, :]
+                   + j[None, :, None] * (c - a)[t][:, None, :]).reshape(-1, 3)
+            yield _unique_cells(np.floor(pts / voxel).astype(np.int64), np.repeat(tri_id[t], len(i)))
+
+
+def _unique_cells(ijk: np.ndarray, obj: np.ndarray) -> np.ndarray:
+    """The distinct (i, j, k, object) rows, through one int64 key when the indices fit in 16 bits
+    each (a 1-D unique is many times faster than a row-wise one), else row-wise."""
+    lo = ijk.min(axis=0) if len(ijk) else np.zeros(3, np.int64)
+    span = (ijk.max(axis=0) - lo) if len(ijk) else np.zeros(3, np.int64)
+    if len(ijk) and span.max() < 2 ** 15 and obj.min() >= 0 and obj.max() < 2 ** 15:
+        shifted = ijk - lo
+        key = (shifted[:, 0] << 45) | (shifted[:, 1] << 30) | (shifted[:, 2] << 15) | obj
+        key = np.unique(key)
+        mask = 2 ** 15 - 1
+        out = np.column_stack([(key >> 45) & mask, (key >> 30) & mask, (key >> 15) & mask, key & mask])
+        out[:, :3] += lo
+        return out
+    return np.unique(np.column_stack([ijk, obj]), axis=0)
 
 
 def semantic_names(info_path: Path) -> dict[int, str]:
@@ -260,12 +317,16 @@ def semantic_names(info_path: Path) -> dict[int, str]:
     return names
 
 
-def load_gt(path: str | Path, voxel_size: float = 0.02, seed: int = 0) -> GroundTruth:
+def load_gt(path: str | Path, voxel_size: float = 0.02, seed: int = 0, exclude=None) -> GroundTruth:
+    """A .npz (points, instance, labels) or a Replica scene folder (its semantic mesh, as the
+    voxels of `voxel_size` its surface passes through). `exclude`: structural classes a Replica
+    mesh need not sample (the objects are the same; `GroundTruth.groups(exclude)` drops them
+    from either kind)."""
     path = Path(path)
     if not path.exists():
         raise InputError(path, "ground truth does not exist")
     if path.is_dir():
-        return _load_replica(path, density=4.0 / voxel_size ** 2, seed=seed)
+        return _load_replica(path, voxel=float(voxel_size), seed=seed, exclude=exclude)
     if path.suffix == ".npz":
         return _load_npz(path)
     raise InputError(path, "unknown GT type: give a .npz (points, instance, labels) or a Replica scene folder")
