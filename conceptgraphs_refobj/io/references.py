@@ -147,6 +147,7 @@ def _read_geometry(path: Path, sampling: Sampling, seed: int, scale: float = 1.0
         pts = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), dtype=np.float64)
         if len(pts) == 0:
             raise InputError(path, "model file holds no faces and no points")
+        log.warning("%s: a mesh file without faces: its %d vertices are used as the model's points", path, len(pts))
         return pts, None
     if not np.isfinite(np.asarray(geom.vertices, dtype=np.float64)).all():
         raise InputError(path, "mesh has NaN/inf vertex coordinates")
