@@ -29,19 +29,22 @@ def _path(cfg: DictConfig, key: str) -> Path:
     return cli_path(cfg, key, USAGE)
 
 
-def _one_file_per_run(outputs: dict) -> None:
-    """In a sweep (`-m`), every run writing one fixed file would leave only the last run's:
-    each output must lie in the run's own folder (`${hydra:runtime.output_dir}`)."""
+def _one_file_per_run(cfg: DictConfig, outputs: dict) -> None:
+    """In a sweep (`-m`), every run writing one fixed file would leave only the last run's: an
+    output must name a file of its own per run, through an interpolation (`${hydra:job.num}`,
+    `${registrar.voxel_size}`) or in the run's folder (`${hydra:runtime.output_dir}`)."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
+    from omegaconf import OmegaConf
 
     from .errors import ConfigError
 
     if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
         return
     run_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
+    raw = OmegaConf.to_container(cfg, resolve=False)
     for key, path in outputs.items():
-        if run_dir not in path.resolve().parents:
+        if "${" not in str(raw.get(key, "")) and run_dir not in path.resolve().parents:
             raise ConfigError(f"{key}={path}: in a sweep every run would write this one file; put it in each run's "
                               f"folder: '{key}=${{hydra:runtime.output_dir}}/{path.name}'")
 
@@ -97,7 +100,7 @@ def run(cfg: DictConfig) -> dict:
         if path.resolve() in seen:
             raise InputError(path, f"{seen[path.resolve()]} and {key} name the same file; give each its own")
         seen[path.resolve()] = key
-    _one_file_per_run(outputs)
+    _one_file_per_run(cfg, outputs)
     for key, path in outputs.items():
         _check_writable(path, key)                     # before the stage runs, not after
     refusals = summary_refusals(cfg)

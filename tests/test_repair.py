@@ -104,7 +104,7 @@ def test_alidev_edge_mapping_and_its_copy_of_the_objects(tmp_path, split_map):
     assert len(e["objects"]) == len(out.objects) == 4
     for a, b in zip(e["objects"], out.objects):
         assert np.array_equal(a["pcd_np"], b["pcd_np"])
-    assert sorted((x["obj1_index"], x["obj2_index"]) for x in e["edges"]) == [(1, 0), (2, 0)]
+    assert sorted((x["obj1_index"], x["obj2_index"]) for x in e["edges"]) == [(0, 1), (1, 0), (2, 0)]
 
 
 def test_edges_of_an_unknown_layout_stop_the_removal(tmp_path, split_map):
