@@ -134,7 +134,7 @@ def check_overrides(config_name: str, words: list[str], config_dir: str | None =
     of the folder `config_dir`) with the command line `words`."""
     from hydra._internal.utils import get_args_parser
     from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import MissingConfigException, OverrideParseException
+    from hydra.errors import OverrideParseException
 
     args, _ = get_args_parser().parse_known_args(words)
     if any(getattr(args, k, None) for k in ("help", "hydra_help", "shell_completion", "info", "experimental_rerun",

@@ -5,7 +5,6 @@ grid use (`io.mapfile.save_map`, through `io.atomic.atomic_write`)."""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys

@@ -171,7 +171,6 @@ def test_a_changed_library_refines_again_and_a_changed_scene_maps_again(grid, tm
     """The grid's caches are keyed by content: an edited reference library re-runs the refine
     stage only, an edited scene (a user's folder: names, sizes, mtimes) re-runs the mapping.
     The jobs run in-process (`run_job` on the composed config): the process is not what is tested."""
-    import os
     import shutil
 
     from conceptgraphs_refobj.experiment import run_job

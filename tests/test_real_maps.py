@@ -503,6 +503,30 @@ def test_a_look_alike_does_not_keep_a_chair_its_own_reference_explains_better(em
     assert not withdrawn.accepted and "explained clearly better by 'own'" in withdrawn.reason, withdrawn.reason
 
 
+def _planned_assignment(stage, objs, refs, T, plan):
+    """The assignment alone (`stage.assign.assign`) over planned registrations: `plan` maps
+    (reference index, object index) -> (quality, offset of the pose T); the Run after it."""
+    from conceptgraphs_refobj.registration.base import RegistrationResult, Score
+    from conceptgraphs_refobj.stage.assign import assign
+    from conceptgraphs_refobj.stage.report import Decision, Pair, RefineReport
+    from conceptgraphs_refobj.stage.state import Run
+    from conceptgraphs_refobj.strategy import Attempt, Outcome
+
+    run = Run(stage, objs, refs, 0.01, None, None, RefineReport("text"))
+    for (ri, oi), (q, at) in plan.items():
+        Tp = T.copy()
+        Tp[:3, 3] += at
+        score = Score(q, 0.005, 0.6, 0.01, q, 0.004)
+        chosen = Attempt("fpfh", 0.03, 0, 0, RegistrationResult(Tp, q, 0.005, True, 0.0), score, True)
+        run.jobs[(ri, oi)] = Pair(refs[ri], objs[oi], set())
+        run.outcomes[(ri, oi)] = Outcome([chosen], chosen)
+        run.decisions[(ri, oi)] = Decision(oi, objs[oi].object_id, refs[ri], 0.9, False, quality=q, coverage=0.6,
+                                           T_map_ref=Tp)
+    run.ranked = sorted(plan)
+    assign(run)
+    return run
+
+
 def test_a_look_alike_does_not_keep_a_copy_the_placed_reference_explains_better(embedder):
     """Two identical chairs: the one-to-one round gives the chair's reference the first and a
     look-alike the second (together they explain the most points). The chair's reference
@@ -510,11 +534,6 @@ def test_a_look_alike_does_not_keep_a_copy_the_placed_reference_explains_better(
     the look-alike's placement is withdrawn (rule 12). A copy that is a piece next to the
     placement does not: the look-alike stays."""
     from conceptgraphs_refobj.config import build_stage
-    from conceptgraphs_refobj.registration.base import RegistrationResult, Score
-    from conceptgraphs_refobj.stage.assign import assign
-    from conceptgraphs_refobj.stage.report import Decision, Pair, RefineReport
-    from conceptgraphs_refobj.stage.state import Run
-    from conceptgraphs_refobj.strategy import Attempt, Outcome
     from support import split_chair
 
     stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
@@ -526,20 +545,8 @@ def test_a_look_alike_does_not_keep_a_copy_the_placed_reference_explains_better(
     def run_with(shift):
         objs = [SceneObject(0, "a", "chair", [], t.observed, None, None),
                 SceneObject(1, "b", "chair", [], t.observed + shift, None, None)]
-        plan = {(0, 0): 0.92, (0, 1): 0.90, (1, 1): 0.65}      # (reference, object) -> quality
-        run = Run(stage, objs, refs, 0.01, None, None, RefineReport("text"))
-        for (ri, oi), q in plan.items():
-            T = t.T_map_ref.copy()
-            T[:3, 3] += shift * oi
-            score = Score(q, 0.005, 0.6, 0.01, q, 0.004)
-            chosen = Attempt("fpfh", 0.03, 0, 0, RegistrationResult(T, q, 0.005, True, 0.0), score, True)
-            run.jobs[(ri, oi)] = Pair(refs[ri], objs[oi], set())
-            run.outcomes[(ri, oi)] = Outcome([chosen], chosen)
-            run.decisions[(ri, oi)] = Decision(oi, objs[oi].object_id, refs[ri], 0.9, False, quality=q,
-                                               coverage=0.6, T_map_ref=T)
-        run.ranked = sorted(plan)
-        assign(run)
-        return run
+        plan = {(0, 0): (0.92, 0 * shift), (0, 1): (0.90, shift), (1, 1): (0.65, shift)}
+        return _planned_assignment(stage, objs, refs, t.T_map_ref, plan)
 
     run = run_with(np.array([3.0, 0.0, 0.0]))
     assert sorted((d.ref.id, d.object_index, d.copy) for d in run.accepted) == [("own", 0, False), ("own", 1, True)]
@@ -557,11 +564,6 @@ def test_a_withdrawn_placement_stands_when_the_better_explanation_cannot_be_plac
     reference can be placed there: where its copy would duplicate another placement, the
     look-alike's placement stands (the object is not left with neither)."""
     from conceptgraphs_refobj.config import build_stage
-    from conceptgraphs_refobj.registration.base import RegistrationResult, Score
-    from conceptgraphs_refobj.stage.assign import assign
-    from conceptgraphs_refobj.stage.report import Decision, Pair, RefineReport
-    from conceptgraphs_refobj.stage.state import Run
-    from conceptgraphs_refobj.strategy import Attempt, Outcome
     from support import split_chair
 
     stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
@@ -581,19 +583,7 @@ def test_a_withdrawn_placement_stands_when_the_better_explanation_cannot_be_plac
         # (a pose given, not registered) lies at `twin_at`
         plan = {(0, 0): (0.92, 0.0), (0, 1): (0.90, shift), (1, 1): (0.65, shift + np.array([0.0, 1.0, 0.0])),
                 (2, 2): (0.70, twin_at)}
-        run = Run(stage, objs, refs, 0.01, None, None, RefineReport("text"))
-        for (ri, oi), (q, at) in plan.items():
-            T = t.T_map_ref.copy()
-            T[:3, 3] += at
-            score = Score(q, 0.005, 0.6, 0.01, q, 0.004)
-            chosen = Attempt("fpfh", 0.03, 0, 0, RegistrationResult(T, q, 0.005, True, 0.0), score, True)
-            run.jobs[(ri, oi)] = Pair(refs[ri], objs[oi], set())
-            run.outcomes[(ri, oi)] = Outcome([chosen], chosen)
-            run.decisions[(ri, oi)] = Decision(oi, objs[oi].object_id, refs[ri], 0.9, False, quality=q,
-                                               coverage=0.6, T_map_ref=T)
-        run.ranked = sorted(plan)
-        assign(run)
-        return run
+        return _planned_assignment(stage, objs, refs, t.T_map_ref, plan)
 
     free = run_with(np.array([0.0, 9.0, 0.0]))       # the twin where its object is: the copy goes in
     assert sorted((d.ref.id, d.object_index) for d in free.accepted) == [("own", 0), ("own", 1), ("twin", 2)]

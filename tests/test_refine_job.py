@@ -218,7 +218,6 @@ def test_obj_json_uses_upstream_layout_for_oriented_boxes():
 
 def test_obj_json_on_a_map_with_oriented_boxes(example_copy, table_refs):
     """Upstream saves oriented boxes; refine ... obj_json= used to crash on them (exit 1)."""
-    from conceptgraphs_refobj.geometry import random_rotation
     from conceptgraphs_refobj.io.mapfile import save_map
 
     mf = load_map(example_copy / "map.pkl.gz")
