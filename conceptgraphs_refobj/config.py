@@ -128,7 +128,7 @@ def _build_family(reg_cfg: DictConfig, cache_dir) -> list:
     reg_cfg = reg_cfg.copy()
     with open_dict(reg_cfg):
         own = reg_cfg.pop("cache_dir", None)
-        if reg_cfg.get("weights"):
+        if isinstance(reg_cfg.get("weights"), str) and reg_cfg.weights.strip():
             reg_cfg.weights = str(resolve_path(reg_cfg.weights))
     store = build_store(own or cache_dir)
     extra = {"store": store} if store is not None else {}

@@ -264,6 +264,21 @@ def test_registrar_predator_composes_through_hydra():
     assert regs[0].weights == SHIPPED_WEIGHTS
 
 
+def test_an_empty_weights_path_is_refused_and_our_files_keep_our_recipe():
+    """`registrar.weights=` (an unset shell variable) silently loaded the shipped model; it is
+    a configuration error now. A file in our format keeps our recipe when a preset is given
+    (the preset names an official checkpoint's architecture; ours carries its own)."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.errors import ConfigError
+    from support import compose_app
+
+    with pytest.raises(ConfigError, match="registrar.weights is empty"):
+        build_stage(compose_app(["registrar=predator", "registrar.weights=", "progress=false"]))
+    ours = PredatorRegistrar(preset="indoor")                       # the shipped file, our format
+    assert ours.weights == SHIPPED_WEIGHTS and ours.recipe == "ours"
+    assert PredatorRegistrar(preset="indoor", recipe="official").recipe == "official"   # asked for
+
+
 def test_refine_job_runs_with_predator(example_copy, table_refs, tmp_path, capsys):
     """The refine job with `registrar=predator` (in-process: the app's composition and run, not
     the process boundary, are what is tested here)."""

@@ -12,10 +12,13 @@ Our format: ``{"format": FORMAT, "config": PredatorConfig.to_dict(), "state_dict
 
 from __future__ import annotations
 
+import logging
 import re
 from pathlib import Path
 
 from ...errors import InputError
+
+log = logging.getLogger(__name__)
 
 FORMAT = "conceptgraphs_refobj.predator/1"
 
@@ -117,6 +120,13 @@ def read(path: str | Path) -> dict:
     return data
 
 
+def _arch(cfg) -> str:
+    """A network's shape in a few words, for messages."""
+    d = cfg.to_dict()
+    keys = [k for k in ("num_layers", "first_feats_dim", "final_feats_dim") if k in d]
+    return ", ".join(f"{k} {d[k]}" for k in keys) or "its own settings"
+
+
 def load_model(path: str | Path, preset: str | None = None, device: str = "cpu"):
     """(model in eval mode, config) from our format, or an official checkpoint with `preset`."""
     from .model import Predator, PredatorConfig
@@ -125,6 +135,9 @@ def load_model(path: str | Path, preset: str | None = None, device: str = "cpu")
     data = read(path)
     if data.get("format") == FORMAT:
         cfg = PredatorConfig.from_dict(data["config"])
+        if preset is not None and cfg != make_preset(preset):
+            log.warning("%s: preset '%s' is not used: the file carries its own network (%s, not %s)", path, preset,
+                        _arch(cfg), _arch(make_preset(preset)))
         model = Predator(cfg)
         check_ours(data["state_dict"], model.state_dict(), path)
         model.load_state_dict(data["state_dict"])

@@ -45,6 +45,20 @@ OFFICIAL_RECIPE = {"n_points": 1000, "max_points": 30000, "mutual": False, "subs
                    "ransac_confidence": 0.999, "edge_length_threshold": 0.9}
 
 
+def _our_format(weights) -> bool:
+    """Whether `weights` (None: the shipped model) is a file in our own format (one that carries
+    its network's settings), read only to tell."""
+    from .checkpoint import FORMAT, read
+
+    path = SHIPPED_WEIGHTS if weights is None else Path(weights).expanduser()
+    if not path.is_file():
+        return False
+    try:
+        return read(path).get("format") == FORMAT
+    except Exception:  # noqa: BLE001 - an unreadable file is reported when the model is loaded
+        return False
+
+
 class PredatorRegistrar(CorrespondenceRegistrar):
     """PREDATOR at one voxel size.
 
@@ -79,8 +93,8 @@ class PredatorRegistrar(CorrespondenceRegistrar):
                  gravity_max_tilt: float = 5.0):
         if recipe not in RECIPES:
             raise ValueError(f"recipe must be one of {', '.join(RECIPES)}, got '{recipe}'")
-        if recipe == "auto":
-            recipe = "official" if preset is not None and network is None else "ours"
+        if recipe == "auto":         # an official checkpoint's recipe; our own files keep ours, preset or not
+            recipe = "official" if preset is not None and network is None and not _our_format(weights) else "ours"
         self.recipe = recipe
         given = {"n_points": n_points, "max_points": max_points, "mutual": mutual, "subsample": subsample,
                  "neighbor_limits": neighbor_limits, "ransac_distance_factor": ransac_distance_factor,
@@ -95,7 +109,10 @@ class PredatorRegistrar(CorrespondenceRegistrar):
         self._init_shared(voxel_size, v["ransac_distance_factor"], v["ransac_max_iteration"], v["ransac_confidence"],
                           v["edge_length_threshold"], icp_fine_voxel, icp_max_iteration, min_points, store,
                           gravity, gravity_max_tilt)
-        self.weights = Path(weights).expanduser() if weights else SHIPPED_WEIGHTS
+        if weights is not None and not str(weights).strip():
+            raise ValueError("registrar.weights is empty (leave it out, or null, for the shipped model; an unset "
+                             "shell variable gives an empty value)")
+        self.weights = Path(weights).expanduser() if weights is not None else SHIPPED_WEIGHTS
         if network is None and not self.weights.is_file():
             from .checkpoint import CheckpointError
 
