@@ -96,3 +96,27 @@ def test_resume_continues_from_saved_iteration(tmp_path, capsys):
 
     its = [json.loads(line)["iteration"] for line in (resumed / "log.jsonl").read_text().splitlines()]
     assert its == [1, 2, 3, 4]
+
+
+def test_a_finished_run_is_not_rewound_and_another_runs_last_checkpoint_is_refused(tmp_path, capsys):
+    """Re-running a finished run with fewer iterations once wrote `last.pt` at the smaller count
+    with the later weights (a later resume replayed iterations on them); resuming a folder whose
+    `last.pt` another run wrote (another seed) once took its weights silently. Intervals of 0
+    divided by zero after the first step."""
+    from conceptgraphs_refobj.cli import UsageError
+
+    run = tmp_path / "run"
+    T.train(_train_cfg(run, 2))
+    before = (run / "last.pt").read_bytes()
+    capsys.readouterr()
+    assert T.train(_train_cfg(run, 1))["iterations"] == 2
+    assert "nothing to do" in capsys.readouterr().out and (run / "last.pt").read_bytes() == before
+    other = _train_cfg(run, 4)
+    other.seed = 7
+    with pytest.raises(UsageError, match="last.pt is a run with seed=0, not 7"):
+        T.train(other)
+    for key in ("val_every", "save_every"):
+        bad = _train_cfg(tmp_path / key, 2)
+        setattr(bad, key, 0)
+        with pytest.raises(UsageError, match=f"{key} must be at least 1"):
+            T.train(bad)

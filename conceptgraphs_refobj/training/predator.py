@@ -261,6 +261,29 @@ def train(cfg: TrainConfig) -> dict:
         return _train(cfg)
 
 
+#: what a resumed run must share with the run that wrote its last.pt
+RESUME_KEYS = ("preset", "init", "seed", "lr", "rotation", "real_pairs", "p_real", "p_generic")
+
+
+def _resumable(last: Path, model, cfg: TrainConfig, checkpoint) -> dict:
+    """`DIR/last.pt` read as data only (no pickled code), checked to be a training checkpoint of
+    this network and of the same run settings; a CheckpointError / UsageError naming the file."""
+    from ..cli import UsageError
+
+    data = checkpoint.read(last)
+    if data.get("format") != checkpoint.FORMAT or not all(k in data for k in ("optimizer", "scheduler", "iteration")):
+        raise checkpoint.CheckpointError(last, "not a resumable training checkpoint of this trainer")
+    checkpoint.check_ours(data["state_dict"], model.state_dict(), last)
+    before = (data.get("meta") or {}).get("train") or {}
+    now = asdict(cfg)
+    differ = [k for k in RESUME_KEYS if k in before and before[k] != now.get(k)]
+    if differ:
+        k = differ[0]
+        raise UsageError(f"{last} is a run with {k}={before[k]!r}, not {now.get(k)!r}: resume it with the same "
+                         f"settings, or give another out=")
+    return data
+
+
 def _train(cfg: TrainConfig) -> dict:
     import torch
     from tqdm import tqdm
@@ -274,6 +297,9 @@ def _train(cfg: TrainConfig) -> dict:
 
     if not cfg.out:
         raise UsageError("missing out=DIR (where the checkpoints and the log go)")
+    for key in ("val_every", "save_every", "log_every", "iterations"):
+        if int(getattr(cfg, key)) < 1:
+            raise UsageError(f"{key} must be at least 1, got {getattr(cfg, key)}")
     torch.set_num_threads(max(int(cfg.threads), 1))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -299,11 +325,14 @@ def _train(cfg: TrainConfig) -> dict:
     start, best, elapsed = 0, -1.0, 0.0
     last = out / "last.pt"
     if last.is_file():
-        data = torch.load(last, map_location="cpu", weights_only=False)
+        data = _resumable(last, model, cfg, checkpoint)
         model.load_state_dict(data["state_dict"])
         opt.load_state_dict(data["optimizer"])
         sched.load_state_dict(data["scheduler"])
         start, best, elapsed = int(data["iteration"]), float(data["best"]), float(data["elapsed_s"])
+        if start >= int(cfg.iterations):
+            print(f"{last} is at iteration {start} already (iterations={cfg.iterations}): nothing to do")
+            return {"iterations": start, "best_val_recall": best, "elapsed_s": elapsed}
         print(f"resuming {last} at iteration {start}")
     trials = (real_validation_trials(cfg.val_real, cfg.val_pairs, cfg.seed) if cfg.val_real
               else validation_trials(cfg.val_pairs, cfg.seed))
