@@ -10,6 +10,7 @@ import open3d as o3d
 import pytest
 import yaml
 
+from conceptgraphs_refobj.errors import InputError
 from conceptgraphs_refobj.evaluate import evaluate_map
 from conceptgraphs_refobj.io.gt import load_gt
 from conceptgraphs_refobj.io.references import load_library
@@ -153,3 +154,22 @@ def test_simulated_detector_error_modes(tiny_scene):
     right = clean.detections(5)
     names_wrong = [d.class_name for d in wrong.detections(5)]
     assert len(names_wrong) == len(right) and names_wrong != [d.class_name for d in right]
+
+
+def test_a_frame_of_another_size_than_the_camera_is_named(tiny_scene, tmp_path):
+    """A depth or colour image whose size is not the camera's was cropped silently (larger) or
+    overran the image (smaller: a raw IndexError naming no file)."""
+    import shutil
+
+    import cv2
+
+    _, out = tiny_scene
+    copy = tmp_path / "seq"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("habitat", "refs"))
+    seq = load_replica_sequence(copy)
+    depth = cv2.imread(str(seq.depth_paths[0]), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(seq.depth_paths[0]), cv2.resize(depth, (depth.shape[1] // 2, depth.shape[0] // 2),
+                                                    interpolation=cv2.INTER_NEAREST))
+    with pytest.raises(InputError, match=r"depth image is \d+x\d+, the camera .* says 420x"):
+        seq.depth(0)
+    assert seq.color(0).shape[:2] == (seq.camera.height, seq.camera.width)    # the others are fine

@@ -37,7 +37,15 @@ class ReplicaSequence:
         d = cv2.imread(str(self.depth_paths[i]), cv2.IMREAD_UNCHANGED)
         if d is None:
             raise InputError(self.depth_paths[i], "unreadable depth image")
+        self._check_size(self.depth_paths[i], d, "depth")
         return d.astype(np.float32) / float(self.camera.depth_scale)
+
+    def _check_size(self, path: Path, image: np.ndarray, what: str) -> None:
+        """An image of another size than the camera's would be cropped or overrun silently."""
+        h, w = image.shape[:2]
+        if (h, w) != (self.camera.height, self.camera.width):
+            raise InputError(path, f"{what} image is {w}x{h}, the camera (cam_params.json or the default) "
+                                   f"says {self.camera.width}x{self.camera.height}")
 
     def color(self, i: int) -> np.ndarray:
         import cv2
@@ -45,6 +53,7 @@ class ReplicaSequence:
         c = cv2.imread(str(self.color_paths[i]), cv2.IMREAD_COLOR)
         if c is None:
             raise InputError(self.color_paths[i], "unreadable colour image")
+        self._check_size(self.color_paths[i], c, "colour")
         return c[..., ::-1].copy()
 
     @property
