@@ -344,6 +344,27 @@ def test_training_reads_a_reference_library_and_makes_overlapping_pairs(example_
         assert np.mean(wrong < 0.0375) < 0.5
 
 
+def test_training_meshes_stand_on_their_declared_up_axis(tmp_path):
+    """A model declared `up: [0, 1, 0]` (and a .glb, +y by convention) is turned so that its up
+    is +z, the axis `rotation=yaw` pairs spin about; it was spun about its own horizontal z. The
+    ids are read as the library reads them (`010` stays `010`)."""
+    import trimesh
+
+    from conceptgraphs_refobj.training.pairs import load_reference_meshes
+
+    tall = trimesh.creation.box(extents=(0.2, 1.5, 0.3))              # long along y, its up
+    tall.export(tmp_path / "lamp.ply")
+    tall.export(tmp_path / "lamp.glb")
+    (tmp_path / "refs.yaml").write_text("references:\n  - {id: 010, label: lamp, file: lamp.ply, up: [0, 1, 0]}\n"
+                                        "  - {id: g, label: lamp, file: lamp.glb}\n"
+                                        "  - {id: z, label: lamp, file: lamp.ply}\n")
+    meshes = load_reference_meshes(tmp_path)
+    assert sorted(meshes) == ["010", "g", "z"]
+    for key in ("010", "g"):
+        assert np.argmax(meshes[key].extents) == 2, (key, meshes[key].extents)
+    assert np.argmax(meshes["z"].extents) == 1                        # no up declared: as it is
+
+
 def test_combined_is_never_worse_than_fpfh_alone_at_high_overlap():
     """FPFH and PREDATOR attempts under the default rules vs FPFH alone, held-out high-overlap
     views, one attempt per registrar and voxel. The combined run makes every attempt (no early

@@ -79,6 +79,21 @@ class _NoAliasLoader(yaml.SafeLoader):
 _TEXT_KEYS = ("id", "label", "file", "description")
 
 
+def declared_up(entry: dict, file: Path) -> np.ndarray | None:
+    """A manifest entry's up axis: its `up`, else +y for glTF files (their convention), else
+    None; ValueError for a malformed `up`."""
+    if entry.get("up") is not None:
+        return parse_up(entry["up"])
+    if file.suffix.lower() in (".glb", ".gltf"):
+        return np.array([0.0, 1.0, 0.0])
+    return None
+
+
+def read_manifest(manifest: Path):
+    """A `refs.yaml` read as the library reads it (no aliases; ids, labels and files as text)."""
+    return yaml.load(manifest.read_text(encoding="utf-8"), Loader=_NoAliasLoader)   # noqa: S506 - SafeLoader
+
+
 @dataclass(frozen=True)
 class Sampling:
     """How meshes become points: a fixed count, or `density` points per m² within [min, max]."""
@@ -232,14 +247,10 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
         supported = entry.get("supported", True)
         if not isinstance(supported, bool):
             raise InputError(manifest, f"{where}: 'supported' must be true or false, got {supported!r}")
-        up = None
-        if entry.get("up") is not None:
-            try:
-                up = parse_up(entry["up"])
-            except ValueError as exc:
-                raise InputError(manifest, f"{where}: {exc}") from None
-        elif file.suffix.lower() in (".glb", ".gltf"):
-            up = np.array([0.0, 1.0, 0.0])
+        try:
+            up = declared_up(entry, file)
+        except ValueError as exc:
+            raise InputError(manifest, f"{where}: {exc}") from None
         pts, cols = _read_geometry(file, sampling, seed, float(scale))
         if not np.isfinite(pts).all():
             raise InputError(file, "model holds NaN/inf coordinates")

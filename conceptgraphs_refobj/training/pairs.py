@@ -56,27 +56,40 @@ def scene_references(scene: str = "room0_like", seed: int = 0, classes=("chair",
 
 
 def load_reference_meshes(refs_dir) -> dict:
-    """{id: mesh in metres, centred} from a reference library folder (`refs.yaml`).
+    """{id: mesh in metres, centred, its declared up axis turned onto +z} from a reference
+    library folder (`refs.yaml`, read as the library reads it: the same ids, the same `up`, +y
+    for glTF files), so that yaw-only pairs (`rotation=yaw`) spin each model about its own up.
 
     Training renders views from surfaces, so every entry must be a mesh; a point-cloud
     entry is an error naming the file."""
     from pathlib import Path
 
-    import yaml
-
     from ..errors import InputError
+    from ..geometry import rotation_between
+    from ..io.references import declared_up, read_manifest
 
     refs_dir = Path(refs_dir)
     manifest = refs_dir / "refs.yaml"
     if not manifest.is_file():
         raise InputError(manifest, "reference library manifest not found")
     out = {}
-    for entry in (yaml.safe_load(manifest.read_text()) or {}).get("references", []):
+    for k, entry in enumerate((read_manifest(manifest) or {}).get("references", [])):
         path = refs_dir / entry["file"]
-        mesh = trimesh.load(path, force="mesh")
+        try:
+            mesh = trimesh.load(path, force="mesh")
+        except Exception as exc:  # noqa: BLE001 - trimesh raises many types on bad or missing files
+            raise InputError(path, f"cannot read model file ({type(exc).__name__}: {exc})") from None
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise InputError(path, "PREDATOR training needs a mesh (faces), not a point cloud")
         mesh.apply_scale(float(entry.get("scale", 1.0)))
+        try:
+            up = declared_up(entry, path)
+        except ValueError as exc:
+            raise InputError(manifest, f"references[{k}]: {exc}") from None
+        if up is not None:
+            T = np.eye(4)
+            T[:3, :3] = rotation_between(up, np.array([0.0, 0.0, 1.0]))
+            mesh.apply_transform(T)
         mesh.apply_translation(-mesh.bounding_box.centroid)
         out[str(entry["id"])] = mesh
     return out
