@@ -48,6 +48,13 @@ def render_before_after(before: list[dict], after: list[dict], refined: dict[int
 
     after_refined = refined if after_refined is None else after_refined
     fig = plt.figure(figsize=(13, 11))
+    try:
+        return _draw_before_after(fig, before, after, refined, after_refined, path, max_points)
+    finally:
+        plt.close(fig)              # also when drawing or writing fails (a host process lives on)
+
+
+def _draw_before_after(fig, before, after, refined, after_refined, path, max_points) -> Path:
     from .io.mapfile import object_fault
 
     allp = np.concatenate([np.asarray(o["pcd_np"], float).reshape(-1, 3) for o in before + after
@@ -82,5 +89,4 @@ def render_before_after(before: list[dict], after: list[dict], refined: dict[int
     path = Path(path)
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png", dpi=90)
-    plt.close(fig)
     return path

@@ -396,3 +396,15 @@ def test_combined_is_never_worse_than_fpfh_alone_at_high_overlap():
     assert all(n >= 2 for n in predator_attempts), predator_attempts
     assert sum(ok["fpfh"]) >= 3, ok
     assert all(c or not f for c, f in zip(ok["combined"], ok["fpfh"])), ok
+
+
+def test_the_features_command_does_not_write_over_its_inputs(tmp_path):
+    """`out=src.npy` replaced the source cloud with the features archive."""
+    from conceptgraphs_refobj.registration.predator import features
+
+    src, tgt = tmp_path / "src.npy", tmp_path / "tgt.npy"
+    np.save(src, np.random.default_rng(0).uniform(0, 1, (300, 3)))
+    np.save(tgt, np.random.default_rng(1).uniform(0, 1, (300, 3)))
+    before = src.read_bytes()
+    code = features.main([f"weights={SHIPPED_WEIGHTS}", f"source={src}", f"target={tgt}", f"out={src}"])
+    assert code == 2 and src.read_bytes() == before

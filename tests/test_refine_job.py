@@ -296,3 +296,21 @@ def test_the_refined_map_shares_no_array_with_the_report(example_dir, table_refs
     before = placed[0].points.copy()
     out.data["objects"][3]["pcd_np"] += 1.0
     np.testing.assert_array_equal(placed[0].points, before)
+
+
+def test_a_failed_picture_leaves_no_figure_open(tmp_path):
+    """`render_before_after` into a folder fails, and closes its figure all the same (a host
+    process that renders after every refine would gather them)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from conceptgraphs_refobj.viz import render_before_after
+
+    objs = [{"pcd_np": np.random.default_rng(0).uniform(0, 1, (50, 3)), "pcd_color_np": np.full((50, 3), 0.5)}]
+    plt.close("all")
+    for _ in range(2):
+        with pytest.raises(OSError):
+            render_before_after(objs, objs, {0: "chair"}, tmp_path)
+    assert plt.get_fignums() == []

@@ -185,6 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     def body():
         try:
             args = parse_args(sys.argv[1:] if argv is None else argv)
+            for key in ("source", "target", "weights"):
+                if Path(args["out"]).resolve() == Path(args[key]).resolve():
+                    raise InputError(Path(args["out"]), f"out is the {key} file; refusing to replace it")
             source, target = load_cloud(args["source"]), load_cloud(args["target"])
             from .checkpoint import load_model
 
