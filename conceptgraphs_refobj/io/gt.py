@@ -201,7 +201,7 @@ def _read_fixed_lists(body: bytes, pos: int, count: int, props: list):
 def _load_replica(folder: Path, voxel: float, seed: int, chunk: int = 2_000_000, exclude=None) -> GroundTruth:
     """The semantic mesh as the voxels its surface passes through: one point (the voxel's centre,
     on the evaluation's grid) per voxel and object. Each triangle is sampled on a regular lattice
-    of its own shape whose cells are at most a third of a voxel across (`_lattice`), so every
+    of its own shape whose cells are at most a quarter of a voxel across (`_surface_cells`), so every
     voxel the surface crosses by more than a sliver holds a sample (random samples at 4 per voxel
     face, before, missed one surface voxel in eight: the exact surface scored IoU 0.88 against
     the GT). No randomness: `seed` is kept for the callers. `exclude`: structural classes whose
@@ -236,53 +236,51 @@ def _load_replica(folder: Path, voxel: float, seed: int, chunk: int = 2_000_000,
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     if not area.sum() > 0:
         raise InputError(mesh_path, "semantic mesh has no area to sample")
-    cells = np.unique(np.concatenate(list(_lattice(a, b, c, tri_id, voxel, chunk))), axis=0)
+    cells = _surface_cells(a, b, c, tri_id, voxel, chunk, mesh_path)
     pts = (cells[:, :3] + 0.5) * voxel
     inst = cells[:, 3]
     labels = np.array([names.get(int(i), "") for i in inst])
     return GroundTruth(pts, inst, labels, folder)
 
 
-#: lattice cells per voxel along a triangle's longest edge (`_lattice`)
+#: lattice cells per voxel along a triangle's longest edge (`_surface_cells`)
 LATTICE_PER_VOXEL = 4.0
 
 
-def _lattice(a, b, c, tri_id, voxel: float, chunk: int):
-    """Per group of triangles: the (i, j, k, object id) voxels of their lattice points, one row
-    per voxel and object. A triangle's edges are cut into m equal parts (m: its longest edge over
-    a third of a voxel) and its points are a + (i b' + j c') / m for i + j <= m."""
-    h = voxel / LATTICE_PER_VOXEL
-    edge = np.max([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - a, axis=1), np.linalg.norm(c - b, axis=1)],
-                  axis=0)
-    m = np.maximum(1, np.ceil(edge / h)).astype(np.int64)
+def _surface_cells(a, b, c, tri_id, voxel: float, chunk: int, source: Path) -> np.ndarray:
+    """The distinct (i, j, k, object id) voxels of every triangle's lattice points. A triangle's
+    edges are cut into m equal parts (m: its longest edge over a quarter voxel) and its points
+    are a + (i (b - a) + j (c - a)) / m for i + j <= m; everything in voxel units, each point's
+    voxel and object one int64 key (indices offset to the mesh's lowest voxel, 15 bits each,
+    the object id 15 bits), deduplicated in chunks of at most `chunk` points."""
+    lo = np.floor(np.min([a.min(axis=0), b.min(axis=0), c.min(axis=0)], axis=0) / voxel) - 1
+    hi = np.floor(np.max([a.max(axis=0), b.max(axis=0), c.max(axis=0)], axis=0) / voxel) + 1
+    if (hi - lo).max() >= 2 ** 15 or tri_id.min() < 0 or tri_id.max() >= 2 ** 15:
+        raise InputError(source, "the semantic mesh spans more than 32,768 voxels along an axis, "
+                                                    "or has object ids outside 0..32767: use a coarser voxel_size")
+    base = a / voxel - lo                                       # voxel units, offset to be non-negative
+    e1, e2 = (b - a) / voxel, (c - a) / voxel
+    edge = np.max([np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1), np.linalg.norm(e2 - e1, axis=1)], axis=0)
+    m = np.maximum(1, np.ceil(edge * LATTICE_PER_VOXEL)).astype(np.int64)
+    keys = []
     for mv in np.unique(m):
         rows = mv + 1 - np.arange(mv + 1)                       # lattice row i holds j = 0 .. mv - i
         i = np.repeat(np.arange(mv + 1), rows)
         j = np.arange(len(i)) - np.repeat(np.cumsum(rows) - rows, rows)
-        i, j = i / mv, j / mv
+        u, v = (i / mv)[None, :, None], (j / mv)[None, :, None]
         tris = np.flatnonzero(m == mv)
         per = max(1, chunk // len(i))
         for s in range(0, len(tris), per):
             t = tris[s:s + per]
-            pts = (a[t][:, None, :] + i[None, :, None] * (b - a)[t][:, None, :]
-                   + j[None, :, None] * (c - a)[t][:, None, :]).reshape(-1, 3)
-            yield _unique_cells(np.floor(pts / voxel).astype(np.int64), np.repeat(tri_id[t], len(i)))
-
-
-def _unique_cells(ijk: np.ndarray, obj: np.ndarray) -> np.ndarray:
-    """The distinct (i, j, k, object) rows, through one int64 key when the indices fit in 16 bits
-    each (a 1-D unique is many times faster than a row-wise one), else row-wise."""
-    lo = ijk.min(axis=0) if len(ijk) else np.zeros(3, np.int64)
-    span = (ijk.max(axis=0) - lo) if len(ijk) else np.zeros(3, np.int64)
-    if len(ijk) and span.max() < 2 ** 15 and obj.min() >= 0 and obj.max() < 2 ** 15:
-        shifted = ijk - lo
-        key = (shifted[:, 0] << 45) | (shifted[:, 1] << 30) | (shifted[:, 2] << 15) | obj
-        key = np.unique(key)
-        mask = 2 ** 15 - 1
-        out = np.column_stack([(key >> 45) & mask, (key >> 30) & mask, (key >> 15) & mask, key & mask])
-        out[:, :3] += lo
-        return out
-    return np.unique(np.column_stack([ijk, obj]), axis=0)
+            cell = np.floor(base[t][:, None, :] + u * e1[t][:, None, :] + v * e2[t][:, None, :]).astype(np.int64)
+            cell = cell.reshape(-1, 3)
+            key = (cell[:, 0] << 45) | (cell[:, 1] << 30) | (cell[:, 2] << 15) | np.repeat(tri_id[t], len(i))
+            keys.append(np.unique(key))
+    key = np.unique(np.concatenate(keys))
+    mask = 2 ** 15 - 1
+    out = np.column_stack([(key >> 45) & mask, (key >> 30) & mask, (key >> 15) & mask, key & mask])
+    out[:, :3] += lo.astype(np.int64)
+    return out
 
 
 def semantic_names(info_path: Path) -> dict[int, str]:
