@@ -12,6 +12,8 @@ object (`registration.cache.DiskCache`).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -51,10 +53,12 @@ def number(node, key: str, default, *, positive: bool = False, minimum: float | 
     what = "a whole number" if integer else "a number"
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ConfigError(f"{name} must be {what}{' or null' if nullable else ''}, got {value!r}")
+    if not math.isfinite(float(value)):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
     if integer and float(value) != int(value):
         raise ConfigError(f"{name} must be a whole number, got {value!r}")
     value = int(value) if integer else float(value)
-    if not np.isfinite(value) or (positive and not value > 0) or (minimum is not None and value < minimum):
+    if (positive and not value > 0) or (minimum is not None and value < minimum):
         bound = "> 0" if positive else f">= {minimum:g}" if minimum is not None else "finite"
         raise ConfigError(f"{name} must be {bound}, got {value!r}")
     return value

@@ -323,6 +323,8 @@ def test_evaluate_out_an_existing_directory_exits_2(tmp_path, alidev_map_data):
                                             ("registrar.voxel_size=abc", "registrar.voxel_size must be a number"),
                                             ("reference_points=-1", "reference_points must be"),
                                             ("reference_points=4532329834", "reference_points must be at most"),
+                                            ("reference_points=1.8446744073709552e+19", "reference_points must be at most"),
+                                            ("seed=inf", "seed must be finite"),
                                             ("reference_max_points=10000000000", "reference_max_points must be at most"),
                                             ("summary_refusals=abc", "summary_refusals must be"),
                                             ("summary_refusals=-2", "summary_refusals must be")])
