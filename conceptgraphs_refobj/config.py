@@ -29,8 +29,11 @@ def stage_node(cfg: DictConfig) -> DictConfig | None:
     to the plain string "on" (or True when YAML reads `on` as a boolean).
     """
     node = cfg.get("refine") if isinstance(cfg, DictConfig) else None
-    if node is None:
-        return None
+    return None if node is None else checked_stage_node(node)
+
+
+def checked_stage_node(node):
+    """`node` when it is a stage config (a `DictConfig`); ConfigError saying why it is not."""
     if not isinstance(node, DictConfig):
         raise ConfigError(
             f"cfg.refine is the plain value {node!r}, not the stage config: Hydra did not find the "
@@ -59,7 +62,7 @@ def number(node, key: str, default, *, positive: bool = False, minimum: float | 
         raise ConfigError(f"{name} must be a whole number, got {value!r}")
     value = int(value) if integer else float(value)
     if (positive and not value > 0) or (minimum is not None and value < minimum):
-        bound = "> 0" if positive else f">= {minimum:g}" if minimum is not None else "finite"
+        bound = "> 0" if positive else f">= {minimum:g}"
         raise ConfigError(f"{name} must be {bound}, got {value!r}")
     return value
 

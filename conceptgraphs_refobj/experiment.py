@@ -94,10 +94,9 @@ def map_stage(cfg: DictConfig, work: Path, scene: Path, scene_key: str) -> tuple
 def refine_stage(cfg: DictConfig, work: Path, map_path: Path, map_key: str, refs: Path,
                  scene: Path | None = None) -> tuple[Path, str, dict]:
     """`scene`: the rendered sequence; its frames give the free-space check (adaptive rules)."""
+    from .config import as_flag
     from .io.mapfile import load_map, save_map
     from .session import RefineSession
-
-    from .config import as_flag
 
     node = cfg.refine
     if not as_flag(node, "enabled", True):

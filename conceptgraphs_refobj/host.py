@@ -53,14 +53,10 @@ def refine_objects(objects, refine_cfg, library=None, clip_model=None, clip_toke
     `refine_cfg.refs`. With `clip_model`/`clip_tokenizer` (the host's open_clip
     objects) reference labels are embedded in the map's CLIP space.
     """
-    from .config import as_flag, build_stage
+    from .config import as_flag, build_stage, checked_stage_node
     from .session import RefineSession
 
-    if not hasattr(refine_cfg, "get"):
-        from .errors import ConfigError
-
-        raise ConfigError(f"refine is {refine_cfg!r}, not a stage config: is the plugin installed "
-                          "(pip install conceptgraphs_refobj) and +refine=on given?")
+    refine_cfg = checked_stage_node(refine_cfg)       # `+refine=on` without our config group: a string
     if not as_flag(refine_cfg, "enabled", True):
         return None
     embedder = host_embedder(refine_cfg, clip_model, clip_tokenizer)

@@ -106,8 +106,8 @@ def _flag_errors(defaults, overrides, typed: dict[str, str]) -> None:
     `absorb=off` or `overwrite=no` as the text 'off' / 'no', which Python takes for true."""
     from omegaconf import OmegaConf
 
-    for o in overrides:
-        if o.is_sweep_override() or o.is_delete() or o.is_add() or o.is_force_add():
+    for o in overrides:                           # one run's: no sweeps left
+        if o.is_delete() or o.is_add() or o.is_force_add():
             continue
         key = o.key_or_group
         default = OmegaConf.select(defaults, key, default=None, throw_on_missing=False,
@@ -169,7 +169,9 @@ def _check_run(name: str, typed: dict[str, str], config_dir: str | None) -> None
             cfg = compose(config_name=name, overrides=lines, return_hydra_config=True)
             groups = set((cfg.hydra.runtime.choices or {}).keys())
             chosen = [o.input_line for o in parsed if o.key_or_group.lstrip("+~") in groups]
-            defaults = compose(config_name=name, overrides=chosen, return_hydra_config=True)
+            # the defaults of the keys given values: the configuration of the chosen groups alone
+            defaults = compose(config_name=name, overrides=chosen, return_hydra_config=True) \
+                if len(chosen) < len(parsed) else None
     except MissingConfigException as exc:
         options = list(getattr(exc, "options", None) or [])
         missing = str(getattr(exc, "missing_cfg_file", "") or "")
@@ -195,7 +197,8 @@ def _check_run(name: str, typed: dict[str, str], config_dir: str | None) -> None
             hint = f" (did you mean '{best}'?)" if best else ""
             raise OverrideError(f"{shown}: no key '{key}' in the configuration{hint}") from None
         raise OverrideError(f"{shown}: {text}") from None
-    _flag_errors(defaults, parsed, typed)
+    if defaults is not None:
+        _flag_errors(defaults, parsed, typed)
 
 
 def run_app(prog: str, main, config_name: str, words: list[str] | None = None, config_dir: str | None = None) -> None:

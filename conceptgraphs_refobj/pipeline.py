@@ -133,18 +133,15 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
                            "seed": int(cfg.get("seed", 0))})
     seq = load_replica_sequence(root)
     refining = node is not None and as_flag(node, "enabled", True)
+    # one text model in memory, not two: the stage's own (refine.embedder.* overrides hold) when
+    # it is a sentence model, else the default one for the mapper alone
+    shares_model = refining and str(node.embedder.get("_target_", "")).endswith("SentenceEmbedder")
     embedder = None
     if cfg.get("features", "sentence") == "sentence":
+        from .config import build_embedder
         from .embed.sentence import SentenceEmbedder
 
-        # one text model in memory, not two: the stage's own (refine.embedder.* overrides hold)
-        # when it is a sentence model, else the default one for the mapper alone
-        if refining and str(node.embedder.get("_target_", "")).endswith("SentenceEmbedder"):
-            from .config import build_embedder
-
-            embedder = build_embedder(node)
-        else:
-            embedder = SentenceEmbedder()
+        embedder = build_embedder(node) if shares_model else SentenceEmbedder()
     t0 = time.perf_counter()
     mapper = Mapper(seq, mcfg, segmenter=SimulatedDetector(seq, mcfg), embedder=embedder)
     mapper.run(progress=progress)
@@ -156,9 +153,7 @@ def run_pipeline(cfg: DictConfig, progress: bool | None = None) -> PipelineRun:
 
     if refining:
         t1 = time.perf_counter()
-        shared = embedder if embedder is not None and str(node.embedder.get("_target_", "")).endswith(
-            "SentenceEmbedder") else None
-        session = RefineSession.from_config(node, _refs_dir(node, root), embedder=shared)
+        session = RefineSession.from_config(node, _refs_dir(node, root), embedder=embedder if shares_model else None)
         before = mapfile
         # the frames just mapped tell which space is empty (adaptive rules)
         mapfile, report = session.refine_map(mapfile, views=session.views(seq),

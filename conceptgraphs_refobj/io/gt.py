@@ -257,7 +257,7 @@ def _surface_cells(a, b, c, tri_id, voxel: float, chunk: int, source: Path) -> n
     hi = np.floor(np.max([a.max(axis=0), b.max(axis=0), c.max(axis=0)], axis=0) / voxel) + 1
     if (hi - lo).max() >= 2 ** 15 or tri_id.min() < 0 or tri_id.max() >= 2 ** 15:
         raise InputError(source, "the semantic mesh spans more than 32,768 voxels along an axis, "
-                                                    "or has object ids outside 0..32767: use a coarser voxel_size")
+                                 "or has object ids outside 0..32767: use a coarser voxel_size")
     base = a / voxel - lo                                       # voxel units, offset to be non-negative
     e1, e2 = (b - a) / voxel, (c - a) / voxel
     edge = np.max([np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1), np.linalg.norm(e2 - e1, axis=1)], axis=0)

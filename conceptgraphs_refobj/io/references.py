@@ -89,9 +89,28 @@ def declared_up(entry: dict, file: Path) -> np.ndarray | None:
     return None
 
 
-def read_manifest(manifest: Path):
-    """A `refs.yaml` read as the library reads it (no aliases; ids, labels and files as text)."""
-    return yaml.load(manifest.read_text(encoding="utf-8"), Loader=_NoAliasLoader)   # noqa: S506 - SafeLoader
+def read_manifest(manifest: Path) -> list:
+    """The entries of a `refs.yaml` (no aliases; ids, labels and files as text); InputError
+    naming the file when it is missing, unreadable, not UTF-8, not YAML or has no list."""
+    if not manifest.exists():
+        raise InputError(manifest, "reference manifest is missing")
+    if not manifest.is_file():
+        raise InputError(manifest, "reference manifest is not a file")
+    try:
+        text = manifest.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(manifest, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise InputError(manifest, f"cannot be read ({exc.strerror or exc})") from None
+    try:
+        doc = yaml.load(text, Loader=_NoAliasLoader)   # noqa: S506 - a SafeLoader without aliases
+    except yaml.YAMLError as exc:
+        raise InputError(manifest, f"not valid YAML ({exc})") from exc
+    if not isinstance(doc, dict) or "references" not in doc:
+        raise InputError(manifest, "expected a mapping with a 'references:' list")
+    if not isinstance(doc["references"], list):
+        raise InputError(manifest, "'references' must be a list")
+    return doc["references"]
 
 
 @dataclass(frozen=True)
@@ -199,25 +218,7 @@ def load_library(refs_dir: str | Path, n_points: int | None = None, seed: int = 
     if not root.is_dir():
         raise InputError(root, f"reference library folder does not exist (expected a folder holding {MANIFEST})")
     manifest = root / MANIFEST
-    if not manifest.exists():
-        raise InputError(manifest, "reference manifest is missing")
-    if not manifest.is_file():
-        raise InputError(manifest, "reference manifest is not a file")
-    try:
-        text = manifest.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise InputError(manifest, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:
-        raise InputError(manifest, f"cannot be read ({exc.strerror or exc})") from None
-    try:
-        doc = yaml.load(text, Loader=_NoAliasLoader)   # noqa: S506 - a SafeLoader without aliases
-    except yaml.YAMLError as exc:
-        raise InputError(manifest, f"not valid YAML ({exc})") from exc
-    if not isinstance(doc, dict) or "references" not in doc:
-        raise InputError(manifest, "expected a mapping with a 'references:' list")
-    entries = doc["references"]
-    if not isinstance(entries, list):
-        raise InputError(manifest, "'references' must be a list")
+    entries = read_manifest(manifest)
     if not entries:
         raise InputError(manifest, "the reference library is empty: 'references' lists nothing")
     refs: list[Reference] = []

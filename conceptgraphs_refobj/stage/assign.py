@@ -145,10 +145,9 @@ def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbi
         copy = better.ref.id in best
         where = (f"a copy of its placement on object {best[better.ref.id].name}" if copy
                  else "placed nowhere else")
-        kept = (d.copy, d.points, d.colors, d.split, d.rest_index, d.reason)
         at, held_objects = accepted.index(d), [m for m, h in holder.items() if h is d]
-        d.withdraw(f"object {observation_name(sorted(own))} is explained clearly better by "
-                   f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), {where}")
+        was = d.withdraw(f"object {observation_name(sorted(own))} is explained clearly better by "
+                         f"'{better.ref.id}' (quality {better.quality:.2f} vs {d.quality:.2f}), {where}")
         accepted[:] = [a for a in accepted if a is not d]
         for m in held_objects:
             del holder[m]
@@ -158,8 +157,7 @@ def _better_unplaced(run: Run, weight: dict, accepted: list, holder: dict, outbi
         if not better.accepted:
             # the better explanation cannot be placed there after all (it duplicates another
             # placement): the withdrawn one stands, and the object is not left with nothing
-            d.accepted = True
-            d.copy, d.points, d.colors, d.split, d.rest_index, d.reason = kept
+            d.reinstate(was)
             accepted.insert(at, d)
             for m in held_objects:
                 holder[m] = d
@@ -376,24 +374,24 @@ def transfer_colors(points, obj: SceneObject) -> np.ndarray:
     return obj.colors[idx]
 
 
-def _versus(a: float, b: float, places=(2, 3, 4)) -> str:
-    """'0.93 vs 0.91': two numbers with the digits that tell them apart (at most the last of
-    `places`), so a reason never reads '0.99 vs 0.99'."""
+def _apart(a: float, b: float, places=(2, 3, 4)) -> tuple[str, str]:
+    """Two numbers written with the digits that tell them apart (at most the last of `places`);
+    equal strings when they do not differ there."""
     for digits in places:
-        if f"{a:.{digits}f}" != f"{b:.{digits}f}":
+        sa, sb = f"{a:.{digits}f}", f"{b:.{digits}f}"
+        if sa != sb:
             break
-    return f"{a:.{digits}f} vs {b:.{digits}f}"
+    return sa, sb
 
 
 def _weights(held: float | None, own: float, held_quality, own_quality) -> str:
     """The assignment's measure of a holder against a pair it outbid: the weight (quality x
     height fit x the points it explains), which decides, and the quality, which alone may
     favour the pair."""
-    quality = _versus(held_quality or 0.0, own_quality or 0.0)
+    quality = " vs ".join(_apart(held_quality or 0.0, own_quality or 0.0))     # never '0.99 vs 0.99'
     if held is None:
         return f"quality {quality}"
-    weights = _versus(held, own, (0, 1, 2))
-    a, b = weights.split(" vs ")
+    a, b = _apart(held, own, (0, 1, 2))
     if a == b:
         return f"weight {a} each = quality x height fit x explained points: a tie, the earlier reference wins"
-    return f"weight {weights} = quality x height fit x explained points; quality {quality}"
+    return f"weight {a} vs {b} = quality x height fit x explained points; quality {quality}"

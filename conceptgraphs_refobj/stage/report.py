@@ -83,11 +83,19 @@ class Decision:
         """Its observation as a reason names it (`observation_name`)."""
         return observation_name(self.members or (self.object_index,))
 
-    def withdraw(self, reason: str) -> None:
-        """An accepted placement taken back: its object stays as it was."""
+    def withdraw(self, reason: str) -> tuple:
+        """An accepted placement taken back: its object stays as it was. Returns what the
+        placement was, for `reinstate`."""
+        was = (self.copy, self.points, self.colors, self.split, self.rest_index, self.reason)
         self.accepted, self.copy, self.points, self.colors, self.split, self.rest_index = \
             False, False, None, None, None, None
         self.reason = reason
+        return was
+
+    def reinstate(self, was: tuple) -> None:
+        """A withdrawn placement accepted again as it was (`withdraw`'s return)."""
+        self.accepted = True
+        self.copy, self.points, self.colors, self.split, self.rest_index, self.reason = was
 
     def record(self) -> dict:
         rec = {

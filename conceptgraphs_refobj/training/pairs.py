@@ -73,7 +73,7 @@ def load_reference_meshes(refs_dir) -> dict:
     if not manifest.is_file():
         raise InputError(manifest, "reference library manifest not found")
     out = {}
-    for k, entry in enumerate((read_manifest(manifest) or {}).get("references", [])):
+    for k, entry in enumerate(read_manifest(manifest)):
         path = refs_dir / entry["file"]
         try:
             mesh = trimesh.load(path, force="mesh")
