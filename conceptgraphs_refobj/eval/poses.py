@@ -60,7 +60,9 @@ def shape_symmetries(points: np.ndarray, tol_fraction: float = 0.01, sample: int
     ext = float(np.ptp(whole @ vt.T, axis=0).max())
     # a turned copy of a symmetric surface lies about one sample spacing from the nearest sample
     tol = max(tol_fraction * ext, 2.0 * point_spacing(full))
-    tree = cKDTree(whole)
+    # a plain tree (no compact or balanced nodes) answers the turned copies' queries, which lie
+    # off the surface, about twice as fast; the nearest point is the same
+    tree = cKDTree(whole, compact_nodes=False, balanced_tree=False)
     found = [np.eye(3)]
     for axis in vt:
         for k in (1, 2, 3):
@@ -77,10 +79,12 @@ def _settle(R: np.ndarray, centred: np.ndarray, whole: np.ndarray, tree, tol: fl
     """`R` refined by a few rotation-only ICP steps about the centroid (nearest points, then
     the best rotation by SVD): principal axes of a sampled model are a few degrees off, and a
     box's true half turn would otherwise miss its own surface."""
+    last = None
     for _ in range(steps):
         d, idx = tree.query(centred @ R.T, k=1)
-        if d.mean() <= 0.5 * tol:
-            break
+        if d.mean() <= 0.5 * tol or (last is not None and np.array_equal(idx, last)):
+            break                 # close enough, or the same nearest points: R would not change again
+        last = idx
         U, _, Vt = np.linalg.svd(centred.T @ whole[idx])
         D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
         R = Vt.T @ D @ U.T
