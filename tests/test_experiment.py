@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 from hydra import compose, initialize_config_module
 
 from conceptgraphs_refobj.config import build_stage
@@ -178,6 +179,10 @@ def test_a_changed_library_refines_again_and_a_changed_scene_maps_again(grid, tm
     rendered = next((grid / "scenes").iterdir())
     scene = tmp_path / "my_scene"
     shutil.copytree(rendered, scene)
+    manifest = scene / "refs" / "refs.yaml"                # the table alone: what is cached is tested, not the stage
+    lib = yaml.safe_load(manifest.read_text())
+    lib["references"] = [e for e in lib["references"] if e["id"] == "table"]
+    manifest.write_text(yaml.safe_dump(lib, sort_keys=False))
     work = tmp_path / "work"
 
     def run(method="fpfh_0.10"):

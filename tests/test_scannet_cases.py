@@ -235,8 +235,9 @@ def same_every_time(case, tmp_path_factory):
 def test_a_real_case_refines_the_same_every_time(same_every_time):
     """Three refine sessions in the test runner's own process (whatever the tests before it
     left: a trainer's torch thread setting once changed the text similarities in the 7th
-    digit) and two fresh processes, each with a random hash seed, give the same placements and
-    the same rejections, to the last digit. A realistic real map (pieces, generic names) and four
+    digit) and two fresh processes, each with a random hash seed (one with the command's pool of
+    workers, one registering in its own process), give the same placements and the same
+    rejections, to the last digit. A realistic real map (pieces, generic names) and four
     of its references: three office and dining chairs of similar shape and a desk, each with
     several candidates, copies, groups and look-alikes among them (Open3D's parallel ICP once
     made this differ)."""
@@ -249,9 +250,9 @@ def test_a_real_case_refines_the_same_every_time(same_every_time):
     args, records, tmp_path = same_every_time
     records = list(records)
     env = {**os.environ, "PYTHONHASHSEED": "random"}
-    for k in range(2):
+    for k, workers in enumerate(("auto", "1")):     # the command's default (a pool of the cores), one process
         out = tmp_path / f"sub{k}.pkl.gz"
-        subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}",
+        subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.refine", *args, f"out={out}", f"workers={workers}",
                         f"hydra.run.dir={tmp_path / 'run'}", "hydra.output_subdir=null"],
                        check=True, env=env, cwd=tmp_path, capture_output=True)
         records.append(_strip_timing(json.loads(json.dumps(load_map(out).data["refobj"]))))
