@@ -26,10 +26,10 @@ progress: false
 
 hydra:
   run:
-    dir: ${work_dir}/runs/${scene}_s${stride}_${method_name}
+    dir: ${work_dir}/runs/${refobj.leaf:${scene}}_s${stride}_${method_name}
   sweep:
     dir: ${work_dir}/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra:job.num}_${scene}_s${stride}_${method_name}
+    subdir: ${hydra:job.num}_${refobj.leaf:${scene}}_s${stride}_${method_name}
   job:
     chdir: false
 

@@ -200,3 +200,19 @@ def test_a_changed_library_refines_again_and_a_changed_scene_maps_again(grid, tm
     os.utime(frame, ns=(frame.stat().st_atime_ns, frame.stat().st_mtime_ns + 10**9))
     maps3, _ = run("baseline")                             # the mapping alone
     assert len(set(maps3) - set(maps)) == 1
+
+
+def test_a_scene_path_names_its_run_folder_under_the_work_dir(tmp_path):
+    """Hydra's run folder is named after the scene's last path component: `scene=../../x` made
+    it `<work_dir>/runs/../../x_s4_ours`, outside the work folder (Hydra writes its config there
+    before the job starts, so even a refused scene left it behind)."""
+    launch = tmp_path / "a" / "b"
+    launch.mkdir(parents=True)
+    p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.experiment", "scene=../../no_such_scene",
+                        "work_dir=work", "method=baseline"], capture_output=True, text=True, timeout=300, cwd=launch)
+    assert p.returncode == 2 and "no_such_scene" in p.stderr, p.stderr[-2000:]
+    assert sorted(q.name for q in launch.iterdir()) == ["work"]           # nothing written beside the work folder
+    assert [q.name for q in (launch / "work" / "runs").iterdir()] == ["no_such_scene_s4_baseline"]
+    from conceptgraphs_refobj.conf import leaf
+
+    assert [leaf(s) for s in ("/data/my room", "/", "..", "room0_like")] == ["my_room", "scene", "scene", "room0_like"]
