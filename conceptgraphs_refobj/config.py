@@ -13,6 +13,7 @@ object (`registration.cache.DiskCache`).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -87,10 +88,8 @@ def build_embedder(node: DictConfig):
     return instantiate(emb)
 
 
-def resolve_path(value) -> "Path":
+def resolve_path(value) -> Path:
     """A configured path as an absolute one: relative to where the user ran the command."""
-    from pathlib import Path
-
     from hydra.utils import to_absolute_path
 
     p = Path(str(value)).expanduser()
