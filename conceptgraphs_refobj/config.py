@@ -48,8 +48,14 @@ def number(node, key: str, default, *, positive: bool = False, minimum: float | 
     """`node[key]` as a number (`default` when absent), or a ConfigError naming `name` (the key
     as the user writes it) and the value: `positive` (> 0), `minimum` (>=), `nullable` (null
     allowed), `integer` (a whole number)."""
-    name = name or key
     value = node.get(key, default) if hasattr(node, "get") else default
+    return checked_number(value, name or key, positive=positive, minimum=minimum, nullable=nullable,
+                          integer=integer)
+
+
+def checked_number(value, name: str, *, positive: bool = False, minimum: float | None = None,
+                   nullable: bool = False, integer: bool = False):
+    """`value` as a number, checked as `number` checks a key's value."""
     if value is None:
         if nullable:
             return None
@@ -140,7 +146,7 @@ def _build_family(reg_cfg: DictConfig, cache_dir) -> list:
     extra = {"store": store} if store is not None else {}
     voxels = reg_cfg.get("voxel_size")
     if isinstance(voxels, (ListConfig, list, tuple)):
-        values = [number({"v": v}, "v", None, positive=True, name="registrar.voxel_size") for v in voxels]
+        values = [checked_number(v, "registrar.voxel_size", positive=True) for v in voxels]
         if not values:
             raise ConfigError("registrar.voxel_size is an empty list")
         return [instantiate(reg_cfg, voxel_size=v, **extra) for v in values]

@@ -70,8 +70,6 @@ def load_reference_meshes(refs_dir) -> dict:
 
     refs_dir = Path(refs_dir)
     manifest = refs_dir / "refs.yaml"
-    if not manifest.is_file():
-        raise InputError(manifest, "reference library manifest not found")
     out = {}
     for k, entry in enumerate(read_manifest(manifest)):
         path = refs_dir / entry["file"]
