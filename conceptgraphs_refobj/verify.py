@@ -24,7 +24,9 @@ that every citation names a rule of this list). A hypothesis is *plausible* when
    observation lies (`base_height_gap` within `PairJudge.support_distance`) is supported as well as
    what was seen: real scans miss thin legs, in a reference and in a map alike; not so a
    *reserve* pair (the words name another kind of object): its model must rest on a surface
-   (a cabinet model on a television on the wall floats, however well it fits),
+   (a cabinet model on a television on the wall floats, however well it fits). A reference of
+   a mounted kind (`vocab.MOUNTED_CONCEPTS`: a sink hangs in its counter or on the wall) on an
+   object the words name as that kind is not held to this rule (`stage.search._judge`),
 4. it sinks no more than `max_below_floor` of its points under the floor, and, when the
    reference declares its `up` axis, it stands within `max_tilt` degrees of upright,
 5. it collides with other solid objects on no more than `collision_max` of its points,

@@ -100,6 +100,11 @@ RELATED_CONCEPTS: tuple[frozenset[str], ...] = (
     frozenset({"box", "trash can"}),
 )
 
+#: kinds that are set into or hung from something else, so that no base of theirs rests on a
+#: surface: a sink hangs in its counter by the rim (its basin below the counter top, inside the
+#: cabinet under it). Rule 3 of `verify.py` (support) does not apply to a pair whose words name
+#: such a kind.
+MOUNTED_CONCEPTS: frozenset[str] = frozenset({"sink"})
 
 ARTICLES = ("a", "an", "the", "some", "one")
 
@@ -148,6 +153,11 @@ def _longest_word(n: str) -> frozenset[str]:
                 elif len(w) == best:
                     found.add(concept)
     return frozenset(found)
+
+
+def is_mounted(label: str) -> bool:
+    """Does the label name a kind of `MOUNTED_CONCEPTS` ("kitchen sink", "wash basin")?"""
+    return bool(concepts_of(label) & MOUNTED_CONCEPTS)
 
 
 def relation(label: str, name: str) -> str:

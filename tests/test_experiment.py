@@ -140,6 +140,10 @@ def test_joblib_launcher_runs_the_jobs_in_parallel_processes(grid):
 
 
 def test_aggregate_writes_tables_and_figures(grid, tmp_path):
+    cell = [f for f in (grid / "results").glob("*.json")
+            if (lambda r: (r["stride"], r["method"]))(json.loads(f.read_text())) == (8, "fpfh_0.10")]
+    if len(cell) < 2:        # run alone (not after the rerun test): give the cell its second configuration
+        run_sweep(grid, "stride=8", "method=fpfh_0.10", "refine.acceptance.fitness_threshold=0.8")
     out = tmp_path / "report"
     p = subprocess.run([sys.executable, "-m", "conceptgraphs_refobj.aggregate", f"work_dir={grid}", f"out={out}"],
                        capture_output=True, text=True, timeout=600)

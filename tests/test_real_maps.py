@@ -712,3 +712,79 @@ def test_of_one_mesh_at_two_sizes_the_one_whose_height_fits_takes_the_chair(embe
     assert [(d.ref.id, d.object_index) for d in run.accepted] == [("low", 1)]
     for key, twin in (((0, 1), "low"), ((1, 0), "tall")):
         assert f"another size fits its height: '{twin}'" in run.decisions[key].reason, run.decisions[key].reason
+
+
+def _wall_basin(rng):
+    """A wash basin hung on a wall (as in a real ScanNet bathroom): a 56 x 46 cm rim at 0.9 m,
+    its bowl 20 cm deep, a tap, and a drain pipe under the bowl; nothing stands under it. The
+    map saw the rim, the bowl and more of the pipe than the reference's scan holds (the pipe
+    runs 15 cm lower): the observation's base lies below the model's, which rests on nothing."""
+    import trimesh
+
+    def box(size, c):
+        return trimesh.creation.box(size, trimesh.transformations.translation_matrix(c))
+
+    parts = [box((0.56, 0.46, 0.02), (0, 0, 0.91)), box((0.48, 0.01, 0.2), (0, 0.19, 0.8)),
+             box((0.48, 0.01, 0.2), (0, -0.19, 0.8)), box((0.01, 0.38, 0.2), (0.24, 0, 0.8)),
+             box((0.01, 0.38, 0.2), (-0.24, 0, 0.8)), box((0.48, 0.38, 0.01), (0, 0, 0.705)),
+             box((0.04, 0.04, 0.25), (0.15, 0.19, 1.04))]
+    ref = sample_mesh(trimesh.util.concatenate([*parts, box((0.05, 0.05, 0.1), (0, 0.1, 0.65))]), 12000, seed=1,
+                      with_color=False)[0]
+    seen = sample_mesh(trimesh.util.concatenate([*parts, box((0.05, 0.05, 0.25), (0, 0.1, 0.575))]), 12000, seed=2,
+                       with_color=False)[0]
+    T = rigid(np.eye(3), np.array([1.2, 0.6, 0.0]))
+    keep = (seen[:, 2] > 0.8) | (np.abs(seen[:, 0]) < 0.03)          # the rim, the bowl's upper half, the pipe
+    seen = transform_points(T, seen[keep])
+    seen = seen[rng.permutation(len(seen))[: int(0.7 * len(seen))]]
+    gx, gz = np.meshgrid(np.arange(0.6, 1.8, 0.01), np.arange(0.0, 1.6, 0.01))
+    wall = np.c_[gx.ravel(), np.full(gx.size, 0.84), gz.ravel()] + rng.normal(0, 0.002, (gx.size, 3))
+    return ref, seen, wall, T
+
+
+def test_a_wall_hung_basin_needs_no_base_to_rest_on(embedder):
+    """A wash basin hangs on the wall: its pipe's end rests on nothing, 15 cm above the lowest
+    point the map saw of it. Rule 3 (support) refused its true pose as "turned over, or
+    floating" (a real ScanNet basin so, 0.3 deg / 2 mm off); a reference of a mounted kind
+    (`vocab.MOUNTED_CONCEPTS`) on an object the words name as that kind is placed, in its true
+    pose. The same model under a table's label is still refused: only the mounted kind is excused."""
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
+
+    rng = np.random.default_rng(4)
+    ref, seen, wall, T = _wall_basin(rng)
+    up = np.array([0.0, 0.0, 1.0])
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    for name, label in (("sink", "wash basin"), ("table", "side table")):
+        objs = [SceneObject(0, "s", name, [], seen, None, None),
+                SceneObject(1, "w", "wall", [], wall, None, None, is_background=True),
+                SceneObject(2, "f", "floor", [], _floor(rng), None, None, is_background=True)]
+        report = stage.run(objs, [Reference("k", label, None, ref, up=up)], map_voxel=0.01)
+        if label == "wash basin":
+            assert [p.object_index for p in report.placements] == [0], [d.reason for d in report.rejected]
+            err = placement_error(report.placements[0].T_map_ref, T, ref, shape_symmetries(ref), 5.0, 0.05)
+            assert not err["wrong"], err
+        else:
+            assert not report.placements
+            assert any("not supported" in d.reason for d in report.rejected), [d.reason for d in report.rejected]
+
+def test_only_words_that_name_the_mounted_kind_excuse_support():
+    """The judge of a sink reference skips rule 3 on an object named as a sink (`words`), and
+    keeps it on a reserve pair (the words name another kind: a sink model on a television on the
+    wall floats), on an object of unknown kind, and for a reference of any other kind."""
+    from conceptgraphs_refobj.stage.report import Pair
+    from conceptgraphs_refobj.stage.search import _judge
+    from conceptgraphs_refobj.verify import Verifier
+    from conceptgraphs_refobj.registration.base import Scorer
+    from conceptgraphs_refobj.vocab import is_mounted
+
+    assert is_mounted("kitchen sink") and is_mounted("wash basin") and is_mounted("washbasins")
+    assert not is_mounted("bathtub") and not is_mounted("counter") and not is_mounted("")
+    pts = _pts("table", 500, 1)
+    w = {"verifier": Verifier(), "scorer": Scorer(), "context": None}
+    obj = SceneObject(0, "o", "sink", [], pts, None, None)
+    for label, prior, supported in (("kitchen sink", "words", False), ("kitchen sink", "reserve", True),
+                                    ("kitchen sink", "unknown", True), ("side table", "words", True)):
+        ref = Reference("r", label, None, pts)
+        assert _judge(w, Pair(ref, obj, set(), prior=prior)).supported is supported, (label, prior)
+    ref = Reference("r", "kitchen sink", None, pts, supported=False)      # a declaration stands
+    assert _judge(w, Pair(ref, obj, set(), prior="reserve")).supported is False

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..geometry import digest_memo
 from ..strategy import Outcome
+from ..vocab import is_mounted
 from .report import Pair
 from .state import Run
 
@@ -292,9 +293,12 @@ def _screened(w: dict, key: tuple[int, int], budget, screen: bool) -> tuple[Outc
 
 
 def _judge(w: dict, pair: Pair):
-    """The pair's judge: the acceptance rules bound to the pair."""
+    """The pair's judge: the acceptance rules bound to the pair. A reference of a mounted kind
+    (`vocab.MOUNTED_CONCEPTS`: a sink) on an object the words name as that kind is not held to
+    rule 3 (support); on any other object it is."""
+    supported = pair.ref.supported and not (pair.prior == "words" and is_mounted(pair.ref.label))
     return w["verifier"].judge(w["scorer"], pair.ref.points, pair.obj.points, w["context"], pair.obj.index,
-                               exempt=pair.same, supported=pair.ref.supported, up=pair.ref.up,
+                               exempt=pair.same, supported=supported, up=pair.ref.up,
                                split=pair.oversize, strict=pair.strict, members=pair.members,
                                reserve=pair.prior == "reserve")
 
