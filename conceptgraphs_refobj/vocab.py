@@ -102,8 +102,9 @@ RELATED_CONCEPTS: tuple[frozenset[str], ...] = (
 
 #: kinds that are set into or hung from something else, so that no base of theirs rests on a
 #: surface: a sink hangs in its counter by the rim (its basin below the counter top, inside the
-#: cabinet under it). Rule 3 of `verify.py` (support) does not apply to a pair whose words name
-#: such a kind.
+#: cabinet under it) or on the wall. Rule 3 of `verify.py` (support) does not apply to a pair
+#: whose words name such a kind (`supported: true` in refs.yaml is the default and cannot
+#: restore it; `supported: false` excuses any kind everywhere).
 MOUNTED_CONCEPTS: frozenset[str] = frozenset({"sink"})
 
 ARTICLES = ("a", "an", "the", "some", "one")
