@@ -27,11 +27,17 @@ class Editor(Protocol):
 
 
 def write_placements(objects: list, report, editor: Editor) -> list[tuple[object, object]]:
-    """Steps 1 and 2 on `objects`, in place; returns (decision, rest object) to append."""
+    """Steps 1 and 2 on `objects`, in place; returns (decision, rest object) to append. A
+    placement on a rest (`rest_of`) is written on the rest's copy."""
+    on_rest = {d.rest_of: d for d in report.placements if d.rest_of is not None}
     rests = [(d, editor.cut(objects[d.object_index], np.asarray(d.rest_index, dtype=np.int64)))
-             for d in report.placements if d.rest_index is not None and len(d.rest_index)]
+             for d in report.placements if d.rest_of is None and d.rest_index is not None and len(d.rest_index)]
     for d in report.placements:
-        editor.place(objects[d.object_index], d.points, d.colors)
+        if d.rest_of is None:
+            editor.place(objects[d.object_index], d.points, d.colors)
+    for d, new in rests:
+        if d.object_index in on_rest:
+            editor.place(new, on_rest[d.object_index].points, on_rest[d.object_index].colors)
     return rests
 
 

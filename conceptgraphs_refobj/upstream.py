@@ -86,13 +86,23 @@ class StageHook:
             return
         entries = json.loads(path.read_text())
         for d in self.report.placements:
-            key = f"object_{d.object_index + 1}"
+            index = _live_index(d, self.report.placements)
+            key = f"object_{index + 1}" if index is not None else None
             if key not in entries:
-                log.warning("%s has no entry %s for refined object %d", path, key, d.object_index)
+                log.warning("%s has no entry %s for refined object %s", path, key, index)
                 continue
             entries[key]["reference"] = reference_entry(d.record())
         with atomic_write(path, "w") as fh:
             json.dump(entries, fh, indent=2)
+
+
+def _live_index(d, placements) -> int | None:
+    """Where a placement is in the host's live list after `io.live.apply_in_place`: its object,
+    or for a placement on a split rest (`rest_of`) the rest appended at the end."""
+    if d.rest_of is None:
+        return d.object_index
+    source = next((p for p in placements if p.rest_of is None and p.object_index == d.rest_of), None)
+    return None if source is None or source.split is None else source.split.get("new_index")
 
 
 def refine_off(cfg) -> bool:

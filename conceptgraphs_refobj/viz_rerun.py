@@ -42,7 +42,7 @@ def log_refinement(before: list[dict], after: list[dict], report, save: str | Pa
         rec.save(str(path))
     if spawn:
         rec.spawn()
-    placed = {d.object_index: d for d in report.placements}
+    placed = {d.object_index: d for d in report.placements if d.rest_of is None}
     absorbed = {o for o, _ in getattr(report, "absorbed", [])}
     if absorbed and len(after) < len(before):   # the refined map lost its absorbed fragments
         index_map, k = {}, 0
@@ -65,7 +65,9 @@ def log_refinement(before: list[dict], after: list[dict], report, save: str | Pa
                 label = f"{placed_after[i].ref.label} (reference {placed_after[i].ref.id})"
             rec.log(f"world/{stage}/{i}", rr.Points3D(pts, colors=np.tile(_colour(i), (len(pts), 1)), radii=0.01,
                                                       labels=[label] if label else None))
-    for i, d in placed.items():
+    boxes = [(str(i), d) for i, d in placed.items()]
+    boxes += [(f"rest_of_{d.rest_of}", d) for d in report.placements if d.rest_of is not None]
+    for i, d in boxes:
         pts = np.asarray(d.points, float)
         lo, hi = pts.min(0), pts.max(0)
         rec.log(f"world/references/{i}", rr.Boxes3D(centers=[(lo + hi) / 2], half_sizes=[(hi - lo) / 2],

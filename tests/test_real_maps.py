@@ -788,3 +788,104 @@ def test_only_words_that_name_the_mounted_kind_excuse_support():
         assert _judge(w, Pair(ref, obj, set(), prior=prior)).supported is supported, (label, prior)
     ref = Reference("r", "kitchen sink", None, pts, supported=False)      # a declaration stands
     assert _judge(w, Pair(ref, obj, set(), prior="reserve")).supported is False
+
+
+def test_a_neighbour_split_off_a_placement_is_tried_for_the_other_references(tmp_path):
+    """One segment named "table" holds a table and the chair pushed up to it (a fused mask). The
+    table is placed on the part it explains and the chair split off as a new object; the chair
+    reference, which no word offered that segment, is then tried on the rest (stage/rests.py) and
+    placed there in its true pose: the saved map's appended object holds the chair model, and the
+    record names it (`rest_of`: the segment, `output_index`: the new object; the scene graph gives
+    it its reference). With `rest_pass=false` the rest keeps the chair's seen points."""
+    import open3d as o3d
+    import yaml
+
+    from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
+    from conceptgraphs_refobj.io.mapfile import load_map
+    from conceptgraphs_refobj.refine import run
+    from support import make_object, write_map
+
+    rng = np.random.default_rng(3)
+    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
+    c_ref, c_world, T_c = _upright("chair", 2, (1.0 + 1.0 * np.cos(0.3), 0.5 + 1.0 * np.sin(0.3), 0.0), 0.3 + np.pi)
+    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
+    table_seen, chair_seen = _seen(t_world, view, rng, keep=0.7), _seen(c_world, view, rng, keep=0.7)
+    fused = np.concatenate([table_seen, chair_seen])
+    refs = tmp_path / "refs"
+    refs.mkdir()
+    for name, pts in (("table", t_ref), ("chair", c_ref)):
+        o3d.io.write_point_cloud(str(refs / f"{name}.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    (refs / "refs.yaml").write_text(yaml.safe_dump({"references": [
+        {"id": "t", "label": "dining table", "file": "table.ply", "up": "z"},
+        {"id": "c", "label": "dining chair", "file": "chair.ply", "up": "z"}]}))
+    objs = [make_object(fused, "table", rng, captions=["a wooden table"]),
+            make_object(_floor(rng), "floor", rng, is_background=True, captions=["the floor"])]
+    m = write_map(tmp_path / "map.pkl.gz", {"objects": objs, "cfg": {"downsample_voxel_size": 0.01},
+                                            "class_names": ["table", "floor"], "class_colors": {}, "edges": None})
+    out, graph = tmp_path / "out.pkl.gz", tmp_path / "graph.json"
+    rec = run(compose_app([f"map={m}", f"refs={refs}", f"out={out}", f"obj_json={graph}", "progress=false"]))
+    placed = {p["ref_id"]: p for p in rec["placements"]}
+    assert set(placed) == {"t", "c"}, [r["reason"] for r in rec["rejected"]]
+    assert "rest_of" not in placed["t"] and placed["t"]["split"]["new_object_points"] > 0.5 * len(chair_seen)
+    chair = placed["c"]
+    [split] = rec["splits"]
+    assert chair["object_index"] == chair["rest_of"] == 0 and chair["output_index"] == split["new_index"] == 2
+    for p, T_true, ref in ((placed["t"], T_t, t_ref), (chair, T_c, c_ref)):
+        err = placement_error(np.asarray(p["T_map_ref"]), T_true, ref, shape_symmetries(ref), 5.0, 0.05)
+        assert not err["wrong"], (p["ref_id"], err)
+    saved = load_map(out)
+    assert len(saved.objects) == 3
+    T = np.asarray(chair["T_map_ref"])
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(transform_points(T, c_ref)).query(np.asarray(saved.objects[2]["pcd_np"]))
+    assert np.percentile(d, 95) < 0.02, "the new object is the placed chair model"
+    entry = json.loads(graph.read_text())["object_3"]["reference"]
+    assert entry["id"] == "c"
+    rec = run(compose_app([f"map={m}", f"refs={refs}", f"out={out}", "progress=false", "overwrite=true",
+                           "rest_pass=false"]))
+    assert [p["ref_id"] for p in rec["placements"]] == ["t"]
+    rest = np.asarray(load_map(out).objects[2]["pcd_np"])
+    d, _ = cKDTree(chair_seen).query(rest)
+    assert np.mean(d < 1e-9) > 0.9, "without the second look the rest is the chair's seen points"
+
+
+def test_a_placement_on_a_rest_reaches_a_hosts_live_list_and_the_placement_check(embedder):
+    """The same fused table and chair in a host's live list (open3d clouds): the chair model is
+    written on the rest appended at the end, the table's object keeps the table model, the
+    upstream hooks find the chair at the rest's index, and `eval.placements` judges the chair's
+    pose against the chair's truth (no input object is the rest's own)."""
+    import open3d as o3d
+
+    from conceptgraphs_refobj.config import build_stage
+    from conceptgraphs_refobj.eval.placements import check
+    from conceptgraphs_refobj.io.live import apply_in_place, scene_objects_from_live
+    from conceptgraphs_refobj.upstream import _live_index
+
+    rng = np.random.default_rng(3)
+    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
+    c_ref, c_world, T_c = _upright("chair", 2, (1.0 + 1.0 * np.cos(0.3), 0.5 + 1.0 * np.sin(0.3), 0.0), 0.3 + np.pi)
+    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
+    fused = np.concatenate([_seen(t_world, view, rng, keep=0.7), _seen(c_world, view, rng, keep=0.7)])
+
+    def cloud(pts):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        pcd.colors = o3d.utility.Vector3dVector(np.full((len(pts), 3), 0.5))
+        return pcd
+
+    live = [{"id": "a", "class_name": "table", "captions": ["a table"], "pcd": cloud(fused), "is_background": False},
+            {"id": "f", "class_name": "floor", "captions": [], "pcd": cloud(_floor(rng)), "is_background": True}]
+    refs = [Reference("t", "dining table", None, t_ref, up=np.array([0.0, 0, 1])),
+            Reference("c", "dining chair", None, c_ref, up=np.array([0.0, 0, 1]))]
+    stage = build_stage(compose_app(["progress=false"]), embedder=embedder)
+    report = stage.run(scene_objects_from_live(live), refs, map_voxel=0.01)
+    table, chair = sorted(report.placements, key=lambda d: d.ref.id != "t")
+    assert (table.rest_of, chair.rest_of, chair.object_index) == (None, 0, 0)
+    apply_in_place(live, report)
+    assert len(live) == 3 and table.split["new_index"] == 2 and _live_index(chair, report.placements) == 2
+    assert np.array_equal(np.asarray(live[2]["pcd"].points), chair.points)
+    assert np.array_equal(np.asarray(live[0]["pcd"].points), table.points)
+    truth = [{"ref_id": "t", "object_index": 0, "T_map_ref": T_t.tolist()},
+             {"ref_id": "c", "object_index": 7, "T_map_ref": T_c.tolist()}]
+    rows = check(report.refobj_record(), truth, {"t": t_ref, "c": c_ref})
+    assert [(r["reference"], r["wrong"]) for r in rows] == [("t", False), ("c", False)], rows

@@ -96,5 +96,5 @@ def apply_in_place(objects, report) -> None:
 
     new_index = append_rests(objects, write_placements(objects, report, _LiveEditor()))
     for d in report.placements:
-        if d.object_index in new_index:
+        if d.rest_of is None and d.object_index in new_index:
             d.split["new_index"] = new_index[d.object_index]

@@ -526,6 +526,9 @@ def _record_rests(record: dict, new_index: dict[int, int], out: "MapFile", n_sou
         record["index_map"] = list(range(n_source))
         for p in record["placements"]:
             p["output_index"] = p["object_index"]
+    for p in record["placements"]:
+        if p.get("rest_of") is not None:            # a placement on a rest is the rest's object
+            p["output_index"] = new_index[int(p["rest_of"])]
 
 
 def placed_labels(record: dict, output: bool) -> dict[int, str]:

@@ -71,6 +71,7 @@ class Decision:
     members: tuple[int, ...] = ()      # a group candidate's map objects (the placement absorbs the others)
     split: dict | None = None          # an oversize segment placed on its claimed part: point counts
     rest_index: np.ndarray | None = None   # ... its points that become a new object (input order)
+    rest_of: int | None = None         # a decision on the rest split off this object (stage/rests.py)
     _tree: cKDTree | None = field(default=None, repr=False, compare=False)
 
     def tree(self) -> cKDTree:
@@ -121,6 +122,8 @@ class Decision:
             rec["group"] = [int(m) for m in self.members]
         if self.split is not None:
             rec["split"] = dict(self.split)
+        if self.rest_of is not None:
+            rec["rest_of"] = int(self.rest_of)
         if not self.accepted:
             rec["reason"] = self.reason
         return rec

@@ -7,6 +7,7 @@
     assign      one global assignment, then copies                      (assign.py)
     repair      split rests, groups written on a piece, absorbed        (repair.py)
                 fragments
+    rests       the unplaced references tried on the split rests        (rests.py)
     report      every decision, accepted or with its reason             (report.py)
 
 The stage never mutates its inputs: applying the report to a map is the caller's job
@@ -25,7 +26,7 @@ from ..match import Matcher
 from ..registration.base import Scorer
 from ..strategy import Strategy
 from ..verify import Verifier
-from . import assign, candidates, decide, repair, search
+from . import assign, candidates, decide, repair, rests, search
 from .report import RefineReport
 from .search import usable_cores  # noqa: F401  (the count `workers: auto` uses)
 
@@ -66,7 +67,7 @@ class RefineStage:
                  scorer: Scorer, verifier: Verifier | None = None, seed: int = 0,
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
                  progress: bool = True, workers: int | str = 1, absorb: bool = True, absorb_min: float = 0.8,
-                 split: bool = True):
+                 split: bool = True, rest_pass: bool = True):
         if not registrars:
             raise ValueError("RefineStage needs at least one registrar")
         self.workers = parse_workers(workers)
@@ -84,6 +85,7 @@ class RefineStage:
             raise ValueError(f"absorb_min must be in (0, 1], got {absorb_min}")
         self.absorb = bool(absorb)
         self.split = bool(split)
+        self.rest_pass = bool(rest_pass)
         self.absorb_min = float(absorb_min)
         self.output_voxel_size = output_voxel_size
         self.progress = progress
@@ -126,6 +128,8 @@ class RefineStage:
         repair.ungroup(run, report.decisions)
         if self.absorb:
             report.absorbed += repair.absorb(run)
+        if self.rest_pass:
+            report.decisions += rests.second_look(run)
         matched = {k[0] for k in run.outcomes}
         report.unmatched_refs = [r for i, r in enumerate(run.refs) if i not in matched]
         report.runtime_s = time.perf_counter() - t0
