@@ -41,6 +41,7 @@ def second_look(run: Run) -> list[Decision]:
         objects.append(SceneObject(n + k, f"{src.object_id}:rest", "", [], src.points[idx], colors, None))
     stage = copy.copy(run.stage)
     stage.split = False                          # a rest is not split again, and holds no group
+    stage.workers = "auto"                       # a pool only for many pairs (the same decisions either way)
     again = candidates.prepare(stage, objects, refs, run.voxel, run.context.views)
     def on_rest(c) -> bool:
         return c.object_index >= n and not c.members
