@@ -144,6 +144,15 @@ def _seen(world, view, rng, keep=0.6):
     return observe_partial(world, None, rng, keep_fraction=keep, noise=0.004, voxel=0.01, direction=view)[0]
 
 
+def _table_and_chair(rng):
+    """A dining table and the chair pushed up to it, a few centimetres apart, seen from one
+    side: (table model, its pose, chair model, its pose, the table's seen points, the chair's)."""
+    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
+    c_ref, c_world, T_c = _upright("chair", 2, (1.0 + 1.0 * np.cos(0.3), 0.5 + 1.0 * np.sin(0.3), 0.0), 0.3 + np.pi)
+    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
+    return t_ref, T_t, c_ref, T_c, _seen(t_world, view, rng, keep=0.7), _seen(c_world, view, rng, keep=0.7)
+
+
 def test_a_chair_in_two_pieces_is_registered_as_one_group(embedder):
     """The upper part named "chair", the legs named "object": neither piece is the chair's
     size, their union is; the reference is placed on the group, in the true pose, and the
@@ -217,10 +226,7 @@ def test_a_table_fused_with_a_chair_is_placed_and_the_chair_split_off(embedder):
     from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
 
     rng = np.random.default_rng(3)
-    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
-    _, c_world, _ = _upright("chair", 2, (1.0 + 1.0 * np.cos(0.3), 0.5 + 1.0 * np.sin(0.3), 0.0), 0.3 + np.pi)
-    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
-    table_seen, chair_seen = _seen(t_world, view, rng, keep=0.7), _seen(c_world, view, rng, keep=0.7)
+    t_ref, T_t, _, _, table_seen, chair_seen = _table_and_chair(rng)
     fused = np.concatenate([table_seen, chair_seen])
     floor = SceneObject(1, "f", "floor", [], _floor(rng), None, None, is_background=True)
     objs = [SceneObject(0, "a", "table", [], fused, None, None), floor]
@@ -806,10 +812,7 @@ def test_a_neighbour_split_off_a_placement_is_tried_for_the_other_references(tmp
     from support import make_object, write_map
 
     rng = np.random.default_rng(3)
-    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
-    c_ref, c_world, T_c = _upright("chair", 2, (1.0 + 1.0 * np.cos(0.3), 0.5 + 1.0 * np.sin(0.3), 0.0), 0.3 + np.pi)
-    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
-    table_seen, chair_seen = _seen(t_world, view, rng, keep=0.7), _seen(c_world, view, rng, keep=0.7)
+    t_ref, T_t, c_ref, T_c, table_seen, chair_seen = _table_and_chair(rng)
     fused = np.concatenate([table_seen, chair_seen])
     refs = tmp_path / "refs"
     refs.mkdir()
@@ -863,10 +866,8 @@ def test_a_placement_on_a_rest_reaches_a_hosts_live_list_and_the_placement_check
     from conceptgraphs_refobj.upstream import _live_index
 
     rng = np.random.default_rng(3)
-    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
-    c_ref, c_world, T_c = _upright("chair", 2, (1.0 + 1.0 * np.cos(0.3), 0.5 + 1.0 * np.sin(0.3), 0.0), 0.3 + np.pi)
-    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
-    fused = np.concatenate([_seen(t_world, view, rng, keep=0.7), _seen(c_world, view, rng, keep=0.7)])
+    t_ref, T_t, c_ref, T_c, table_seen, chair_seen = _table_and_chair(rng)
+    fused = np.concatenate([table_seen, chair_seen])
 
     def cloud(pts):
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
