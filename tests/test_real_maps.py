@@ -882,6 +882,7 @@ def test_a_placement_on_a_rest_reaches_a_hosts_live_list_and_the_placement_check
     report = stage.run(scene_objects_from_live(live), refs, map_voxel=0.01)
     table, chair = sorted(report.placements, key=lambda d: d.ref.id != "t")
     assert (table.rest_of, chair.rest_of, chair.object_index) == (None, 0, 0)
+    assert not report.unmatched_refs            # a reference tried (here placed) on a rest had a candidate
     apply_in_place(live, report)
     assert len(live) == 3 and table.split["new_index"] == 2 and _live_index(chair, report.placements) == 2
     assert np.array_equal(np.asarray(live[2]["pcd"].points), chair.points)

@@ -131,6 +131,7 @@ class RefineStage:
         if self.rest_pass:
             report.decisions += rests.second_look(run)
         matched = {k[0] for k in run.outcomes}
-        report.unmatched_refs = [r for i, r in enumerate(run.refs) if i not in matched]
+        tried = {id(d.ref) for d in report.decisions if d.rest_of is not None}     # a candidate only on a rest
+        report.unmatched_refs = [r for i, r in enumerate(run.refs) if i not in matched and id(r) not in tried]
         report.runtime_s = time.perf_counter() - t0
         return report
