@@ -36,8 +36,9 @@ def write_placements(objects: list, report, editor: Editor) -> list[tuple[object
         if d.rest_of is None:
             editor.place(objects[d.object_index], d.points, d.colors)
     for d, new in rests:
-        if d.object_index in on_rest:
-            editor.place(new, on_rest[d.object_index].points, on_rest[d.object_index].colors)
+        placed = on_rest.get(d.object_index)
+        if placed is not None:
+            editor.place(new, placed.points, placed.colors)
     return rests
 
 

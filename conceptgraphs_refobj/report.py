@@ -21,7 +21,7 @@ def summary_refusals(cfg) -> int:
 def _where(d) -> str:
     """A decision's object as a person reads it: `obj 17`, `obj 17+21` for a group of pieces, or
     `the rest of obj 17` for what a split left of it."""
-    if getattr(d, "rest_of", None) is not None:
+    if d.rest_of is not None:
         return f"the rest of obj {d.rest_of}"
     return "obj " + ("+".join(str(m) for m in d.members) if d.members else str(d.object_index))
 

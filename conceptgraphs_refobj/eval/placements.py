@@ -64,9 +64,9 @@ def check(record: dict, truth: list[dict], refs: dict, instances: dict[int, int]
     for p in record.get("placements", []):
         oi, rid = int(p["object_index"]), p["ref_id"]
         row = {"object": oi, "reference": rid, "truth": None, "rot_deg": None, "trans_m": None, "wrong": True}
-        options = [t for t in by_object.get(oi, []) if t["ref_id"] == rid]
-        if p.get("rest_of") is not None:        # on what a split left of the object: no input object is
-            options = [t for t in truth if t["ref_id"] == rid]      # its own; the pose must be a true one
+        # on what a split left of an object no input object is its own: the pose must be a true one
+        pool = truth if p.get("rest_of") is not None else by_object.get(oi, [])
+        options = [t for t in pool if t["ref_id"] == rid]
         if not options:
             others = sorted({t["ref_id"] for t in by_object.get(oi, [])})
             row["note"] = f"object {oi} is an instance of {', '.join(others)}" if others else \

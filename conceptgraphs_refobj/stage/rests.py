@@ -43,13 +43,11 @@ def second_look(run: Run) -> list[Decision]:
     stage.split = False                          # a rest is not split again, and holds no group
     stage.workers = "auto"                       # a pool only for many pairs (the same decisions either way)
     again = candidates.prepare(stage, objects, refs, run.voxel, run.context.views)
-    def on_rest(c) -> bool:
-        return c.object_index >= n and not c.members
-
-    again.match.candidates = [c for c in again.match.candidates if on_rest(c)]
-    again.match.reserve = [c for c in again.match.reserve if on_rest(c)]
+    # the rests alone: a candidate's object index is a rest's (n and up), never a group's
+    again.match.candidates = [c for c in again.match.candidates if c.object_index >= n and not c.members]
+    again.match.reserve = [c for c in again.match.reserve if c.object_index >= n and not c.members]
     again.match.groups = []
-    again.jobs = {key: p for key, p in again.jobs.items() if p.obj.index >= n and not p.members}
+    again.jobs = {key: p for key, p in again.jobs.items() if key[1] >= n and not p.members}
     if not again.jobs:
         return []
     search.search(again, None)
