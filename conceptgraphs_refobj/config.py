@@ -227,6 +227,7 @@ def build_stage(node: DictConfig, embedder=None):
             absorb_min=number(node, "absorb_min", 0.8),
             split=as_flag(node, "split", True),
             rest_pass=as_flag(node, "rest_pass", True),
+            rest_unexplained=as_flag(node, "rest_unexplained", True),
             output_voxel_size=number(node, "output_voxel_size", None, positive=True, nullable=True),
             progress=as_flag(node, "progress", True),
             workers=node.get("workers", 1),

@@ -315,16 +315,19 @@ class Matcher:
         outside = low & ~np.all((uv >= lo) & (uv <= hi), axis=1)
         return points[~outside] if outside.any() else points
 
-    def match(self, objects, refs, embedder, ground=None) -> MatchResult:
+    def match(self, objects, refs, embedder, ground=None, only=None) -> MatchResult:
         """Candidates, reserve and groups of every reference. `ground` (the map's floor, or None):
-        segments are sized without their points on the floor."""
+        segments are sized without their points on the floor. `only` (object indices, or None
+        for all): the objects that may be candidates; the others are neither candidates nor
+        ranked against them."""
         sims, rule = self.similarities(objects, refs, embedder)
         floor = self.clip_min_similarity if rule == "clip" else self.min_similarity
         window = self.clip_window if rule == "clip" else self.window
         labels = np.array([r.label.strip().lower() for r in refs])
         ref_ext = [pca_extents(r.points) for r in refs]
         result = MatchResult(rule=rule, similarity=sims)
-        eligible = [j for j, o in enumerate(objects) if o.usable and not o.is_background]
+        eligible = [j for j, o in enumerate(objects) if o.usable and not o.is_background
+                    and (only is None or j in only)]
         shape = {j: self.off_floor(objects[j].points, ground) for j in eligible}
         obj_ext = {j: pca_extents(shape[j]) if len(shape[j]) >= 3 else np.zeros(3) for j in eligible}
         # a segment that bled into the floor is judged like an oversize one: on the part the

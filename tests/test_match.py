@@ -206,3 +206,18 @@ def test_a_known_word_still_decides_for_the_pieces_of_a_split_object(embedder):
     assert [(c.members, c.prior) for c in res.candidates if c.members] == [((0, 1), "words")]
     bed = Matcher().match(objs, [_ref("b", "bed", "bed")], embedder)
     assert not bed.candidates and {c.object_index for c in bed.reserve} == {0, 1}
+
+
+def test_only_the_given_objects_are_candidates_and_ranked_against_each_other(embedder):
+    """`only` (the rest pass's rests): objects outside it are neither candidates nor counted
+    against them: two nameless chair-sized objects, one unknown-kind slot (`unknown_k=1`); the
+    better-sized one takes it, unless only the other may be a candidate."""
+    refs = [_ref("c", "dining chair", "chair")]
+    objs = [_obj(0, "", "chair"), _obj(1, "object", "chair", seat=0.6, depth=0.6)]
+    full = Matcher(unknown_k=1).match(objs, refs, embedder)
+    [winner] = [c.object_index for c in full.candidates]
+    loser = 1 - winner
+    assert any(r.object_index == loser and "fit the reference's size better" in r.reason for r in full.rejected)
+    only = Matcher(unknown_k=1).match(objs, refs, embedder, only={loser})
+    assert [c.object_index for c in only.candidates] == [loser]
+    assert not any(r.object_index == winner for r in only.rejected) and not only.reserve

@@ -853,6 +853,94 @@ def test_a_neighbour_split_off_a_placement_is_tried_for_the_other_references(tmp
     assert np.mean(d < 1e-9) > 0.9, "without the second look the rest is the chair's seen points"
 
 
+def _table_with_chair_under(rng, keep, thin=1.0, from_room=True):
+    """A dining table and a low-backed chair pushed in under it (inside the table's box), in one
+    segment named "table"; a second chair of the same model stands free: (references folder
+    entries, the map's objects, {name: (model, true pose)}). The chair is seen `keep` of it from
+    the room's side (`from_room`) or from the table's view, then thinned to `thin` of its points."""
+    t_ref, t_world, T_t = _upright("table", 1, (1.0, 0.5, 0.0), 0.3)
+    at = T_t[:3, :3] @ np.array([-0.2, 0.1, 0.0]) + T_t[:3, 3]
+    c_ref, c_world, T_c = _upright("chair", 2, at, 0.3, back_h=0.24)
+    _, b_world, T_b = _upright("chair", 2, (2.6, 1.8, 0.0), 1.0, back_h=0.24)
+    view = np.array([np.cos(2.0), np.sin(2.0), 0.7])
+    room = np.array([np.cos(0.3 + np.pi / 2), np.sin(0.3 + np.pi / 2), 0.7])
+    table_seen = _seen(t_world, view, rng, keep=0.7)
+    chair_seen = _seen(c_world, room if from_room else view, rng, keep=keep)
+    chair_seen = chair_seen[rng.random(len(chair_seen)) < thin]
+    free_seen = _seen(b_world, view, rng, keep=0.7)
+    return table_seen, chair_seen, free_seen, {"table": (t_ref, T_t), "chair": (c_ref, T_c), "free": (c_ref, T_b)}
+
+
+def _refine_table_and_chairs(tmp_path, table_seen, chair_seen, free_seen, models, *overrides):
+    import open3d as o3d
+    import yaml
+
+    from support import make_object, write_map
+
+    rng = np.random.default_rng(0)
+    refs = tmp_path / "refs"
+    refs.mkdir(exist_ok=True)
+    for name in ("table", "chair"):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(models[name][0]))
+        o3d.io.write_point_cloud(str(refs / f"{name}.ply"), pcd)
+    (refs / "refs.yaml").write_text(yaml.safe_dump({"references": [
+        {"id": "t", "label": "dining table", "file": "table.ply", "up": "z"},
+        {"id": "c", "label": "dining chair", "file": "chair.ply", "up": "z"},
+        {"id": "c2", "label": "dining chair", "file": "chair.ply", "up": "z"}]}))
+    objs = [make_object(np.concatenate([table_seen, chair_seen]), "table", rng, captions=["a wooden table"]),
+            make_object(free_seen, "chair", rng, captions=["a chair"]),
+            make_object(_floor(rng), "floor", rng, is_background=True, captions=["the floor"])]
+    m = write_map(tmp_path / "map.pkl.gz", {"objects": objs, "cfg": {"downsample_voxel_size": 0.01},
+                                            "class_names": ["table", "chair", "floor"], "class_colors": {},
+                                            "edges": None})
+    out = tmp_path / "out.pkl.gz"
+    from conceptgraphs_refobj.refine import run
+
+    return run(compose_app([f"map={m}", f"refs={refs}", f"out={out}", "progress=false", "overwrite=true",
+                            *overrides])), out
+
+
+def _pose_wrong(p, model, T_true) -> dict:
+    from conceptgraphs_refobj.eval.poses import placement_error, shape_symmetries
+
+    return placement_error(np.asarray(p["T_map_ref"]), T_true, model, shape_symmetries(model), 5.0, 0.05)
+
+
+def test_a_chair_under_a_table_in_its_mask_is_placed_on_the_part_the_table_leaves_unexplained(tmp_path):
+    """One segment named "table" holds the table and a chair pushed in under it; the segment is
+    no larger than the table model, so no split cuts it, and the table model would be written
+    over the chair. Two identical chair references: one takes the free chair, the other (which
+    no candidate was left for) is tried on the part of the segment the placed table leaves
+    unexplained (`rest_unexplained`) and placed there in its true pose: that part becomes a new
+    object holding the chair model, and the table's split entry says so. With
+    `rest_unexplained=false` the chair's points are written over, as before."""
+    from scipy.spatial import cKDTree
+
+    from conceptgraphs_refobj.io.mapfile import load_map
+
+    table_seen, chair_seen, free_seen, models = _table_with_chair_under(np.random.default_rng(3), 0.8, thin=0.35)
+    rec, out = _refine_table_and_chairs(tmp_path, table_seen, chair_seen, free_seen, models)
+    placed = {(p["ref_id"], p["object_index"]): p for p in rec["placements"]}
+    assert set(placed) == {("t", 0), ("c", 1), ("c2", 0)}, [r["reason"] for r in rec["rejected"]]
+    table, under, free = placed[("t", 0)], placed[("c2", 0)], placed[("c", 1)]
+    assert not _pose_wrong(table, *models["table"])["wrong"]
+    assert not _pose_wrong(free, *models["free"])["wrong"]
+    assert not _pose_wrong(under, *models["chair"])["wrong"], _pose_wrong(under, *models["chair"])
+    [split] = rec["splits"]
+    assert split["unexplained"] and split["object_index"] == 0 and "rest_of" not in table
+    assert under["rest_of"] == 0 and under["output_index"] == split["new_index"] == 3
+    assert split["new_object_points"] > 0.7 * len(chair_seen)
+    saved = load_map(out).objects
+    assert len(saved) == 4
+    d, _ = cKDTree(transform_points(np.asarray(under["T_map_ref"]), models["chair"][0])).query(
+        np.asarray(saved[3]["pcd_np"]))
+    assert np.percentile(d, 95) < 0.02, "the new object is the placed chair model"
+
+    rec, out = _refine_table_and_chairs(tmp_path, table_seen, chair_seen, free_seen, models, "rest_unexplained=false")
+    assert sorted((p["ref_id"], p["object_index"]) for p in rec["placements"]) == [("c", 1), ("t", 0)]
+    assert len(load_map(out).objects) == 3 and not any(s.get("new_index") for s in rec.get("splits", []))
+
+
 def test_a_placement_on_a_rest_reaches_a_hosts_live_list_and_the_placement_check(embedder):
     """The same fused table and chair in a host's live list (open3d clouds): the chair model is
     written on the rest appended at the end, the table's object keeps the table model, the

@@ -15,13 +15,15 @@ from .report import Pair, RefineReport
 from .state import Run
 
 
-def prepare(stage, objects: list[SceneObject], refs: list, voxel: float, views) -> Run:
-    """A new `Run` with its pairs (`run.jobs`): candidates and the reserve, keyed (ref, object)."""
+def prepare(stage, objects: list[SceneObject], refs: list, voxel: float, views, only=None) -> Run:
+    """A new `Run` with its pairs (`run.jobs`): candidates and the reserve, keyed (ref, object).
+    `only`: the object indices that may be candidates (None: every object)."""
     policy = stage.verifier.policy
     context = SceneContext(objects, voxel, views) if policy.free_space else SceneContext(objects, voxel)
     # ours sizes a segment without the floor it bled into (and judges it on the part the model
     # claims); the paper's rule sizes it as it is
-    match = stage.matcher.match(objects, refs, stage.embedder, ground=context.floor if policy.split else None)
+    match = stage.matcher.match(objects, refs, stage.embedder, ground=context.floor if policy.split else None,
+                                only=only)
     if not (stage.split and policy.split):
         drop_oversize(match, stage.matcher, objects, refs)
     if not policy.groups:       # the paper's rule: words gate, one object per candidate

@@ -67,7 +67,8 @@ class RefineStage:
                  scorer: Scorer, verifier: Verifier | None = None, seed: int = 0,
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
                  progress: bool = True, workers: int | str = 1, absorb: bool = True, absorb_min: float = 0.8,
-                 split: bool = True, rest_pass: bool = True):
+                 split: bool = True, rest_pass: bool = True,
+                 rest_unexplained: bool = True):
         if not registrars:
             raise ValueError("RefineStage needs at least one registrar")
         self.workers = parse_workers(workers)
@@ -86,6 +87,7 @@ class RefineStage:
         self.absorb = bool(absorb)
         self.split = bool(split)
         self.rest_pass = bool(rest_pass)
+        self.rest_unexplained = bool(rest_unexplained)
         self.absorb_min = float(absorb_min)
         self.output_voxel_size = output_voxel_size
         self.progress = progress

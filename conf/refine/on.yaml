@@ -19,7 +19,9 @@ absorb: true                  # fragments and duplicates of a completed object g
 absorb_min: 0.8               # ... when at least this share of their points lies on the placed model
 split: true                   # a segment larger than its reference (floor, a neighbour fused in) is placed on
                               # the part the model explains; the rest stays a map object (record: splits)
-rest_pass: true               # the references still unplaced are tried on those rests (record: rest_of)
+rest_pass: true               # the references still unplaced are tried on those rests (record: rest_of) ...
+rest_unexplained: true        # ... and on the part of a segment its placement leaves unexplained, which becomes
+                              # an object of its own only where one of them is placed (record: split.unexplained)
 dataset: null                 # posed RGB-D frames of the map (Replica or Redwood layout): free-space check
 progress: true
 summary_refusals: 3           # refused candidates the printed summary names per reference, the nearest
