@@ -70,6 +70,19 @@ def test_most_references_are_placed(scored):
     assert res["after"]["giou"] > res["before"]["giou"] + 0.05
 
 
+def test_what_a_look_alike_leaves_of_its_own_object_is_no_rest(scored):
+    """An approximate CAD model leaves 10-37 % of its real chair unexplained, all along the
+    part it explains (a wide contact, 17-54 % of it); that is the chair's own, not a neighbour
+    in its mask, so no unplaced reference is tried there (rule 8's contact bar, as for splits):
+    every decision on a rest is on a rest a split cut off."""
+    record, _ = scored
+    split = {s["object_index"] for s in record.get("splits", []) if s.get("new_index") is not None}
+    on_rests = [(r["ref_id"], r["rest_of"]) for r in record["placements"] + record["rejected"]
+                if r.get("rest_of") is not None]
+    assert all(src in split for _, src in on_rests), (on_rests, split)
+    assert not any(s.get("unexplained") for s in record.get("splits", []))
+
+
 def test_a_pose_just_under_the_bar_makes_a_look_alike_ambiguous(tmp_path):
     """Rule 9's rivals include a pose just under the quality bar that every other rule finds
     plausible: the look-alike trash-can CAD (seed 1) fits the scan's bin at 0.51 in a pose

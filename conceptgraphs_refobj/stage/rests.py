@@ -33,7 +33,8 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
     """(placement, point indices) for each placement on a single segment that no split cut:
     the largest connected part of its segment that the placed model leaves unexplained
     (farther than the coverage tolerance from its surface, neither on the floor nor on another
-    object), when it holds at least `matcher.min_points` points. A candidate rest only: it
+    object), when it holds at least `matcher.min_points` points and touches the explained part
+    along a narrow contact (rule 8's `split_contact_max`). A candidate rest only: it
     becomes an object of its own when a reference is placed on it (`second_look`), else the
     model is written over it as before. (The loose tolerance, an approximate model's reach,
     counts the chair back under a desk's top as the desk's.)"""
@@ -47,18 +48,28 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
             continue
         pts = run.objects[d.object_index].points
         tol = run.stage.scorer.threshold(d.ref.points, pts)
-        far = np.flatnonzero(~np.isfinite(d.tree().query(pts, k=1, distance_upper_bound=tol.coverage)[0]))
+        near = np.isfinite(d.tree().query(pts, k=1, distance_upper_bound=tol.coverage)[0])
+        far = np.flatnonzero(~near)
         if len(far) < run.stage.matcher.min_points:
             continue
         far = far[~run.context.elsewhere(pts[far], d.object_index, max(2.0 * run.voxel, tol.fit))]
         if len(far) < run.stage.matcher.min_points:
             continue
-        pairs = cKDTree(pts[far]).query_pairs(max(2.5 * run.voxel, 1.5 * tol.fit), output_type="ndarray")
+        radius = max(2.5 * run.voxel, 1.5 * tol.fit)           # rule 8's connection radius
+        pairs = cKDTree(pts[far]).query_pairs(radius, output_type="ndarray")
         g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(far), len(far)))
         comp = connected_components(g, directed=False)[1]
         sizes = np.bincount(comp)
-        if sizes.max() >= run.stage.matcher.min_points:
-            out.append((d, far[comp == int(np.argmax(sizes))]))
+        if sizes.max() < run.stage.matcher.min_points:
+            continue
+        part = far[comp == int(np.argmax(sizes))]
+        # rule 8's contact: a neighbour meets the explained part along a narrow contact; what an
+        # approximate model leaves of its own object lies all along it (17-54 % on Scan2CAD's
+        # look-alikes, 1.6 % for a chair under a desk)
+        touch, _ = cKDTree(pts[part]).query(pts[near], k=1, distance_upper_bound=radius)
+        if near.any() and float(np.isfinite(touch).mean()) > run.verifier.split_contact_max:
+            continue
+        out.append((d, part))
     return out
 
 
