@@ -50,8 +50,17 @@ class Attempt:
     step: int = -1             # its registrar's place in the schedule (an alternate: the best's)
 
 
+def explained(a: Attempt) -> float:
+    """The share of the pair's observation the attempt explains: its quality, and on a segment
+    larger than the model (split) its quality on the part it claims times that part's share,
+    so that a pose does not rank higher by claiming less (a table turned to claim the half of
+    its segment it explains best, leaving the other half "separable": rule 9 charges a rival so)."""
+    claimed = a.evidence.claimed if a.evidence is not None else None
+    return a.score.quality * (1.0 if claimed is None else claimed)
+
+
 def _rank_quality(a: Attempt):
-    return (a.passed, a.score.quality, a.score.fitness)
+    return (a.passed, explained(a), a.score.quality, a.score.fitness)
 
 
 def _rank_fitness(a: Attempt):

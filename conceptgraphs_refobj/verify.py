@@ -47,7 +47,9 @@ that every citation names a rule of this list). A hypothesis is *plausible* when
    neighbour fused into the segment (two chairs side by side) meets the object at a contact, a
    pose shifted along the object or a small model on a part of a larger one leaves the object's
    own other part attached along a whole cross-section. A separable rest becomes its own object
-   (`stage/repair.py`).
+   (`stage/repair.py`). A pair's hypotheses on such a segment rank by the share of the segment
+   they explain, Q x the claimed share (`strategy.explained`), so that no pose wins by claiming
+   less of it (the contact of a large flat object's own cross-section is a small share of it),
 
 It is *accepted* when, in addition (stage level, `RefineStage`):
 

@@ -941,6 +941,22 @@ def test_a_chair_under_a_table_in_its_mask_is_placed_on_the_part_the_table_leave
     assert len(load_map(out).objects) == 3 and not any(s.get("new_index") for s in rec.get("splits", []))
 
 
+def test_a_pose_does_not_win_by_claiming_less_of_its_segment(tmp_path):
+    """The table with a chair under it, seen sparsely: the table's pose turned 87 deg and 32 cm
+    off explains the 61 % of the segment its box claims at quality 0.93, the true pose all of it
+    at 0.81; ranked by quality on the claimed part, the turned pose won, and the table's other
+    half was split off as a "fused neighbour" (it meets the claimed part along 2.7 % of it, under
+    rule 8's 3 %). Hypotheses are ranked by the share of the segment they explain (quality x
+    claimed share, as rule 9 charges a rival that claims less): the table is placed in its true
+    pose."""
+    table_seen, chair_seen, free_seen, models = _table_with_chair_under(np.random.default_rng(3), 0.3,
+                                                                        from_room=False)
+    rec, _ = _refine_table_and_chairs(tmp_path, table_seen, chair_seen, free_seen, models)
+    [table] = [p for p in rec["placements"] if p["ref_id"] == "t"]
+    err = _pose_wrong(table, *models["table"])
+    assert not err["wrong"] and err["rot_deg"] < 2.0, err
+
+
 def test_a_placement_on_a_rest_reaches_a_hosts_live_list_and_the_placement_check(embedder):
     """The same fused table and chair in a host's live list (open3d clouds): the chair model is
     written on the rest appended at the end, the table's object keeps the table model, the
