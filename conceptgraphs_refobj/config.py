@@ -228,6 +228,7 @@ def build_stage(node: DictConfig, embedder=None):
             split=as_flag(node, "split", True),
             rest_pass=as_flag(node, "rest_pass", True),
             rest_unexplained=as_flag(node, "rest_unexplained", True),
+            rest_contact_max=number(node, "rest_contact_max", 0.12, minimum=0.0),
             output_voxel_size=number(node, "output_voxel_size", None, positive=True, nullable=True),
             progress=as_flag(node, "progress", True),
             workers=node.get("workers", 1),

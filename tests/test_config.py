@@ -113,6 +113,9 @@ def test_verify_settings_are_checked():
         build_stage(compose_app(["acceptance.min_coverage=1.5"]))
     with pytest.raises(ConfigError, match="acceptance.fitness_threshold must be in"):
         build_stage(compose_app(["acceptance=threshold", "acceptance.fitness_threshold=0"]))
+    assert build_stage(compose_app(["rest_contact_max=0.2"])).rest_contact_max == 0.2
+    with pytest.raises(ConfigError, match="rest_contact_max must be in"):
+        build_stage(compose_app(["rest_contact_max=1.5"]))
     # the settings that left the strategy say where they went
     for old in ("+strategy.acceptance=threshold", "+strategy.fitness_threshold=0.8", "+strategy.min_coverage=0.2"):
         with pytest.raises(ConfigError, match="no strategy setting: the acceptance rule set is the `acceptance` group"):

@@ -34,7 +34,8 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
     the largest connected part of its segment that the placed model leaves unexplained
     (farther than the coverage tolerance from its surface, neither on the floor nor on another
     object), when it holds at least `matcher.min_points` points and touches the explained part
-    along a narrow contact (rule 8's `split_contact_max`). A candidate rest only: it
+    along a narrow contact (at most `rest_contact_max` of the explained points within rule 8's
+    connection radius of it). A candidate rest only: it
     becomes an object of its own when a reference is placed on it (`second_look`), else the
     model is written over it as before. (The loose tolerance, an approximate model's reach,
     counts the chair back under a desk's top as the desk's.)"""
@@ -63,11 +64,11 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
         if sizes.max() < run.stage.matcher.min_points:
             continue
         part = far[comp == int(np.argmax(sizes))]
-        # rule 8's contact: a neighbour meets the explained part along a narrow contact; what an
-        # approximate model leaves of its own object lies all along it (17-54 % on Scan2CAD's
-        # look-alikes, 1.6 % for a chair under a desk)
+        # a neighbour meets the explained part along a narrow contact (a chair under a desk 1.6 %
+        # of it, a table beside a cabinet 9 %); what a look-alike model leaves of its own object
+        # lies all along it (17-54 % on Scan2CAD's CAD models): no reference is tried there
         touch, _ = cKDTree(pts[part]).query(pts[near], k=1, distance_upper_bound=radius)
-        if near.any() and float(np.isfinite(touch).mean()) > run.verifier.split_contact_max:
+        if near.any() and float(np.isfinite(touch).mean()) > run.stage.rest_contact_max:
             continue
         out.append((d, part))
     return out

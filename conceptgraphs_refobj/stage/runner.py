@@ -68,7 +68,7 @@ class RefineStage:
                  duplicate_max: float = 0.5, output_voxel_size: float | None = None,
                  progress: bool = True, workers: int | str = 1, absorb: bool = True, absorb_min: float = 0.8,
                  split: bool = True, rest_pass: bool = True,
-                 rest_unexplained: bool = True):
+                 rest_unexplained: bool = True, rest_contact_max: float = 0.12):
         if not registrars:
             raise ValueError("RefineStage needs at least one registrar")
         self.workers = parse_workers(workers)
@@ -88,6 +88,9 @@ class RefineStage:
         self.split = bool(split)
         self.rest_pass = bool(rest_pass)
         self.rest_unexplained = bool(rest_unexplained)
+        if not 0 <= rest_contact_max <= 1:
+            raise ValueError(f"rest_contact_max must be in [0, 1], got {rest_contact_max}")
+        self.rest_contact_max = float(rest_contact_max)
         self.absorb_min = float(absorb_min)
         self.output_voxel_size = output_voxel_size
         self.progress = progress

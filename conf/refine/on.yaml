@@ -21,7 +21,9 @@ split: true                   # a segment larger than its reference (floor, a ne
                               # the part the model explains; the rest stays a map object (record: splits)
 rest_pass: true               # the references still unplaced are tried on those rests (record: rest_of) ...
 rest_unexplained: true        # ... and on the part of a segment its placement leaves unexplained, which becomes
-                              # an object of its own only where one of them is placed (record: split.unexplained)
+                              # an object of its own only where one of them is placed (record: split.unexplained) ...
+rest_contact_max: 0.12        # ... if it touches at most this share of the explained points (a neighbour; what a
+                              # look-alike model leaves of its own object lies all along it: 17-54 %)
 dataset: null                 # posed RGB-D frames of the map (Replica or Redwood layout): free-space check
 progress: true
 summary_refusals: 3           # refused candidates the printed summary names per reference, the nearest
