@@ -35,10 +35,10 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
     (farther than the coverage tolerance from its surface, neither on the floor nor on another
     object), when it holds at least `matcher.min_points` points and touches the explained part
     along a narrow contact (at most `rest_contact_max` of the explained points within rule 8's
-    connection radius of it). A candidate rest only: it
-    becomes an object of its own when a reference is placed on it (`second_look`), else the
-    model is written over it as before. (The loose tolerance, an approximate model's reach,
-    counts the chair back under a desk's top as the desk's.)"""
+    connection radius of it). A candidate rest only: it becomes an object of its own when a
+    reference is placed on it (`second_look`), else the model is written over it as before.
+    (The loose tolerance, an approximate model's reach, counts the back of a chair under a
+    desk's top as the desk's.)"""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -110,7 +110,7 @@ def second_look(run: Run) -> list[Decision]:
         d = again.decisions[key]
         k = d.object_index - n
         src, idx = rests[k]
-        where = "the rest of" if k < len(sources) else "the part its placement leaves unexplained of"
+        where = "the rest of" if k < len(sources) else "the unexplained part of"
         if d.accepted and k >= len(sources):         # the part becomes an object (one per source)
             was = src.split or {"elsewhere_points": 0, "dropped_points": 0}
             kept = len(run.objects[src.object_index].points) - len(idx) - was["elsewhere_points"] - was["dropped_points"]
