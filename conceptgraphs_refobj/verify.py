@@ -533,28 +533,30 @@ class PairJudge:
             return Verdict(ev, False, f"model coverage {s.coverage:.3f} < {v.strict_min_coverage:.2f}, and no "
                                       "words name this object (strict)")
         if ev.extent is not None and ev.extent < v.strict_min_extent:
-            return Verdict(ev, False, f"the observation spans only {ev.extent:.0%} of the placed model "
-                                      f"(< {v.strict_min_extent:.0%}), and no words name this object (strict)")
+            return Verdict(ev, False, f"the observation spans only {share(ev.extent, v.strict_min_extent)} of the "
+                                      f"placed model (< {v.strict_min_extent:.0%}), and no words name this object (strict)")
         if ev.claimed is not None and ev.claimed < v.split_min_claim:
-            return Verdict(ev, False, f"explains only {ev.claimed:.0%} of a segment larger than the model "
-                                      f"(< {v.split_min_claim:.0%})")
+            return Verdict(ev, False, f"explains only {share(ev.claimed, v.split_min_claim)} of a segment larger "
+                                      f"than the model (< {v.split_min_claim:.0%})")
         if v.continues(ev):
-            return Verdict(ev, False, f"{ev.attached:.0%} of the segment outside the model continues it "
-                                      f"(> {v.split_attached_max:.0%}) along {ev.contact:.0%} of the claimed part "
+            return Verdict(ev, False, f"{share(ev.attached, v.split_attached_max)} of the segment outside the model "
+                                      f"continues it (> {v.split_attached_max:.0%}) along "
+                                      f"{share(ev.contact, v.split_contact_max)} of the claimed part "
                                       f"(> {v.split_contact_max:.0%}): not a separable part")
         if v.support and ev.support is not None and ev.support < v.min_support and (self.reserve or not (
                 ev.base_gap is not None and ev.base_gap <= self.support_distance())):
-            return Verdict(ev, False, f"not supported: {ev.support:.0%} of its base rests on a surface "
+            return Verdict(ev, False, f"not supported: {share(ev.support, v.min_support)} of its base rests on a surface "
                                       f"(< {v.min_support:.0%}; turned over, or floating)")
         if ev.tilt is not None and ev.tilt > v.max_tilt:
             return Verdict(ev, False, f"not upright: its up axis is {ev.tilt:.0f} deg from the map's (> {v.max_tilt:g})")
         if ev.below_floor is not None and ev.below_floor > v.max_below_floor:
-            return Verdict(ev, False, f"{ev.below_floor:.0%} of the model lies under the floor")
+            return Verdict(ev, False, f"{share(ev.below_floor, v.max_below_floor)} of the model lies under the floor")
         if ev.collision > v.collision_max:
             return Verdict(ev, False, self._collision_reason(ev))
         ev = self.with_free_space(T, ev)
         if v.seen_empty(ev):
-            return Verdict(ev, False, f"{ev.free_space:.0%} of the model lies in space the cameras saw empty")
+            return Verdict(ev, False, f"{share(ev.free_space, v.free_space_max)} of the model lies in space the "
+                                      "cameras saw empty")
         return Verdict(ev, True)
 
     def _collision_reason(self, ev: Evidence) -> str:
@@ -661,6 +663,12 @@ class PairJudge:
                 break
         T[:3, 3] = t
         return T
+
+
+def share(value: float, bar: float) -> str:
+    """`value` as a percentage for a reason, with a decimal where whole percents would print it
+    as its bar ("spans only 59.8 % ... (< 60 %)", not "60 % (< 60 %)")."""
+    return f"{value:.1%}" if round(value * 100) == round(bar * 100) else f"{value:.0%}"
 
 
 def base_height_gap(placed: np.ndarray, observed: np.ndarray, up: np.ndarray, band: float) -> float:

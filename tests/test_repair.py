@@ -401,3 +401,12 @@ def test_the_summary_names_a_group_by_its_pieces(tmp_path, split_map, capsys):
     assert "placed on obj 1+2" in printed and "placed on obj 1;" not in printed
     assert printed.count(" rejected: ") == 1 and "3 more candidates refused" in printed, printed
     assert len(rec["rejected"]) == 4
+
+
+def test_a_reason_never_prints_a_value_as_its_bar():
+    """A share that whole percents would print as its bar gets a decimal: "spans only 59.8 %
+    of the placed model (< 60 %)", not "60 % (< 60 %)" (a real chair's refusal read so)."""
+    from conceptgraphs_refobj.verify import share
+
+    assert share(0.598, 0.6) == "59.8%" and share(0.0302, 0.03) == "3.0%"
+    assert share(0.3, 0.6) == "30%" and share(0.0, 0.1) == "0%"
