@@ -49,7 +49,7 @@ that every citation names a rule of this list). A hypothesis is *plausible* when
    own other part attached along a whole cross-section. A separable rest becomes its own object
    (`stage/repair.py`). A pair's hypotheses on such a segment rank by the share of the segment
    they explain, Q x the claimed share (`strategy.explained`), so that no pose wins by claiming
-   less of it (the contact of a large flat object's own cross-section is a small share of it),
+   less of it (the contact of a large flat object's own cross-section is a small share of it).
 
 It is *accepted* when, in addition (stage level, `RefineStage`):
 
@@ -439,34 +439,22 @@ class PairJudge:
         if attached.sum() < self.v.split_min_rest:
             return 0.0, 0.0         # a few points at the edge of the model's box: noise, not a part
         inside = claimed & ~other
-        d, _ = cKDTree(self.observed[attached]).query(self.observed[inside], k=1,
-                                                       distance_upper_bound=self._graph_radius())
-        contact = float(np.isfinite(d).sum() / max(int(inside.sum()), 1))
+        contact = contact_share(self.observed[attached], self.observed[inside], self._graph_radius())
         return float(attached.sum() / rest.sum()), contact
 
     def _graph_radius(self) -> float:
-        voxel = self.context.voxel if self.context is not None else 0.0
-        return max(2.5 * voxel, 1.5 * self.tol.fit)
+        return connection_radius(self.context.voxel if self.context is not None else 0.0, self.tol)
 
     def _rest_graph(self) -> tuple[np.ndarray, np.ndarray]:
         """(points on the floor or on another object, connected components of the others):
         independent of the pose, so computed once per pair."""
         if self._graph is None:
-            from scipy.sparse import coo_matrix
-            from scipy.sparse.csgraph import connected_components
-
             pts = self.observed
             voxel = self.context.voxel if self.context is not None else 0.0
             other = np.zeros(len(pts), bool)
             if self.context is not None:
                 other = self.context.elsewhere(pts, self.own_index, max(2.0 * voxel, self.tol.fit))
-            r = self._graph_radius()
-            pairs = cKDTree(pts).query_pairs(r, output_type="ndarray")
-            if len(pairs):
-                pairs = pairs[~other[pairs[:, 0]] & ~other[pairs[:, 1]]]
-            n = len(pts)
-            g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-            self._graph = (other, connected_components(g, directed=False)[1])
+            self._graph = (other, components(pts, self._graph_radius(), keep=~other))
         return self._graph
 
     def evidence(self, T: np.ndarray, score: Score | None = None) -> Evidence:
@@ -663,6 +651,32 @@ class PairJudge:
                 break
         T[:3, 3] = t
         return T
+
+
+def connection_radius(voxel: float, tol) -> float:
+    """Rule 8's connection radius: points this close belong to one surface (a few point
+    spacings: the map's voxel, the pair's fit distance)."""
+    return max(2.5 * voxel, 1.5 * tol.fit)
+
+
+def components(points: np.ndarray, radius: float, keep: np.ndarray | None = None) -> np.ndarray:
+    """Connected-component labels of `points` under a radius graph; a point outside `keep`
+    (a mask) joins no edge and is a component of its own."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    if keep is not None and len(pairs):
+        pairs = pairs[keep[pairs[:, 0]] & keep[pairs[:, 1]]]
+    n = len(points)
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def contact_share(part: np.ndarray, points: np.ndarray, radius: float) -> float:
+    """Rule 8's contact: the share of `points` within `radius` of `part` (0 for no points)."""
+    d, _ = cKDTree(part).query(points, k=1, distance_upper_bound=radius)
+    return float(np.isfinite(d).sum() / max(len(points), 1))
 
 
 def share(value: float, bar: float) -> str:

@@ -15,9 +15,9 @@ import copy
 from dataclasses import replace
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..domain import SceneObject
+from ..verify import components, connection_radius, contact_share
 from . import assign, candidates, decide, search
 from .report import Decision
 from .state import Run
@@ -29,7 +29,7 @@ def rest_sources(run: Run) -> list[Decision]:
                   key=lambda d: d.object_index)
 
 
-def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision, np.ndarray]]:
+def unexplained_parts(run: Run) -> list[tuple[Decision, np.ndarray]]:
     """(placement, point indices) for each placement on a single segment that no split cut:
     the largest connected part of its segment that the placed model leaves unexplained
     (farther than the coverage tolerance from its surface, neither on the floor nor on another
@@ -39,13 +39,10 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
     reference is placed on it (`second_look`), else the model is written over it as before.
     (The loose tolerance, an approximate model's reach, counts the back of a chair under a
     desk's top as the desk's.)"""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    split = {id(d) for d in sources}
     out = []
     for d in sorted(run.report.placements, key=lambda d: d.object_index):
-        if id(d) in split or d.members or d.rest_of is not None or d.points is None:
+        cut = d.rest_index is not None and len(d.rest_index)
+        if cut or d.members or d.rest_of is not None or d.points is None:
             continue
         pts = run.objects[d.object_index].points
         tol = run.stage.scorer.threshold(d.ref.points, pts)
@@ -56,10 +53,8 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
         far = far[~run.context.elsewhere(pts[far], d.object_index, max(2.0 * run.voxel, tol.fit))]
         if len(far) < run.stage.matcher.min_points:
             continue
-        radius = max(2.5 * run.voxel, 1.5 * tol.fit)           # rule 8's connection radius
-        pairs = cKDTree(pts[far]).query_pairs(radius, output_type="ndarray")
-        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(far), len(far)))
-        comp = connected_components(g, directed=False)[1]
+        radius = connection_radius(run.voxel, tol)
+        comp = components(pts[far], radius)
         sizes = np.bincount(comp)
         if sizes.max() < run.stage.matcher.min_points:
             continue
@@ -67,8 +62,7 @@ def unexplained_parts(run: Run, sources: list[Decision]) -> list[tuple[Decision,
         # a neighbour meets the explained part along a narrow contact (a chair under a desk 1.6 %
         # of it, a table beside a cabinet 9 %); what a look-alike model leaves of its own object
         # lies all along it (17-54 % on Scan2CAD's CAD models): no reference is tried there
-        touch, _ = cKDTree(pts[part]).query(pts[near], k=1, distance_upper_bound=radius)
-        if near.any() and float(np.isfinite(touch).mean()) > run.stage.rest_contact_max:
+        if contact_share(pts[part], pts[near], radius) > run.stage.rest_contact_max:
             continue
         out.append((d, part))
     return out
@@ -81,7 +75,7 @@ def second_look(run: Run) -> list[Decision]:
     refs = [r for r in run.refs if id(r) not in placed]
     if not refs:
         return []
-    parts = unexplained_parts(run, sources) if run.stage.rest_unexplained else []
+    parts = unexplained_parts(run) if run.stage.rest_unexplained else []
     rests = [(d, np.asarray(d.rest_index, dtype=np.int64)) for d in sources] + parts
     if not rests:
         return []
